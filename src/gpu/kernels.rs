@@ -1,0 +1,51 @@
+//! Kernel sources: one WGSL file per kernel under `shaders/`, compiled into the binary.
+//! Kernels with a fused activation get `shaders/common/activation.wgsl` prepended, since WGSL
+//! has no include mechanism.
+
+use super::GpuContext;
+use crate::error::Result;
+
+pub struct KernelSource {
+    pub name: &'static str,
+    pub source: &'static str,
+    pub needs_activation: bool,
+}
+
+const ACTIVATION: &str = include_str!("../../shaders/common/activation.wgsl");
+
+macro_rules! kernel {
+    ($id:ident, $file:literal, $act:expr) => {
+        pub const $id: KernelSource =
+            KernelSource { name: $file, source: include_str!(concat!("../../shaders/", $file, ".wgsl")), needs_activation: $act };
+    };
+}
+
+kernel!(MATMUL_NAIVE, "matmul_naive", true);
+kernel!(MATMUL_CPU, "matmul_cpu", true);
+kernel!(MATMUL_GPU, "matmul_gpu", true);
+kernel!(LAYERNORM, "layernorm", false);
+kernel!(ATTENTION, "attention", false);
+kernel!(ADD, "add", false);
+kernel!(PATCHIFY, "patchify", false);
+kernel!(VIT_EMBED, "vit_embed", false);
+
+/// Every kernel, for tools that compile them all up front.
+pub const ALL: &[&KernelSource] =
+    &[&MATMUL_NAIVE, &MATMUL_CPU, &MATMUL_GPU, &LAYERNORM, &ATTENTION, &ADD, &PATCHIFY, &VIT_EMBED];
+
+impl KernelSource {
+    pub fn full_source(&self) -> String {
+        if self.needs_activation {
+            format!("{ACTIVATION}\n{}", self.source)
+        } else {
+            self.source.to_string()
+        }
+    }
+}
+
+impl GpuContext {
+    /// The pipeline of a kernel, built on first use and cached.
+    pub fn kernel(&self, k: &KernelSource, constants: &[(&str, f64)]) -> Result<wgpu::ComputePipeline> {
+        self.pipeline(k.name, &k.full_source(), constants)
+    }
+}

@@ -1,0 +1,9 @@
+//! Device ownership, buffers, recorded dispatch plans and the kernel sources.
+mod context;
+pub mod kernels;
+mod plan;
+mod tensor;
+
+pub use context::{describe_adapter, list_adapters, make_instance, AdapterKind, BackendChoice, GpuContext, GpuOptions};
+pub use plan::{groups_1d, Plan, PlanBuilder, Stage};
+pub use tensor::{GpuTensor, Readback};

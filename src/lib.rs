@@ -1,0 +1,13 @@
+//! robouniview: the RoboUniView robot-manipulation policy on any GPU through wgpu, with the whole
+//! forward pass written as WGSL compute shaders.
+//!
+//! Layout: [`gpu`] owns the device, pipelines, buffers and recorded dispatch plans; [`ops`] has one
+//! host wrapper per kernel (`shaders/*.wgsl`); [`model`] has one file per model stage;
+//! [`weights`] loads safetensors by the authors' tensor names; [`preprocess`] is the
+//! Pillow-exact image resize.
+pub mod error;
+pub mod gpu;
+pub mod ops;
+pub mod preprocess;
+
+pub use error::{Error, Result};

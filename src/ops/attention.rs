@@ -1,0 +1,122 @@
+//! Multi-head softmax attention without a materialised score matrix.
+
+use crate::error::{Error, Result};
+use crate::gpu::{groups_1d, kernels, GpuTensor, PlanBuilder};
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    batch: u32,
+    heads: u32,
+    seq_q: u32,
+    seq_k: u32,
+    head_dim4: u32,
+    q_stride4: u32,
+    kv_stride4: u32,
+    o_stride4: u32,
+    q_offset4: u32,
+    k_offset4: u32,
+    v_offset4: u32,
+    causal: u32,
+    scale: f32,
+    alibi_max: f32,
+    flags: u32,
+    _p: u32,
+}
+
+/// Where q, k, v and o live. All offsets and strides are in f32 elements and must be multiples
+/// of 4 (the kernel loads vec4). Query row (b, i) starts at `q_offset + (b*seq_q + i)*q_stride`
+/// and head h at `+ h*head_dim`; keys likewise with `k_offset`/`v_offset` and `kv_stride`.
+#[derive(Clone, Debug)]
+pub struct AttentionShape {
+    pub batch: usize,
+    pub heads: usize,
+    pub head_dim: usize,
+    pub seq_q: usize,
+    pub seq_k: usize,
+    pub q_offset: usize,
+    pub q_stride: usize,
+    pub k_offset: usize,
+    pub v_offset: usize,
+    pub kv_stride: usize,
+    pub o_stride: usize,
+    pub scale: f32,
+    pub causal: bool,
+    /// ALiBi bias maximum (MPT: 8); 0 disables it.
+    pub alibi_max: f32,
+}
+
+impl AttentionShape {
+    /// Self-attention over a fused QKV buffer `[batch*seq, 3*width]` (q | k | v), output `[batch*seq, width]`.
+    pub fn fused_qkv(batch: usize, seq: usize, heads: usize, head_dim: usize) -> Self {
+        let width = heads * head_dim;
+        Self {
+            batch,
+            heads,
+            head_dim,
+            seq_q: seq,
+            seq_k: seq,
+            q_offset: 0,
+            q_stride: 3 * width,
+            k_offset: width,
+            v_offset: 2 * width,
+            kv_stride: 3 * width,
+            o_stride: width,
+            scale: 1.0 / (head_dim as f32).sqrt(),
+            causal: false,
+            alibi_max: 0.0,
+        }
+    }
+}
+
+/// Record `o = attention(q, k, v)`. `key_mask` (`[batch, seq_k]`, 0 = hidden) is optional.
+pub fn attention(
+    plan: &mut PlanBuilder,
+    s: &AttentionShape,
+    q: &GpuTensor,
+    kv: &GpuTensor,
+    key_mask: Option<&GpuTensor>,
+    o: &GpuTensor,
+) -> Result<()> {
+    let fours = [s.head_dim, s.q_offset, s.q_stride, s.k_offset, s.v_offset, s.kv_stride, s.o_stride];
+    if fours.iter().any(|v| v % 4 != 0) || s.head_dim == 0 || s.head_dim > 128 {
+        return Err(Error::Gpu(format!("attention layout not vec4-aligned or head_dim > 128: {s:?}")));
+    }
+    let width = s.heads * s.head_dim;
+    let last = |off: usize, stride: usize, rows: usize| off + rows.saturating_sub(1) * stride + width;
+    if last(s.q_offset, s.q_stride, s.batch * s.seq_q) > q.numel()
+        || last(s.k_offset.max(s.v_offset), s.kv_stride, s.batch * s.seq_k) > kv.numel()
+        || last(0, s.o_stride, s.batch * s.seq_q) > o.numel()
+    {
+        return Err(Error::Gpu(format!("attention layout exceeds its buffers: {s:?}")));
+    }
+    if let Some(m) = key_mask {
+        if m.numel() != s.batch * s.seq_k {
+            return Err(Error::Gpu(format!("attention key mask has {} values, expected {}", m.numel(), s.batch * s.seq_k)));
+        }
+    }
+    let ctx = plan.ctx();
+    let params = Params {
+        batch: s.batch as u32,
+        heads: s.heads as u32,
+        seq_q: s.seq_q as u32,
+        seq_k: s.seq_k as u32,
+        head_dim4: (s.head_dim / 4) as u32,
+        q_stride4: (s.q_stride / 4) as u32,
+        kv_stride4: (s.kv_stride / 4) as u32,
+        o_stride4: (s.o_stride / 4) as u32,
+        q_offset4: (s.q_offset / 4) as u32,
+        k_offset4: (s.k_offset / 4) as u32,
+        v_offset4: (s.v_offset / 4) as u32,
+        causal: s.causal as u32,
+        scale: s.scale,
+        alibi_max: s.alibi_max,
+        flags: key_mask.is_some() as u32,
+        _p: 0,
+    };
+    let mask = key_mask.map(|m| &m.buffer).unwrap_or(ctx.dummy());
+    let pipeline = ctx.kernel(&kernels::ATTENTION, &[])?;
+    let n = (s.batch * s.heads * s.seq_q).div_ceil(64) as u32;
+    plan.dispatch(&pipeline, &params, &[&q.buffer, &kv.buffer, mask, &o.buffer], groups_1d(ctx, n));
+    Ok(())
+}

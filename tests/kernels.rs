@@ -1,0 +1,272 @@
+//! Every kernel against the plain-Rust references in `common`, on random shapes including
+//! ragged ones (not multiples of any tile). Runs on whatever adapter `auto` picks (the software
+//! adapter in CI); both matmul families are tested on it.
+//!
+//! Tolerance: relative error (max |got - want| / max |want|) <= 1e-5. The references accumulate
+//! in f64; the kernels in f32, whose rounding over K <= 1100 random terms of unit size stays
+//! near 1e-6 of the output's scale, so 1e-5 passes a correct kernel and fails any indexing bug
+//! (which gives errors of order 1).
+mod common;
+
+use common::*;
+use robouniview::gpu::{GpuContext, PlanBuilder};
+use robouniview::ops::{self, matmul::matmul_with, matmul::MatView, Activation, AttentionShape, Linear, MatmulVariant};
+use robouniview::ops::layernorm::LayerNormW;
+
+const TOL: f64 = 1e-5;
+
+fn acts() -> [(Activation, u32); 6] {
+    [
+        (Activation::None, 0),
+        (Activation::QuickGelu, 1),
+        (Activation::Gelu, 2),
+        (Activation::Relu, 3),
+        (Activation::Tanh, 4),
+        (Activation::Sigmoid, 5),
+    ]
+}
+
+fn check_matmul(ctx: &GpuContext, variant: MatmulVariant, m: usize, k: usize, n: usize, act: (Activation, u32), bias: bool, acc: bool, rng: &mut Rng) {
+    let x = rng.vec(m * k, 1.0);
+    let w = rng.vec(k * n, 1.0 / (k as f32).sqrt());
+    let b = rng.vec(n, 0.5);
+    let y0 = rng.vec(m * n, 1.0);
+    let xt = ctx.upload("x", &[m, k], &x).unwrap();
+    let lin = Linear {
+        w_t: ctx.upload("w", &[k, n], &w).unwrap(),
+        bias: if bias { Some(ctx.upload("b", &[n], &b).unwrap()) } else { None },
+    };
+    let yt = ctx.upload("y", &[m, n], &y0).unwrap();
+    let mut plan = PlanBuilder::new(ctx);
+    matmul_with(&mut plan, variant, xt.mat(), m, &lin, yt.mat(), act.0, acc).unwrap();
+    plan.finish().unwrap().run(ctx).unwrap();
+    let got = ctx.read(&yt).unwrap();
+    let want = matmul_ref(&x, &w, bias.then_some(&b[..]), m, k, n, act.1, acc.then_some(&y0[..]));
+    let (rel, abs) = rel_err(&got, &want);
+    assert!(rel <= TOL, "{variant:?} {m}x{k}x{n} act {:?} bias {bias} acc {acc}: rel {rel:e} abs {abs:e}", act.0);
+}
+
+fn matmul_family(variant: MatmulVariant) {
+    let ctx = context();
+    let mut rng = Rng::new(1);
+    // Ragged and tile-multiple shapes, tiny to moderately large.
+    let shapes = [(1, 1, 1), (3, 5, 7), (17, 33, 65), (64, 64, 64), (257, 64, 96), (31, 100, 129), (130, 1024, 20), (5, 1100, 3)];
+    for (i, &(m, k, n)) in shapes.iter().enumerate() {
+        let act = acts()[i % 6];
+        check_matmul(&ctx, variant, m, k, n, act, i % 2 == 0, i % 3 == 0, &mut rng);
+    }
+    for _ in 0..6 {
+        let (m, k, n) = (rng.range(1, 140), rng.range(1, 300), rng.range(1, 140));
+        let act = acts()[rng.range(0, 5)];
+        check_matmul(&ctx, variant, m, k, n, act, rng.range(0, 1) == 1, rng.range(0, 1) == 1, &mut rng);
+    }
+}
+
+#[test]
+fn matmul_naive_matches_reference() {
+    matmul_family(MatmulVariant::Naive);
+}
+
+#[test]
+fn matmul_cpu_tiles_match_reference() {
+    matmul_family(MatmulVariant::Cpu);
+}
+
+#[test]
+fn matmul_gpu_tiles_match_reference() {
+    matmul_family(MatmulVariant::Gpu);
+}
+
+#[test]
+fn matmul_strided_views() {
+    // Input and output as column slices of wider buffers (the fused-QKV layout).
+    let ctx = context();
+    let mut rng = Rng::new(2);
+    for variant in [MatmulVariant::Naive, MatmulVariant::Cpu, MatmulVariant::Gpu] {
+        let (m, k, n, ldx, ldy, xo, yo) = (19, 24, 12, 40, 36, 8, 4);
+        let xbuf = rng.vec(xo + m * ldx, 1.0);
+        let w = rng.vec(k * n, 0.3);
+        let ybuf0 = rng.vec(yo + m * ldy, 1.0);
+        let xt = ctx.upload("x", &[xbuf.len()], &xbuf).unwrap();
+        let yt = ctx.upload("y", &[ybuf0.len()], &ybuf0).unwrap();
+        let lin = Linear { w_t: ctx.upload("w", &[k, n], &w).unwrap(), bias: None };
+        let mut plan = PlanBuilder::new(&ctx);
+        matmul_with(&mut plan, variant, MatView { t: &xt, offset: xo, ld: ldx }, m, &lin, MatView { t: &yt, offset: yo, ld: ldy }, Activation::None, false).unwrap();
+        plan.finish().unwrap().run(&ctx).unwrap();
+        let got = ctx.read(&yt).unwrap();
+        let xd: Vec<f32> = (0..m).flat_map(|r| xbuf[xo + r * ldx..xo + r * ldx + k].to_vec()).collect();
+        let want = matmul_ref(&xd, &w, None, m, k, n, 0, None);
+        let mut expect = ybuf0.clone();
+        for r in 0..m {
+            expect[yo + r * ldy..yo + r * ldy + n].copy_from_slice(&want[r * n..(r + 1) * n]);
+        }
+        let (rel, _) = rel_err(&got, &expect);
+        assert!(rel <= TOL, "{variant:?} strided: rel {rel:e} (outside the view must be untouched)");
+    }
+}
+
+#[test]
+fn layernorm_matches_reference() {
+    let ctx = context();
+    let mut rng = Rng::new(3);
+    for &(rows, dim, with_bias) in &[(1, 1, true), (7, 33, false), (65, 64, true), (130, 1024, true), (3, 2048, false)] {
+        let x: Vec<f32> = rng.vec(rows * dim, 2.0).iter().map(|v| v + 0.7).collect();
+        let g = rng.vec(dim, 1.0);
+        let b = rng.vec(dim, 1.0);
+        let xt = ctx.upload("x", &[rows, dim], &x).unwrap();
+        let yt = ctx.tensor("y", &[rows, dim]).unwrap();
+        let ln = LayerNormW {
+            gamma: ctx.upload("g", &[dim], &g).unwrap(),
+            beta: if with_bias { Some(ctx.upload("b", &[dim], &b).unwrap()) } else { None },
+            eps: 1e-5,
+        };
+        let mut plan = PlanBuilder::new(&ctx);
+        ops::layernorm(&mut plan, xt.mat(), rows, &ln, yt.mat()).unwrap();
+        plan.finish().unwrap().run(&ctx).unwrap();
+        let got = ctx.read(&yt).unwrap();
+        let want = layernorm_ref(&x, dim, &g, with_bias.then_some(&b[..]), 1e-5);
+        let (rel, _) = rel_err(&got, &want);
+        assert!(rel <= TOL, "layernorm {rows}x{dim} bias {with_bias}: rel {rel:e}");
+    }
+}
+
+fn run_attention(ctx: &GpuContext, batch: usize, heads: usize, d: usize, sq: usize, sk: usize, causal: bool, alibi: f32, masked: bool, rng: &mut Rng) {
+    let w = heads * d;
+    let q = rng.vec(batch * sq * w, 1.0);
+    let k = rng.vec(batch * sk * w, 1.0);
+    let v = rng.vec(batch * sk * w, 1.0);
+    let mask: Vec<f32> = (0..batch * sk).map(|i| if i % 5 == 3 { 0.0 } else { 1.0 }).collect();
+    // K and V packed in one buffer [batch*sk, 2w] as the cross-attention's to_kv produces them.
+    let mut kvbuf = vec![0f32; batch * sk * 2 * w];
+    for r in 0..batch * sk {
+        kvbuf[r * 2 * w..r * 2 * w + w].copy_from_slice(&k[r * w..(r + 1) * w]);
+        kvbuf[r * 2 * w + w..(r + 1) * 2 * w].copy_from_slice(&v[r * w..(r + 1) * w]);
+    }
+    let qt = ctx.upload("q", &[batch * sq, w], &q).unwrap();
+    let kvt = ctx.upload("kv", &[batch * sk, 2 * w], &kvbuf).unwrap();
+    let mt = ctx.upload("mask", &[batch, sk], &mask).unwrap();
+    let ot = ctx.tensor("o", &[batch * sq, w]).unwrap();
+    let scale = 1.0 / (d as f32).sqrt();
+    let shape = AttentionShape {
+        batch, heads, head_dim: d, seq_q: sq, seq_k: sk, q_offset: 0, q_stride: w, k_offset: 0, v_offset: w,
+        kv_stride: 2 * w, o_stride: w, scale, causal, alibi_max: alibi,
+    };
+    let mut plan = PlanBuilder::new(ctx);
+    ops::attention(&mut plan, &shape, &qt, &kvt, masked.then_some(&mt), &ot).unwrap();
+    plan.finish().unwrap().run(ctx).unwrap();
+    let got = ctx.read(&ot).unwrap();
+    let want = attention_ref(&q, &k, &v, batch, heads, d, sq, sk, scale as f64, causal, alibi as f64, masked.then_some(&mask[..]));
+    let (rel, _) = rel_err(&got, &want);
+    assert!(rel <= TOL, "attention b{batch} h{heads} d{d} sq{sq} sk{sk} causal {causal} alibi {alibi} mask {masked}: rel {rel:e}");
+}
+
+#[test]
+fn attention_matches_reference() {
+    let ctx = context();
+    let mut rng = Rng::new(4);
+    run_attention(&ctx, 2, 4, 16, 17, 17, false, 0.0, false, &mut rng); // ViT-like
+    run_attention(&ctx, 1, 3, 64, 1, 1, false, 0.0, false, &mut rng);
+    run_attention(&ctx, 2, 2, 128, 13, 13, true, 8.0, false, &mut rng); // MPT-like
+    run_attention(&ctx, 2, 2, 32, 11, 11, true, 8.0, true, &mut rng); // padded batch
+    run_attention(&ctx, 1, 8, 64, 9, 70, false, 0.0, false, &mut rng); // cross-attention
+    run_attention(&ctx, 3, 1, 4, 5, 9, false, 0.0, true, &mut rng);
+}
+
+#[test]
+fn fused_qkv_layout_matches_reference() {
+    let ctx = context();
+    let mut rng = Rng::new(5);
+    let (b, s, h, d) = (2, 10, 4, 8);
+    let w = h * d;
+    let qkv = rng.vec(b * s * 3 * w, 1.0);
+    let split = |part: usize| -> Vec<f32> { (0..b * s).flat_map(|r| qkv[r * 3 * w + part * w..r * 3 * w + (part + 1) * w].to_vec()).collect() };
+    let qt = ctx.upload("qkv", &[b * s, 3 * w], &qkv).unwrap();
+    let ot = ctx.tensor("o", &[b * s, w]).unwrap();
+    let mut plan = PlanBuilder::new(&ctx);
+    ops::attention(&mut plan, &AttentionShape::fused_qkv(b, s, h, d), &qt, &qt, None, &ot).unwrap();
+    plan.finish().unwrap().run(&ctx).unwrap();
+    let got = ctx.read(&ot).unwrap();
+    let want = attention_ref(&split(0), &split(1), &split(2), b, h, d, s, s, 1.0 / (d as f64).sqrt(), false, 0.0, None);
+    let (rel, _) = rel_err(&got, &want);
+    assert!(rel <= TOL, "fused qkv: rel {rel:e}");
+}
+
+#[test]
+fn add_patchify_embed_match_reference() {
+    let ctx = context();
+    let mut rng = Rng::new(6);
+    // add, full and row-broadcast
+    let a = rng.vec(6 * 5, 1.0);
+    let b_full = rng.vec(30, 1.0);
+    let b_row = rng.vec(5, 1.0);
+    let at = ctx.upload("a", &[6, 5], &a).unwrap();
+    let bf = ctx.upload("bf", &[6, 5], &b_full).unwrap();
+    let br = ctx.upload("br", &[5], &b_row).unwrap();
+    let y1 = ctx.tensor("y1", &[6, 5]).unwrap();
+    let y2 = ctx.tensor("y2", &[6, 5]).unwrap();
+    // patchify: batch 2, size 6, patch 3 -> grid 2
+    let (bt, size, patch) = (2, 6, 3);
+    let img = rng.vec(bt * 3 * size * size, 1.0);
+    let imgt = ctx.upload("img", &[bt, 3, size, size], &img).unwrap();
+    let grid = size / patch;
+    let cols = ctx.tensor("cols", &[bt * grid * grid, 3 * patch * patch]).unwrap();
+    // vit_embed: batch 2, 4 tokens, width 8
+    let (tok, wd) = (4, 8);
+    let patches = rng.vec(bt * tok * wd, 1.0);
+    let cls = rng.vec(wd, 1.0);
+    let pos = rng.vec((tok + 1) * wd, 1.0);
+    let pt = ctx.upload("p", &[bt * tok, wd], &patches).unwrap();
+    let ct = ctx.upload("c", &[wd], &cls).unwrap();
+    let post = ctx.upload("pos", &[tok + 1, wd], &pos).unwrap();
+    let et = ctx.tensor("e", &[bt * (tok + 1), wd]).unwrap();
+    let mut plan = PlanBuilder::new(&ctx);
+    ops::add(&mut plan, &at, &bf, &y1).unwrap();
+    ops::add(&mut plan, &at, &br, &y2).unwrap();
+    ops::patchify(&mut plan, &imgt, bt, size, patch, &cols).unwrap();
+    ops::vit_embed(&mut plan, &pt, &ct, &post, bt, &et).unwrap();
+    plan.finish().unwrap().run(&ctx).unwrap();
+
+    let want1: Vec<f32> = a.iter().zip(&b_full).map(|(x, y)| x + y).collect();
+    let want2: Vec<f32> = a.iter().enumerate().map(|(i, x)| x + b_row[i % 5]).collect();
+    assert_eq!(ctx.read(&y1).unwrap(), want1);
+    assert_eq!(ctx.read(&y2).unwrap(), want2);
+
+    let mut want_cols = Vec::new();
+    for b in 0..bt {
+        for gy in 0..grid {
+            for gx in 0..grid {
+                for c in 0..3 {
+                    for ky in 0..patch {
+                        for kx in 0..patch {
+                            want_cols.push(img[((b * 3 + c) * size + gy * patch + ky) * size + gx * patch + kx]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    assert_eq!(ctx.read(&cols).unwrap(), want_cols);
+
+    let mut want_e = Vec::new();
+    for b in 0..bt {
+        for s in 0..=tok {
+            for d in 0..wd {
+                let base = if s == 0 { cls[d] } else { patches[(b * tok + s - 1) * wd + d] };
+                want_e.push(pos[s * wd + d] + base);
+            }
+        }
+    }
+    assert_eq!(ctx.read(&et).unwrap(), want_e);
+}
+
+#[test]
+fn bad_shapes_are_errors_not_panics() {
+    let ctx = context();
+    let x = ctx.tensor("x", &[4, 8]).unwrap();
+    let y = ctx.tensor("y", &[4, 3]).unwrap();
+    let lin = Linear { w_t: ctx.tensor("w", &[8, 5]).unwrap(), bias: None };
+    let mut plan = PlanBuilder::new(&ctx);
+    assert!(ops::matmul(&mut plan, x.mat(), 4, &lin, y.mat(), Activation::None, false).is_err());
+    let shape = AttentionShape::fused_qkv(2, 10, 4, 6); // head_dim 6 is not vec4-aligned
+    assert!(ops::attention(&mut plan, &shape, &x, &x, None, &y).is_err());
+}
