@@ -11,3 +11,6 @@ pub mod ops;
 pub mod preprocess;
 
 pub use error::{Error, Result};
+pub mod model;
+pub mod verify;
+pub mod weights;

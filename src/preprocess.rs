@@ -448,6 +448,55 @@ pub fn normalize_chw(
     Ok(())
 }
 
+/// Per-camera resize + normalization into one `[cameras, 3, S, S]` f32 buffer, the ViT's input.
+/// Resizers are cached per input size, and buffers are reused, so a steady control loop
+/// allocates nothing here.
+pub struct CameraPreprocessor {
+    size: usize,
+    mean: [f32; 3],
+    std: [f32; 3],
+    resizers: Vec<Option<BicubicResizer>>,
+    resized: Vec<u8>,
+    scratch: Vec<u8>,
+}
+
+impl CameraPreprocessor {
+    pub fn new(cameras: usize, size: usize, mean: [f32; 3], std: [f32; 3]) -> Self {
+        Self {
+            size,
+            mean,
+            std,
+            resizers: (0..cameras).map(|_| None).collect(),
+            resized: vec![0; size * size * 3],
+            scratch: Vec::new(),
+        }
+    }
+
+    /// Resize camera `slot` (named `what` in errors) and normalize it into `out`, the camera's
+    /// `3*S*S` slice of the batch. Returns the resized u8 image (valid until the next call).
+    pub fn process(&mut self, slot: usize, what: &str, img: &RgbImage, out: &mut [f32]) -> Result<&[u8], PreprocessError> {
+        check_buffer(what, img.width, img.height, img.data.len())?;
+        let s = self.size;
+        let slot_resizer = self.resizers.get_mut(slot).ok_or_else(|| PreprocessError::EmptyImage { what: format!("{what}: no camera slot {slot}") })?;
+        let stale = !matches!(slot_resizer, Some(r) if (r.in_w, r.in_h) == (img.width, img.height));
+        if stale {
+            *slot_resizer = Some(BicubicResizer::new(img.width, img.height, s, s));
+        }
+        let resizer = slot_resizer.as_ref().ok_or_else(|| PreprocessError::EmptyImage { what: what.to_string() })?;
+        resizer.resize_into(img, &mut self.resized, &mut self.scratch).map_err(|e| rename(e, what))?;
+        normalize_chw(&self.resized, s, self.mean, self.std, out).map_err(|e| rename(e, what))?;
+        Ok(&self.resized)
+    }
+}
+
+fn rename(e: PreprocessError, what: &str) -> PreprocessError {
+    match e {
+        PreprocessError::BadBuffer { width, height, expected, found, .. } => PreprocessError::BadBuffer { what: what.into(), width, height, expected, found },
+        PreprocessError::EmptyImage { .. } => PreprocessError::EmptyImage { what: what.into() },
+        PreprocessError::SizeMismatch { expected, found, .. } => PreprocessError::SizeMismatch { what: what.into(), expected, found },
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
