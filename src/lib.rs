@@ -14,3 +14,4 @@ pub use error::{Error, Result};
 pub mod model;
 pub mod verify;
 pub mod weights;
+pub mod bench;

@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# Runs the test suite on a fresh machine: installs the software Vulkan adapter (Mesa lavapipe)
+# when no Vulkan driver is present, then runs `cargo test` and verifies every committed fixture.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+have_vulkan() {
+    ldconfig -p 2>/dev/null | grep -q 'libvulkan\.so\.1' &&
+        ls /usr/share/vulkan/icd.d/*.json /etc/vulkan/icd.d/*.json >/dev/null 2>&1
+}
+
+if ! have_vulkan; then
+    echo "no Vulkan driver found: installing the software adapter (mesa-vulkan-drivers)"
+    if [ "$(id -u)" -eq 0 ] && command -v apt-get >/dev/null; then
+        export DEBIAN_FRONTEND=noninteractive
+        apt-get update -q
+        apt-get install -y -q --no-install-recommends mesa-vulkan-drivers libvulkan1
+    else
+        echo "error: install a Vulkan driver (Debian/Ubuntu: sudo apt-get install mesa-vulkan-drivers libvulkan1)" >&2
+        exit 1
+    fi
+fi
+
+# Vulkan loaders warn when this is unset; a private mode-700 folder silences it.
+if [ -z "${XDG_RUNTIME_DIR:-}" ] || [ ! -d "${XDG_RUNTIME_DIR}" ]; then
+    export XDG_RUNTIME_DIR="${TMPDIR:-/tmp}/robouniview-xdg-$(id -u)"
+    mkdir -p -m 700 "$XDG_RUNTIME_DIR"
+fi
+
+cargo build --release --locked
+./target/release/robouniview info
+./target/release/robouniview verify tests/fixtures/*.safetensors
+cargo test --release --locked
