@@ -1,5 +1,7 @@
-// y[i] = a[i] + b[i % b_len]: residual add (b_len = n) or a row-broadcast add (b_len = cols).
-struct Params { n: u32, b_len: u32, _p0: u32, _p1: u32 }
+// y[y_offset + i] = a[a_offset + i] + b[b_offset + i % b_len] for i < n: residual adds,
+// row-broadcast adds (b_len = cols), and adds into or out of a slice of a bigger buffer
+// (e.g. the gripper camera's tokens inside the ViT's batch).
+struct Params { n: u32, b_len: u32, a_offset: u32, b_offset: u32, y_offset: u32, _p0: u32, _p1: u32, _p2: u32 }
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> a: array<f32>;
 @group(0) @binding(2) var<storage, read> b: array<f32>;
@@ -9,5 +11,5 @@ struct Params { n: u32, b_len: u32, _p0: u32, _p1: u32 }
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.y * nwg.x * 64u + gid.x;
     if (i >= p.n) { return; }
-    y[i] = a[i] + b[i % p.b_len];
+    y[p.y_offset + i] = a[p.a_offset + i] + b[p.b_offset + i % p.b_len];
 }

@@ -15,3 +15,4 @@ pub mod model;
 pub mod verify;
 pub mod weights;
 pub mod bench;
+pub mod camera;

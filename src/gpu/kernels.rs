@@ -28,10 +28,29 @@ kernel!(ATTENTION, "attention", false);
 kernel!(ADD, "add", false);
 kernel!(PATCHIFY, "patchify", false);
 kernel!(VIT_EMBED, "vit_embed", false);
+kernel!(SCALE_ROWS, "scale_rows", false);
+kernel!(COPY, "copy", false);
+kernel!(COSFORMER_KV, "cosformer_kv", false);
+kernel!(COSFORMER_OUT, "cosformer_out", false);
+kernel!(MS_DEFORM_ATTN, "ms_deform_attn", false);
 
 /// Every kernel, for tools that compile them all up front.
 pub const ALL: &[&KernelSource] =
-    &[&MATMUL_NAIVE, &MATMUL_CPU, &MATMUL_GPU, &LAYERNORM, &ATTENTION, &ADD, &PATCHIFY, &VIT_EMBED];
+    &[
+    &MATMUL_NAIVE,
+    &MATMUL_CPU,
+    &MATMUL_GPU,
+    &LAYERNORM,
+    &ATTENTION,
+    &ADD,
+    &PATCHIFY,
+    &VIT_EMBED,
+    &SCALE_ROWS,
+    &COPY,
+    &COSFORMER_KV,
+    &COSFORMER_OUT,
+    &MS_DEFORM_ATTN,
+];
 
 impl KernelSource {
     pub fn full_source(&self) -> String {

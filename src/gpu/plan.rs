@@ -215,9 +215,15 @@ impl Plan {
 
     /// Record, submit once, wait.
     pub fn run(&self, ctx: &GpuContext) -> Result<()> {
+        ctx.check_lost()?;
+        // Validation errors (an engine bug) become an Err instead of a panic or a log line.
+        let scope = ctx.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         self.encode(&mut enc);
         let idx = ctx.queue.submit([enc.finish()]);
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::Gpu(format!("running the plan: {e}")));
+        }
         ctx.wait(Some(idx))
     }
 

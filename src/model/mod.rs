@@ -1,5 +1,8 @@
 //! The model, one stage per file. Shared here: turning weight-source tensors into GPU tensors.
 pub mod config;
+pub mod perceiver;
+pub mod reference_points;
+pub mod uvformer;
 pub mod vit;
 
 use crate::error::Result;

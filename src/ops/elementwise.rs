@@ -12,15 +12,77 @@ struct P4 {
     d: u32,
 }
 
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct AddParams {
+    n: u32,
+    b_len: u32,
+    a_offset: u32,
+    b_offset: u32,
+    y_offset: u32,
+    _p: [u32; 3],
+}
+
 /// `y = a + b`, where `b` is either as long as `a` or one row broadcast over `a`'s rows.
 pub fn add(plan: &mut PlanBuilder, a: &GpuTensor, b: &GpuTensor, y: &GpuTensor) -> Result<()> {
-    let n = a.numel();
-    if y.numel() != n || b.numel() == 0 || n % b.numel() != 0 {
-        return Err(Error::Gpu(format!("add: shapes {:?} + {:?} -> {:?}", a.shape, b.shape, y.shape)));
+    add_slices(plan, a, 0, b, 0, b.numel(), y, 0, a.numel())
+}
+
+/// `y[yo..yo+n] = a[ao..ao+n] + b[bo + i % b_len]`: adds over slices of bigger buffers.
+#[allow(clippy::too_many_arguments)]
+pub fn add_slices(
+    plan: &mut PlanBuilder,
+    a: &GpuTensor,
+    a_offset: usize,
+    b: &GpuTensor,
+    b_offset: usize,
+    b_len: usize,
+    y: &GpuTensor,
+    y_offset: usize,
+    n: usize,
+) -> Result<()> {
+    if b_len == 0 || n % b_len != 0 || a_offset + n > a.numel() || b_offset + b_len > b.numel() || y_offset + n > y.numel() {
+        return Err(Error::Gpu(format!(
+            "add: {n} values of {:?}@{a_offset} + {b_len} of {:?}@{b_offset} -> {:?}@{y_offset}",
+            a.shape, b.shape, y.shape
+        )));
     }
     let ctx = plan.ctx();
     let p = ctx.kernel(&kernels::ADD, &[])?;
-    plan.dispatch(&p, &P4 { a: n as u32, b: b.numel() as u32, c: 0, d: 0 }, &[&a.buffer, &b.buffer, &y.buffer], groups_1d(ctx, n.div_ceil(64) as u32));
+    let params = AddParams {
+        n: n as u32,
+        b_len: b_len as u32,
+        a_offset: a_offset as u32,
+        b_offset: b_offset as u32,
+        y_offset: y_offset as u32,
+        _p: [0; 3],
+    };
+    plan.dispatch(&p, &params, &[&a.buffer, &b.buffer, &y.buffer], groups_1d(ctx, n.div_ceil(64) as u32));
+    Ok(())
+}
+
+/// `y[yo..yo+n] = x[xo..xo+n]`.
+pub fn copy(plan: &mut PlanBuilder, x: &GpuTensor, x_offset: usize, y: &GpuTensor, y_offset: usize, n: usize) -> Result<()> {
+    if x_offset + n > x.numel() || y_offset + n > y.numel() {
+        return Err(Error::Gpu(format!("copy: {n} values of {:?}@{x_offset} -> {:?}@{y_offset}", x.shape, y.shape)));
+    }
+    let ctx = plan.ctx();
+    let p = ctx.kernel(&kernels::COPY, &[])?;
+    let params = P4 { a: n as u32, b: x_offset as u32, c: y_offset as u32, d: 0 };
+    plan.dispatch(&p, &params, &[&x.buffer, &y.buffer], groups_1d(ctx, n.div_ceil(64) as u32));
+    Ok(())
+}
+
+/// `y[r, :] = x[r, :] / d[r]`.
+pub fn scale_rows(plan: &mut PlanBuilder, x: &GpuTensor, d: &GpuTensor, y: &GpuTensor) -> Result<()> {
+    let rows = d.numel();
+    if rows == 0 || x.numel() % rows != 0 || y.numel() != x.numel() {
+        return Err(Error::Gpu(format!("scale_rows: {:?} / {:?} -> {:?}", x.shape, d.shape, y.shape)));
+    }
+    let ctx = plan.ctx();
+    let p = ctx.kernel(&kernels::SCALE_ROWS, &[])?;
+    let params = P4 { a: rows as u32, b: (x.numel() / rows) as u32, c: 0, d: 0 };
+    plan.dispatch(&p, &params, &[&x.buffer, &d.buffer, &y.buffer], groups_1d(ctx, x.numel().div_ceil(64) as u32));
     Ok(())
 }
 

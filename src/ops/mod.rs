@@ -1,11 +1,13 @@
 //! Host-side wrappers, one per kernel: each validates shapes and adds dispatches to a plan.
 //! Plain-Rust references of the same maths live in `tests/common` for the kernel tests.
 pub mod attention;
+pub mod cosformer;
+pub mod deform;
 pub mod elementwise;
 pub mod layernorm;
 pub mod matmul;
 
 pub use attention::{attention, AttentionShape};
-pub use elementwise::{add, patchify, vit_embed};
+pub use elementwise::{add, add_slices, copy, patchify, scale_rows, vit_embed};
 pub use layernorm::layernorm;
 pub use matmul::{matmul, Activation, Linear, MatmulVariant};

@@ -1,0 +1,12 @@
+// y[y_offset + i] = x[x_offset + i]: resets state that a plan refines in place (latents).
+struct Params { n: u32, x_offset: u32, y_offset: u32, _p: u32 }
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read_write> y: array<f32>;
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = gid.y * nwg.x * 64u + gid.x;
+    if (i >= p.n) { return; }
+    y[p.y_offset + i] = x[p.x_offset + i];
+}

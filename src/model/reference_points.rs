@@ -1,0 +1,131 @@
+//! Per-step reference points of the unified-view queries in each camera (SPEC §3), on the CPU
+//! in f64 in the same order of operations as the authors' numpy, so validity and the truncated
+//! pixel agree exactly.
+
+use crate::camera::Camera;
+
+/// The unified-view grid in the world frame (metres).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GridConfig {
+    /// Queries per side [x, y].
+    pub grid: [usize; 2],
+    /// [x_min, y_min, z_min, x_max, y_max, z_max].
+    pub pc_range: [f64; 6],
+    /// [dx, dy, dz].
+    pub voxel: [f64; 3],
+    /// Number of z anchors per pillar.
+    pub z_anchors: usize,
+}
+
+impl Default for GridConfig {
+    fn default() -> Self {
+        Self { grid: [20, 20], pc_range: [-0.5, -0.5, 0.3, 0.5, 0.5, 0.8], voxel: [0.05, 0.05, 0.1], z_anchors: 5 }
+    }
+}
+
+/// numpy.linspace: start + i*step, the last value set to stop.
+pub fn linspace(start: f64, stop: f64, num: usize) -> Vec<f64> {
+    if num == 1 {
+        return vec![start];
+    }
+    let step = (stop - start) / (num - 1) as f64;
+    let mut v: Vec<f64> = (0..num).map(|i| i as f64 * step + start).collect();
+    if let Some(last) = v.last_mut() {
+        *last = stop;
+    }
+    v
+}
+
+impl GridConfig {
+    /// Pillar centres: x = linspace(x_min - dx/2, x_max + dx/2, nx), likewise y and z.
+    pub fn axes(&self) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+        let r = &self.pc_range;
+        let v = &self.voxel;
+        (
+            linspace(r[0] - v[0] / 2.0, r[3] + v[0] / 2.0, self.grid[0]),
+            linspace(r[1] - v[1] / 2.0, r[4] + v[1] / 2.0, self.grid[1]),
+            linspace(r[2] - v[2] / 2.0, r[5] + v[2] / 2.0, self.z_anchors),
+        )
+    }
+
+    pub fn queries(&self) -> usize {
+        self.grid[0] * self.grid[1]
+    }
+}
+
+/// Reference points for all queries: `points[(q*L + l)*2 + {0: x, 1: y}]` in [0,1] or -99,
+/// level l = z*cams + cam; `valid[q*L + l]`; `valid_weight[q]` = valid count, at least 1.
+#[derive(Debug, Clone, Default)]
+pub struct ReferencePoints {
+    pub points: Vec<f64>,
+    pub valid: Vec<u8>,
+    pub valid_weight: Vec<f32>,
+    /// Per camera: how many (query, z) pairs it sees (0 = the camera sees none of the grid).
+    pub seen_per_camera: Vec<usize>,
+}
+
+/// Project one world point; `None` when it is behind the camera or outside the image.
+/// Returns the truncated pixel divided by the image size.
+pub fn project(cam: &Camera, x: f64, y: f64, z: f64) -> Option<(f64, f64)> {
+    let e = &cam.extrinsic;
+    let k = &cam.intrinsic;
+    let pw = [x, y, z, 1.0];
+    let mut pc = [0f64; 3];
+    for (r, out) in pc.iter_mut().enumerate() {
+        *out = e[r][0] * pw[0] + e[r][1] * pw[1] + e[r][2] * pw[2] + e[r][3] * pw[3];
+    }
+    let mut p = [0f64; 3];
+    for (r, out) in p.iter_mut().enumerate() {
+        *out = k[r][0] * pc[0] + k[r][1] * pc[1] + k[r][2] * pc[2];
+    }
+    if !(p[2] > 0.0) {
+        return None;
+    }
+    let (u, v) = (p[0] / p[2], p[1] / p[2]);
+    // OpenCV's undistort/project round trip with zero distortion, as the authors' code does:
+    // it can move a value across an integer boundary, which decides the truncated pixel.
+    let (fx, fy, cx, cy) = (k[0][0], k[1][1], k[0][2], k[1][2]);
+    let u2 = fx * ((u - cx) / fx) + cx;
+    let v2 = fy * ((v - cy) / fy) + cy;
+    let (w, h) = (cam.width as f64, cam.height as f64);
+    let inside = |a: f64, lim: f64| a > 0.0 && a < lim;
+    if !(inside(u, w) && inside(v, h) && inside(u2, w) && inside(v2, h)) {
+        return None;
+    }
+    Some((u2.trunc() / w, v2.trunc() / h))
+}
+
+pub const INVALID: f64 = -99.0;
+
+pub fn reference_points(grid: &GridConfig, cams: &[&Camera]) -> ReferencePoints {
+    let (xs, ys, zs) = grid.axes();
+    let levels = zs.len() * cams.len();
+    let q_n = grid.queries();
+    let mut out = ReferencePoints {
+        points: vec![INVALID; q_n * levels * 2],
+        valid: vec![0; q_n * levels],
+        valid_weight: vec![0.0; q_n],
+        seen_per_camera: vec![0; cams.len()],
+    };
+    for (i, &x) in xs.iter().enumerate() {
+        for (j, &y) in ys.iter().enumerate() {
+            let q = i * grid.grid[1] + j;
+            let mut count = 0usize;
+            for (zi, &z) in zs.iter().enumerate() {
+                for (ci, cam) in cams.iter().enumerate() {
+                    let l = zi * cams.len() + ci;
+                    if let Some((u, v)) = project(cam, x, y, z) {
+                        out.points[(q * levels + l) * 2] = u;
+                        out.points[(q * levels + l) * 2 + 1] = v;
+                        out.valid[q * levels + l] = 1;
+                        out.seen_per_camera[ci] += 1;
+                        count += 1;
+                    }
+                }
+            }
+            out.valid_weight[q] = count.max(1) as f32;
+        }
+    }
+    out
+}
