@@ -66,7 +66,7 @@ WEIGHT_PREFIX = "vision_encoder.visual."
 # to a multiple of 8, tensor data back to back) with a fixed key order, and the file is then
 # read back with the safetensors library to prove it is valid.
 # --------------------------------------------------------------------------------------------
-_ST_DTYPES = {np.dtype(np.float32): "F32", np.dtype(np.uint8): "U8"}
+_ST_DTYPES = {np.dtype(np.float64): "F64", np.dtype(np.float32): "F32", np.dtype(np.uint8): "U8"}
 
 
 def save_safetensors(tensors: dict, path: Path, metadata: dict) -> None:
@@ -74,7 +74,7 @@ def save_safetensors(tensors: dict, path: Path, metadata: dict) -> None:
         if a.dtype not in _ST_DTYPES:
             raise TypeError(f"{name}: unsupported dtype {a.dtype}")
     # Same order as safetensors itself: larger alignment first, then by name. With the header
-    # padded to 8 bytes this keeps every f32 tensor 4-byte aligned in the file.
+    # padded to 8 bytes this keeps every f64 tensor 8-byte and every f32 tensor 4-byte aligned.
     names = sorted(tensors, key=lambda n: (-tensors[n].dtype.itemsize, n))
     header = {"__metadata__": {k: metadata[k] for k in sorted(metadata)}}
     offset = 0

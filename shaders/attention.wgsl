@@ -9,15 +9,16 @@
 // key_mask (bit 0 of flags): keys with mask value 0 get -inf (padded prompts in a batch).
 struct Params {
     batch: u32, heads: u32, seq_q: u32, seq_k: u32,
-    head_dim4: u32, q_stride4: u32, kv_stride4: u32, o_stride4: u32,
+    head_dim4: u32, q_stride4: u32, k_stride4: u32, o_stride4: u32,
     q_offset4: u32, k_offset4: u32, v_offset4: u32, causal: u32,
-    scale: f32, alibi_max: f32, flags: u32, _p: u32,
+    scale: f32, alibi_max: f32, flags: u32, v_stride4: u32,
 }
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> q: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read> kv: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read> key_mask: array<f32>;   // [batch, seq_k] or a dummy
-@group(0) @binding(4) var<storage, read_write> o: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> kbuf: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> vbuf: array<vec4<f32>>;  // may be the same buffer as kbuf
+@group(0) @binding(4) var<storage, read> key_mask: array<f32>;   // [batch, seq_k] or a dummy
+@group(0) @binding(5) var<storage, read_write> o: array<vec4<f32>>;
 
 const MAX_D4: u32 = 32u;   // head_dim up to 128
 const BLOCK: u32 = 8u;
@@ -54,9 +55,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         var bm = -3.0e38;
         for (var t = 0u; t < nb; t++) {
             let j = j0 + t;
-            let kb = p.k_offset4 + (b * p.seq_k + j) * p.kv_stride4 + h * d4;
+            let kb = p.k_offset4 + (b * p.seq_k + j) * p.k_stride4 + h * d4;
             var dot4 = vec4<f32>(0.0);
-            for (var d = 0u; d < d4; d++) { dot4 += qv[d] * kv[kb + d]; }
+            for (var d = 0u; d < d4; d++) { dot4 += qv[d] * kbuf[kb + d]; }
             var sc = dot4.x + dot4.y + dot4.z + dot4.w + slope * (f32(j) - f32(p.seq_k - 1u));
             if (use_mask && key_mask[b * p.seq_k + j] == 0.0) { sc = -3.0e38; }
             s[t] = sc;
@@ -70,8 +71,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         for (var t = 0u; t < nb; t++) {
             let pj = exp(s[t] - m_new);
             l += pj;
-            let vb = p.v_offset4 + (b * p.seq_k + j0 + t) * p.kv_stride4 + h * d4;
-            for (var d = 0u; d < d4; d++) { acc[d] += pj * kv[vb + d]; }
+            let vb = p.v_offset4 + (b * p.seq_k + j0 + t) * p.v_stride4 + h * d4;
+            for (var d = 0u; d < d4; d++) { acc[d] += pj * vbuf[vb + d]; }
         }
         m = m_new;
     }

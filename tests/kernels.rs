@@ -149,7 +149,7 @@ fn run_attention(ctx: &GpuContext, batch: usize, heads: usize, d: usize, sq: usi
     let scale = 1.0 / (d as f32).sqrt();
     let shape = AttentionShape {
         batch, heads, head_dim: d, seq_q: sq, seq_k: sk, q_offset: 0, q_stride: w, k_offset: 0, v_offset: w,
-        kv_stride: 2 * w, o_stride: w, scale, causal, alibi_max: alibi,
+        k_stride: 2 * w, v_stride: 2 * w, o_stride: w, scale, causal, alibi_max: alibi,
     };
     let mut plan = PlanBuilder::new(ctx);
     ops::attention(&mut plan, &shape, &qt, &kvt, masked.then_some(&mt), &ot).unwrap();
@@ -269,4 +269,31 @@ fn bad_shapes_are_errors_not_panics() {
     assert!(ops::matmul(&mut plan, x.mat(), 4, &lin, y.mat(), Activation::None, false).is_err());
     let shape = AttentionShape::fused_qkv(2, 10, 4, 6); // head_dim 6 is not vec4-aligned
     assert!(ops::attention(&mut plan, &shape, &x, &x, None, &y).is_err());
+}
+
+#[test]
+fn attention_with_separate_k_and_v_buffers() {
+    // The MPT layout: q and k normalised into buffers of their own, v still inside fused QKV.
+    let ctx = context();
+    let mut rng = Rng::new(7);
+    let (s, h, d) = (9, 2, 16);
+    let w = h * d;
+    let q = rng.vec(s * w, 1.0);
+    let k = rng.vec(s * w, 1.0);
+    let qkv = rng.vec(s * 3 * w, 1.0);
+    let v: Vec<f32> = (0..s).flat_map(|r| qkv[r * 3 * w + 2 * w..(r + 1) * 3 * w].to_vec()).collect();
+    let qt = ctx.upload("q", &[s, w], &q).unwrap();
+    let kt = ctx.upload("k", &[s, w], &k).unwrap();
+    let vt = ctx.upload("qkv", &[s, 3 * w], &qkv).unwrap();
+    let ot = ctx.tensor("o", &[s, w]).unwrap();
+    let shape = AttentionShape {
+        batch: 1, heads: h, head_dim: d, seq_q: s, seq_k: s, q_offset: 0, q_stride: w, k_offset: 0, v_offset: 2 * w,
+        k_stride: w, v_stride: 3 * w, o_stride: w, scale: 0.25, causal: true, alibi_max: 8.0,
+    };
+    let mut plan = PlanBuilder::new(&ctx);
+    ops::attention_kv(&mut plan, &shape, &qt, &kt, &vt, None, &ot).unwrap();
+    plan.finish().unwrap().run(&ctx).unwrap();
+    let want = attention_ref(&q, &k, &v, 1, h, d, s, s, 0.25, true, 8.0, None);
+    let (rel, _) = rel_err(&ctx.read(&ot).unwrap(), &want);
+    assert!(rel <= TOL, "separate k/v: rel {rel:e}");
 }

@@ -4,6 +4,8 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use super::perceiver::PerceiverConfig;
+use super::uvformer::UvFormerConfig;
 use crate::ops::Activation;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -77,21 +79,85 @@ impl VisionConfig {
     }
 }
 
+/// PETR 3-D position embedding of the gripper camera (SPEC §5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PetrConfig {
+    /// Depths (metres, camera frame) at which every pixel is deprojected.
+    pub depths: Vec<f64>,
+    /// Normalisation range [x_min, y_min, z_min, x_max, y_max, z_max] in the camera frame.
+    pub range: [f64; 6],
+    /// Hidden width of `position_encoder` (paper 4096).
+    pub hidden: usize,
+}
+
+impl Default for PetrConfig {
+    fn default() -> Self {
+        Self { depths: vec![0.05, 0.10, 0.15, 0.20], range: [-0.2, -0.2, -0.05, 0.2, 0.2, 0.3], hidden: 4096 }
+    }
+}
+
+/// The image size a camera's calibration is for.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraSize {
+    pub width: usize,
+    pub height: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CamerasConfig {
+    pub r#static: CameraSize,
+    pub gripper: CameraSize,
+}
+
+impl Default for CamerasConfig {
+    fn default() -> Self {
+        Self { r#static: CameraSize { width: 200, height: 200 }, gripper: CameraSize { width: 84, height: 84 } }
+    }
+}
+
+/// The whole model. Sections after `vision` are optional so a file can hold only the stages it
+/// has (the ViT fixture has no UVFormer); [`ModelConfig::paper`] has them all.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
     pub vision: VisionConfig,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub uvformer: Option<UvFormerConfig>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub petr: Option<PetrConfig>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub perceiver: Option<PerceiverConfig>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cameras: Option<CamerasConfig>,
 }
 
 impl ModelConfig {
     pub fn paper() -> Self {
-        Self::default()
+        Self {
+            vision: VisionConfig::default(),
+            uvformer: Some(UvFormerConfig::default()),
+            petr: Some(PetrConfig::default()),
+            perceiver: Some(PerceiverConfig::default()),
+            cameras: Some(CamerasConfig::default()),
+        }
+    }
+
+    /// True when the file describes the UVFormer and gripper branch (media output).
+    pub fn has_media(&self) -> bool {
+        self.uvformer.is_some() && self.petr.is_some() && self.perceiver.is_some()
     }
 
     /// The configuration of the committed test fixtures.
     pub fn tiny() -> Self {
         Self {
             vision: VisionConfig { image_size: 56, patch_size: 14, width: 64, layers: 2, heads: 4, mlp_dim: 256, ..Default::default() },
+            uvformer: Some(UvFormerConfig { heads: 4, ..Default::default() }),
+            petr: Some(PetrConfig { hidden: 256, ..Default::default() }),
+            perceiver: Some(PerceiverConfig { layers: 2, heads: 2, dim_head: 32, latents: 64, ff_mult: 4 }),
+            cameras: Some(CamerasConfig::default()),
         }
     }
 
@@ -106,6 +172,18 @@ impl ModelConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
-        self.vision.validate()
+        self.vision.validate()?;
+        if let Some(u) = &self.uvformer {
+            u.validate(self.vision.width)?;
+        }
+        if let Some(p) = &self.perceiver {
+            p.validate()?;
+        }
+        if let Some(p) = &self.petr {
+            if p.depths.is_empty() || p.hidden == 0 || (0..3).any(|i| !(p.range[i + 3] > p.range[i])) {
+                return Err(Error::Config(format!("petr: {p:?} (needs depths, hidden > 0, range max > min)")));
+            }
+        }
+        Ok(())
     }
 }

@@ -12,7 +12,7 @@ struct Params {
     seq_k: u32,
     head_dim4: u32,
     q_stride4: u32,
-    kv_stride4: u32,
+    k_stride4: u32,
     o_stride4: u32,
     q_offset4: u32,
     k_offset4: u32,
@@ -21,12 +21,12 @@ struct Params {
     scale: f32,
     alibi_max: f32,
     flags: u32,
-    _p: u32,
+    v_stride4: u32,
 }
 
 /// Where q, k, v and o live. All offsets and strides are in f32 elements and must be multiples
 /// of 4 (the kernel loads vec4). Query row (b, i) starts at `q_offset + (b*seq_q + i)*q_stride`
-/// and head h at `+ h*head_dim`; keys likewise with `k_offset`/`v_offset` and `kv_stride`.
+/// and head h at `+ h*head_dim`; keys and values likewise with their offsets and strides.
 #[derive(Clone, Debug)]
 pub struct AttentionShape {
     pub batch: usize,
@@ -38,7 +38,9 @@ pub struct AttentionShape {
     pub q_stride: usize,
     pub k_offset: usize,
     pub v_offset: usize,
-    pub kv_stride: usize,
+    /// Row strides of keys and values.
+    pub k_stride: usize,
+    pub v_stride: usize,
     pub o_stride: usize,
     pub scale: f32,
     pub causal: bool,
@@ -60,7 +62,8 @@ impl AttentionShape {
             q_stride: 3 * width,
             k_offset: width,
             v_offset: 2 * width,
-            kv_stride: 3 * width,
+            k_stride: 3 * width,
+            v_stride: 3 * width,
             o_stride: width,
             scale: 1.0 / (head_dim as f32).sqrt(),
             causal: false,
@@ -69,7 +72,7 @@ impl AttentionShape {
     }
 }
 
-/// Record `o = attention(q, k, v)`. `key_mask` (`[batch, seq_k]`, 0 = hidden) is optional.
+/// Record `o = attention(q, k, v)` with k and v in one buffer (`kv`).
 pub fn attention(
     plan: &mut PlanBuilder,
     s: &AttentionShape,
@@ -78,14 +81,28 @@ pub fn attention(
     key_mask: Option<&GpuTensor>,
     o: &GpuTensor,
 ) -> Result<()> {
-    let fours = [s.head_dim, s.q_offset, s.q_stride, s.k_offset, s.v_offset, s.kv_stride, s.o_stride];
+    attention_kv(plan, s, q, kv, kv, key_mask, o)
+}
+
+/// Record `o = attention(q, k, v)`; `key_mask` (`[batch, seq_k]`, 0 = hidden) is optional.
+pub fn attention_kv(
+    plan: &mut PlanBuilder,
+    s: &AttentionShape,
+    q: &GpuTensor,
+    k: &GpuTensor,
+    v: &GpuTensor,
+    key_mask: Option<&GpuTensor>,
+    o: &GpuTensor,
+) -> Result<()> {
+    let fours = [s.head_dim, s.q_offset, s.q_stride, s.k_offset, s.v_offset, s.k_stride, s.v_stride, s.o_stride];
     if fours.iter().any(|v| v % 4 != 0) || s.head_dim == 0 || s.head_dim > 128 {
         return Err(Error::Gpu(format!("attention layout not vec4-aligned or head_dim > 128: {s:?}")));
     }
     let width = s.heads * s.head_dim;
     let last = |off: usize, stride: usize, rows: usize| off + rows.saturating_sub(1) * stride + width;
     if last(s.q_offset, s.q_stride, s.batch * s.seq_q) > q.numel()
-        || last(s.k_offset.max(s.v_offset), s.kv_stride, s.batch * s.seq_k) > kv.numel()
+        || last(s.k_offset, s.k_stride, s.batch * s.seq_k) > k.numel()
+        || last(s.v_offset, s.v_stride, s.batch * s.seq_k) > v.numel()
         || last(0, s.o_stride, s.batch * s.seq_q) > o.numel()
     {
         return Err(Error::Gpu(format!("attention layout exceeds its buffers: {s:?}")));
@@ -103,7 +120,7 @@ pub fn attention(
         seq_k: s.seq_k as u32,
         head_dim4: (s.head_dim / 4) as u32,
         q_stride4: (s.q_stride / 4) as u32,
-        kv_stride4: (s.kv_stride / 4) as u32,
+        k_stride4: (s.k_stride / 4) as u32,
         o_stride4: (s.o_stride / 4) as u32,
         q_offset4: (s.q_offset / 4) as u32,
         k_offset4: (s.k_offset / 4) as u32,
@@ -112,11 +129,11 @@ pub fn attention(
         scale: s.scale,
         alibi_max: s.alibi_max,
         flags: key_mask.is_some() as u32,
-        _p: 0,
+        v_stride4: (s.v_stride / 4) as u32,
     };
     let mask = key_mask.map(|m| &m.buffer).unwrap_or(ctx.dummy());
     let pipeline = ctx.kernel(&kernels::ATTENTION, &[])?;
     let n = (s.batch * s.heads * s.seq_q).div_ceil(64) as u32;
-    plan.dispatch(&pipeline, &params, &[&q.buffer, &kv.buffer, mask, &o.buffer], groups_1d(ctx, n));
+    plan.dispatch(&pipeline, &params, &[&q.buffer, &k.buffer, &v.buffer, mask, &o.buffer], groups_1d(ctx, n));
     Ok(())
 }
