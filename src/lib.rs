@@ -16,3 +16,4 @@ pub mod verify;
 pub mod weights;
 pub mod bench;
 pub mod camera;
+pub mod tokenizer;

@@ -104,7 +104,7 @@ def sine_pos(rows, cols, C, temperature=10000.0):
     return out.reshape(rows * cols, C)
 
 
-def cosformer(sd, pre, x_q, x_k, x_v, heads, eps=1e-6):
+def cosformer(sd, pre, x_q, x_k, x_v, heads, eps=1e-6, angle=0.5):
     """Bidirectional cosFormer on [L, C] sequences (one batch item)."""
     q = torch.relu(_lin(sd, pre + ".q_proj", x_q))
     k = torch.relu(_lin(sd, pre + ".k_proj", x_k))
@@ -112,7 +112,7 @@ def cosformer(sd, pre, x_q, x_k, x_v, heads, eps=1e-6):
     L, C = q.shape
     d = C // heads
     m = L
-    idx = torch.arange(1, L + 1, dtype=torch.float64)[:, None] * (math.pi / (2 * m))
+    idx = torch.arange(1, L + 1, dtype=torch.float64)[:, None] * (angle * math.pi / m)
     out = torch.empty(L, C, dtype=torch.float64)
     for h in range(heads):
         sl = slice(h * d, (h + 1) * d)
@@ -124,7 +124,7 @@ def cosformer(sd, pre, x_q, x_k, x_v, heads, eps=1e-6):
     return _lin(sd, pre + ".out_proj", out)
 
 
-def msdeform(sd, pre, query, ref, value_seq, shapes, heads, points):
+def msdeform(sd, pre, query, ref, value_seq, shapes, heads, points, half=0.5):
     """MSDeformAttn written from SPEC section 4 (the CUDA kernel's sampling rule), float64.
     query [Q, C], ref [Q, L, 2], value_seq [S, C], shapes: list of (H, W) per level."""
     Q, C = query.shape
@@ -140,8 +140,8 @@ def msdeform(sd, pre, query, ref, value_seq, shapes, heads, points):
     for l, (Hl, Wl) in enumerate(shapes):
         loc_x = ref[:, None, l, None, 0] + off[:, :, l, :, 0] / Wl   # [Q, heads, points]
         loc_y = ref[:, None, l, None, 1] + off[:, :, l, :, 1] / Hl
-        h_im = loc_y * Hl - 0.5
-        w_im = loc_x * Wl - 0.5
+        h_im = loc_y * Hl - half
+        w_im = loc_x * Wl - half
         inside = (h_im > -1) & (w_im > -1) & (h_im < Hl) & (w_im < Wl)
         h_lo, w_lo = torch.floor(h_im), torch.floor(w_im)
         lh, lw = h_im - h_lo, w_im - w_lo
@@ -158,22 +158,29 @@ def msdeform(sd, pre, query, ref, value_seq, shapes, heads, points):
     return _lin(sd, pre + ".output_proj", out.reshape(Q, C))
 
 
-def uvformer(sd, cfg_uv, tok_static, tok_gripper, ref, valid_weight, C, G):
+def uvformer(sd, cfg_uv, tok_static, tok_gripper, ref, valid_weight, C, G, mutate=None):
     """SPEC section 4 in float64. Returns the per-layer outputs, the output after / valid_weight,
-    sine_pos and uv_tokens (alignment_layer output)."""
+    sine_pos and uv_tokens (alignment_layer output). ``mutate`` (for showing that a fixture
+    catches a mistake): "swap_cams" (value levels [gripper, static]), "no_half_pixel" (sampling
+    at loc * G instead of loc * G - 0.5), "cos_pi_over_m" (cosFormer angle pi i / m instead of
+    pi i / 2m), "no_cos" (plain ReLU linear attention). Shifting all positions (0..m-1 instead of 1..m) is not a mistake in
+    the bidirectional case: q~_i . k~_j = (q_i . k_j) cos(pi (i - j) / 2m) does not change."""
     heads, points, nz = cfg_uv["heads"], cfg_uv["points"], cfg_uv["z_anchors"]
     X, Y = cfg_uv["grid"]
     qe = sd["uvformer.query_embed.weight"]
     pos, tgt = qe[:, :C], qe[:, C:]
-    seq = torch.cat([tok_static, tok_gripper], 0).repeat(nz, 1)          # [2*G*G*nz, C]
+    first, second = (tok_gripper, tok_static) if mutate == "swap_cams" else (tok_static, tok_gripper)
+    seq = torch.cat([first, second], 0).repeat(nz, 1)                    # [2*G*G*nz, C]
+    half = 0.0 if mutate == "no_half_pixel" else 0.5
+    angle = {"cos_pi_over_m": 1.0, "no_cos": 0.0}.get(mutate, 0.5)
     shapes = [(G, G)] * (2 * nz)
     out = {}
     for n in range(cfg_uv["layers"]):
         pre = f"uvformer.decoder.layers.{n}"
         qk = tgt + pos
-        tgt = _ln(sd, pre + ".norm2", tgt + cosformer(sd, pre + ".self_attn", qk, qk, tgt, heads))
+        tgt = _ln(sd, pre + ".norm2", tgt + cosformer(sd, pre + ".self_attn", qk, qk, tgt, heads, angle=angle))
         out[f"layer.{n}.self"] = tgt
-        tgt = tgt + msdeform(sd, pre + ".cross_attn", tgt + pos, ref, seq, shapes, heads, points)
+        tgt = tgt + msdeform(sd, pre + ".cross_attn", tgt + pos, ref, seq, shapes, heads, points, half)
         out[f"layer.{n}"] = tgt
     hs = tgt / valid_weight[:, None]
     out["out"] = hs

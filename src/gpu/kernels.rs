@@ -30,6 +30,8 @@ kernel!(PATCHIFY, "patchify", false);
 kernel!(VIT_EMBED, "vit_embed", false);
 kernel!(SCALE_ROWS, "scale_rows", false);
 kernel!(COPY, "copy", false);
+kernel!(LSTM_CELL, "lstm_cell", false);
+kernel!(MAX_ROWS, "max_rows", false);
 kernel!(COSFORMER_KV, "cosformer_kv", false);
 kernel!(COSFORMER_OUT, "cosformer_out", false);
 kernel!(MS_DEFORM_ATTN, "ms_deform_attn", false);
@@ -47,6 +49,8 @@ pub const ALL: &[&KernelSource] =
     &VIT_EMBED,
     &SCALE_ROWS,
     &COPY,
+    &LSTM_CELL,
+    &MAX_ROWS,
     &COSFORMER_KV,
     &COSFORMER_OUT,
     &MS_DEFORM_ATTN,

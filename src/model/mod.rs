@@ -1,6 +1,8 @@
 //! The model, one stage per file. Shared here: turning weight-source tensors into GPU tensors.
 pub mod config;
+pub mod decoder;
 pub mod perceiver;
+pub mod policy_head;
 pub mod reference_points;
 pub mod uvformer;
 pub mod vit;
@@ -36,9 +38,17 @@ impl Loader<'_> {
 
     /// An nn.Linear (weight [N, K], or any [N, ...] flattened to K), stored transposed [K, N].
     pub fn linear(&self, w: &TensorSpec, b: Option<&TensorSpec>) -> Result<Linear> {
+        self.linear_scaled(w, b, 1.0)
+    }
+
+    /// A linear layer whose weight (not bias) is multiplied by `scale` (folded constant gates).
+    pub fn linear_scaled(&self, w: &TensorSpec, b: Option<&TensorSpec>, scale: f32) -> Result<Linear> {
         let n = w.shape[0];
         let k: usize = w.shape[1..].iter().product();
-        let v = self.src.load(w)?;
+        let mut v = self.src.load(w)?;
+        if scale != 1.0 {
+            v.iter_mut().for_each(|x| *x *= scale);
+        }
         let w_t = self.ctx.upload(&w.name, &[k, n], &transpose(&v, n, k))?;
         let bias = match b {
             Some(b) => Some(self.tensor(b)?),

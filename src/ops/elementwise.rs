@@ -131,3 +131,28 @@ pub fn vit_embed(
     );
     Ok(())
 }
+
+/// `y[c] = max_r x[r, c]` over the first `rows` rows.
+pub fn max_rows(plan: &mut PlanBuilder, x: &GpuTensor, rows: usize, y: &GpuTensor) -> Result<()> {
+    let cols = y.numel();
+    if rows == 0 || rows * cols > x.numel() || x.cols() != cols {
+        return Err(Error::Gpu(format!("max_rows: {rows} rows of {:?} -> {:?}", x.shape, y.shape)));
+    }
+    let ctx = plan.ctx();
+    let p = ctx.kernel(&kernels::MAX_ROWS, &[])?;
+    plan.dispatch(&p, &P4 { a: rows as u32, b: cols as u32, c: 0, d: 0 }, &[&x.buffer, &y.buffer], groups_1d(ctx, cols.div_ceil(64) as u32));
+    Ok(())
+}
+
+/// One LSTM cell step: gates row at `gates_offset` -> `c` (in place) and `h[h_offset..]`.
+pub fn lstm_cell(plan: &mut PlanBuilder, gates: &GpuTensor, gates_offset: usize, c: &GpuTensor, h: &GpuTensor, h_offset: usize, zero_state: bool) -> Result<()> {
+    let hidden = c.numel();
+    if gates_offset + 4 * hidden > gates.numel() || h_offset + hidden > h.numel() {
+        return Err(Error::Gpu(format!("lstm_cell: gates {:?}@{gates_offset}, c {:?}, h {:?}@{h_offset}", gates.shape, c.shape, h.shape)));
+    }
+    let ctx = plan.ctx();
+    let p = ctx.kernel(&kernels::LSTM_CELL, &[])?;
+    let params = P4 { a: hidden as u32, b: gates_offset as u32, c: h_offset as u32, d: zero_state as u32 };
+    plan.dispatch(&p, &params, &[&gates.buffer, &c.buffer, &h.buffer], [(hidden as u32).div_ceil(64), 1, 1]);
+    Ok(())
+}

@@ -8,6 +8,6 @@ pub mod layernorm;
 pub mod matmul;
 
 pub use attention::{attention, attention_kv, AttentionShape};
-pub use elementwise::{add, add_slices, copy, patchify, scale_rows, vit_embed};
+pub use elementwise::{add, add_slices, copy, lstm_cell, max_rows, patchify, scale_rows, vit_embed};
 pub use layernorm::layernorm;
 pub use matmul::{matmul, Activation, Linear, MatmulVariant};
