@@ -10,6 +10,12 @@ Writes, under --out (relative paths are taken from the repository root):
   weights under the authors' names (``vision_encoder.visual.*``), two camera images
   (``input.*``) and every intermediate stage of SPEC sections 1 and 2 (``expected.*``).
 * ``resize.safetensors``: byte-exact cases of Pillow's bicubic resize (``resize.<name>.*``).
+* ``uvformer_tiny.safetensors`` and ``uvformer_tiny_unseen.safetensors``: the same ViT, weights
+  and images plus a tiny UVFormer, alignment layer, PETR and perceiver (``robouniview_ref``,
+  ported from the authors' code), CALVIN camera calibrations (``input.calib.*``) and every stage
+  of SPEC sections 3-5: reference points, decoder layers, sine position, media tokens. The two
+  files differ only in the camera poses (``_unseen``: another static camera and fov, another
+  gripper pose).
 
 Everything is a function of ``--seed`` alone: running the script twice gives byte-identical
 files (on the same machine and library versions; see reference/README.md).
@@ -18,7 +24,10 @@ The reference is tied to upstream code on purpose: the stage outputs are capture
 hooks while open_clip's ``VisionTransformer.forward`` runs, then checked against (1) the
 submodules run by hand, (2) the model's public output (``ln_post`` of our tokens) and (3) an
 independent float64 implementation of the formulas in SPEC section 2 that reads only the state
-dict. Preprocessing is checked against open_clip's own ``image_transform``.
+dict. Preprocessing is checked against open_clip's own ``image_transform``. The UVFormer
+fixtures are checked the same way: reference points against the authors' generate_reference_points
+with the real OpenCV calls and a scalar float64 evaluation, every float stage against a float64
+evaluation of SPEC sections 4-5 (``robouniview_ref/spec64.py``).
 """
 
 import argparse
@@ -781,7 +790,10 @@ def make_uvformer_fixture(seed: int, path: Path, vit_tensors: dict, scene_name: 
         tensors[f"expected.roundtrip.{n}.uv"] = rt
         tensors[f"expected.roundtrip.{n}.bounds"] = b
         changed = int((rt != pts).any(1).sum())
-        print(f"  round trip {n}: {changed} of {len(pts)} cases change (bounds {float(b[0])!r}, {float(b[1])!r})")
+        k = np.arange(cam["width"] + 1, dtype=np.float64)
+        low = int((camera.project_roundtrip(k, k, cam["K"])[0] < k).sum())
+        print(f"  round trip {n}: {changed} of {len(pts)} cases change; {low} of the integers "
+              f"0..{cam['width']} come back low (truncate to k - 1); bounds {float(b[0])!r}, {float(b[1])!r}")
     tensors["expected.ref_points"] = ref
     tensors["expected.valid"] = valid.astype(np.uint8)
     tensors["expected.behind"] = behind.astype(np.uint8)

@@ -17,3 +17,4 @@ pub mod weights;
 pub mod bench;
 pub mod camera;
 pub mod tokenizer;
+pub mod verify_media;

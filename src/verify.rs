@@ -38,7 +38,7 @@ impl StageReport {
     pub fn line(&self) -> String {
         let status = if self.pass { "ok  " } else { "FAIL" };
         match self.mismatches {
-            Some(n) => format!("{status} {:<22} differing bytes {n:>8}   max abs {:>10.3e}   tolerance: exact", self.stage, self.max_abs),
+            Some(n) => format!("{status} {:<22} mismatches {n:>11}   max abs {:>10.3e}   tolerance: exact", self.stage, self.max_abs),
             None => format!(
                 "{status} {:<22} max abs {:>10.3e}   rel {:>10.3e}   tolerance: rel <= {:.0e}",
                 self.stage, self.max_abs, self.rel, self.tol
@@ -62,7 +62,7 @@ pub fn rel_err(got: &[f32], want: &[f32]) -> (f64, f64) {
     (max_abs / max_ref.max(1e-30), max_abs)
 }
 
-fn expect_f32(f: &SafetensorsFile, key: &str, shape: &[usize]) -> Result<Option<Vec<f32>>> {
+pub(crate) fn expect_f32(f: &SafetensorsFile, key: &str, shape: &[usize]) -> Result<Option<Vec<f32>>> {
     if !f.contains(key) {
         return Ok(None);
     }
@@ -98,8 +98,8 @@ pub fn verify_resize(f: &SafetensorsFile) -> Result<Vec<StageReport>> {
     Ok(out)
 }
 
-/// Every vision stage present in the fixture.
-pub fn verify_vision(ctx: &GpuContext, f: &SafetensorsFile) -> Result<Vec<StageReport>> {
+/// Every vision stage present in the fixture; returns the loaded encoder (after its full run).
+pub fn verify_vision(ctx: &GpuContext, f: &SafetensorsFile) -> Result<(Vec<StageReport>, Vit)> {
     let cfg = f.config()?;
     let vc = &cfg.vision;
     let mut reports = Vec::new();
@@ -149,7 +149,7 @@ pub fn verify_vision(ctx: &GpuContext, f: &SafetensorsFile) -> Result<Vec<StageR
         let got: Vec<f32> = (0..2).flat_map(|b| x[(b * (t + 1) + 1) * d..(b + 1) * (t + 1) * d].to_vec()).collect();
         reports.push(StageReport::float("vit_tokens", &got, &want));
     }
-    Ok(reports)
+    Ok((reports, vit))
 }
 
 /// All checks a fixture supports.
@@ -157,7 +157,11 @@ pub fn verify_file(ctx: &GpuContext, path: &str) -> Result<Vec<StageReport>> {
     let f = SafetensorsFile::open(path)?;
     let mut reports = verify_resize(&f)?;
     if f.contains("input.rgb_static") {
-        reports.extend(verify_vision(ctx, &f)?);
+        let (r, vit) = verify_vision(ctx, &f)?;
+        reports.extend(r);
+        if f.config()?.has_media() {
+            reports.extend(crate::verify_media::verify_media(ctx, &f, &vit)?);
+        }
     }
     if reports.is_empty() {
         return Err(Error::Format { path: path.into(), message: "no stage to verify (see docs/fixtures.md)".into() });

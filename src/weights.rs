@@ -127,6 +127,15 @@ impl SafetensorsFile {
         Ok((shape, v))
     }
 
+    /// An f64 tensor (calibrations and reference points in fixtures).
+    pub fn f64_any(&self, name: &str) -> Result<(Vec<usize>, Vec<f64>)> {
+        let (dtype, shape, bytes) = self.raw(name)?;
+        if dtype != Dtype::F64 {
+            return Err(Error::TensorDtype { name: name.into(), expected: "F64".into(), found: dtype_name(dtype) });
+        }
+        Ok((shape, bytes.chunks_exact(8).map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]])).collect()))
+    }
+
     /// A u8 tensor (images in fixtures).
     pub fn u8_any(&self, name: &str) -> Result<(Vec<usize>, &[u8])> {
         let (dtype, shape, bytes) = self.raw(name)?;

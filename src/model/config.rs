@@ -89,11 +89,16 @@ pub struct PetrConfig {
     pub range: [f64; 6],
     /// Hidden width of `position_encoder` (paper 4096).
     pub hidden: usize,
+    /// The camera the embedding is computed for. The authors' PETR hard-codes an 84 x 84 image
+    /// with a 75 degree field of view and the identity pose (`petr.py`), whatever the gripper
+    /// calibration says, so the embedding is a constant of the model; these reproduce that.
+    pub image_size: usize,
+    pub fov_deg: f64,
 }
 
 impl Default for PetrConfig {
     fn default() -> Self {
-        Self { depths: vec![0.05, 0.10, 0.15, 0.20], range: [-0.2, -0.2, -0.05, 0.2, 0.2, 0.3], hidden: 4096 }
+        Self { depths: vec![0.05, 0.10, 0.15, 0.20], range: [-0.2, -0.2, -0.05, 0.2, 0.2, 0.3], hidden: 4096, image_size: 84, fov_deg: 75.0 }
     }
 }
 
@@ -180,7 +185,7 @@ impl ModelConfig {
             p.validate()?;
         }
         if let Some(p) = &self.petr {
-            if p.depths.is_empty() || p.hidden == 0 || (0..3).any(|i| !(p.range[i + 3] > p.range[i])) {
+            if p.depths.is_empty() || p.hidden == 0 || p.image_size == 0 || !(p.fov_deg > 0.0 && p.fov_deg < 180.0) || (0..3).any(|i| !(p.range[i + 3] > p.range[i])) {
                 return Err(Error::Config(format!("petr: {p:?} (needs depths, hidden > 0, range max > min)")));
             }
         }

@@ -2,6 +2,7 @@
 pub mod config;
 pub mod decoder;
 pub mod perceiver;
+pub mod petr;
 pub mod policy_head;
 pub mod reference_points;
 pub mod uvformer;

@@ -1,6 +1,6 @@
 //! Per-step reference points of the unified-view queries in each camera (SPEC §3), on the CPU
-//! in f64 in the same order of operations as the authors' numpy, so validity and the truncated
-//! pixel agree exactly.
+//! in f64 in the same order of operations as the authors' numpy and OpenCV calls
+//! (`transformer_utils.project_grid_image`), so validity and the truncated pixel agree exactly.
 
 use crate::camera::Camera;
 
@@ -83,14 +83,17 @@ pub fn project(cam: &Camera, x: f64, y: f64, z: f64) -> Option<(f64, f64)> {
         return None;
     }
     let (u, v) = (p[0] / p[2], p[1] / p[2]);
-    // OpenCV's undistort/project round trip with zero distortion, as the authors' code does:
-    // it can move a value across an integer boundary, which decides the truncated pixel.
+    // The authors pass the point through OpenCV's projectPoints round trip (zero distortion):
+    // ((u - cx) / fx) * fx + cx. At integers it can land one ulp below, which decides the pixel.
     let (fx, fy, cx, cy) = (k[0][0], k[1][1], k[0][2], k[1][2]);
-    let u2 = fx * ((u - cx) / fx) + cx;
-    let v2 = fy * ((v - cy) / fy) + cy;
+    let u2 = ((u - cx) / fx) * fx + cx;
+    let v2 = ((v - cy) / fy) * fy + cy;
     let (w, h) = (cam.width as f64, cam.height as f64);
-    let inside = |a: f64, lim: f64| a > 0.0 && a < lim;
-    if !(inside(u, w) && inside(v, h) && inside(u2, w) && inside(v2, h)) {
+    // The unrounded u is tested (x only) against OpenCV's undistortPoints of the image columns
+    // 0 and W, which multiplies by the reciprocal: fx * ((x - cx) * (1 / fx)) + cx.
+    let undistort = |x: f64| fx * ((x - cx) * (1.0 / fx)) + cx;
+    let (umin, umax) = (undistort(0.0), undistort(w));
+    if !(umin < u && u < umax && u2 > 0.0 && u2 < w && v2 > 0.0 && v2 < h) {
         return None;
     }
     Some((u2.trunc() / w, v2.trunc() / h))
