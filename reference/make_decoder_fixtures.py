@@ -23,7 +23,10 @@ Checks before writing (all must pass):
 * an independent float64 evaluation of the SPEC formulas that reads only the state dict and
   the token ids agrees with every stored stage (relative error < 1e-5);
 * every gripper probability is at least 1e-3 away from 0.5 (otherwise the weights are drawn
-  again from the next sub-seed).
+  again from the next sub-seed);
+* typical port mistakes (all layers instead of layers - 1, ALiBi slopes in the wrong head
+  order, the prompt padded to 32 tokens, no LSTM re-run past the window) change a stored
+  stage of some step by a relative error above 1e-2.
 
 Byte-reproducible: the same seed, tokenizer file and library versions give the same bytes.
 """
@@ -37,7 +40,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import make_fixtures as mf  # noqa: E402  (its byte-reproducible safetensors writer)
@@ -61,7 +63,7 @@ DECODER = {
     "d_model": 64, "heads": 4, "layers": 3, "mlp_ratio": 4, "vocab": None,  # vocab: tokenizer size
     "alibi_bias_max": 8, "ln_eps": 1e-05,
     "cross_heads": 2, "cross_dim_head": 16, "cross_ff_mult": 4,
-    "max_tokens": MAX_TOKENS, "hidden_layers": dec.BEFORE_LAST,
+    "hidden_layers": dec.BEFORE_LAST,
 }
 POLICY = {"lstm_hidden": 32, "lstm_layers": 4, "window": 12, "mlp": [32, 16, 8]}
 
@@ -116,7 +118,6 @@ def episode(seed: int, media_every: int):
 def randomize_(lang: dec.FlamingoMPT, head: pol.PolicyHead, cfg: dict) -> None:
     """Every parameter re-drawn at a sensible scale, nothing trivially 0 or 1 (upstream leaves
     LayerNorms at 1/0 and the tanh gates at 0, which would hide the cross-attention)."""
-    D, hd = cfg["d_model"], cfg["d_model"] // cfg["heads"]
     ln = set()
     for mod in list(lang.modules()) + list(head.modules()):
         if isinstance(mod, torch.nn.LayerNorm):
@@ -165,7 +166,6 @@ def randomize_(lang: dec.FlamingoMPT, head: pol.PolicyHead, cfg: dict) -> None:
             p.copy_(0.1 * torch.randn_like(p))
         else:
             raise KeyError(f"no randomisation rule for {name}")
-    del D, hd
 
 
 def build(cfg: dict, policy_cfg: dict, media_token_id: int, seed: int, use_upstream=True):
@@ -200,7 +200,7 @@ def run_episode(lang, head, tok, steps, cfg):
         alt = head.window_rule_output(torch.stack(sub_features))
         torch.testing.assert_close(alt, r["lstm_out"][0], rtol=1e-5, atol=1e-6)
         out.append({
-            "ids": ids, "full_len": full_len, "hidden": hidden[0], "hidden_after_ln_f": final[0],
+            "ids": ids, "full_len": full_len, "hidden": hidden[0], "hidden_final_norm": final[0],
             "pooled": r["pooled"][0], "feature": r["feature"][0], "lstm_out": r["lstm_out"][0],
             "action": r["action"][0], "gripper_prob": r["gripper_prob"][0], "rerun": r["rerun"],
             "t": len(sub_features),
@@ -275,7 +275,7 @@ def float64_spec(sd: dict, cfg: dict, pcfg: dict, steps, results) -> dict:
             x = torch.relu(x @ sd[f"{pre}.mlp.{i}.weight"].T + sd[f"{pre}.mlp.{i}.bias"])
         return final(x @ sd[f"{pre}.mlp.6.weight"].T + sd[f"{pre}.mlp.6.bias"])
 
-    out = {k: [] for k in ("hidden", "hidden_after_ln_f", "pooled", "feature", "lstm_out", "action",
+    out = {k: [] for k in ("hidden", "hidden_final_norm", "pooled", "feature", "lstm_out", "action",
                            "gripper_prob")}
     media, feats = None, []
     for st, r in zip(steps, results):
@@ -289,7 +289,7 @@ def float64_spec(sd: dict, cfg: dict, pcfg: dict, steps, results) -> dict:
         for i in range(L - 1):
             x = layer(x, media, i, T)
         out["hidden"].append(x)
-        out["hidden_after_ln_f"].append(ln(layer(x, media, L - 1, T), sd["lang_encoder.transformer.ln_f.weight"]))
+        out["hidden_final_norm"].append(ln(layer(x, media, L - 1, T), sd["lang_encoder.transformer.ln_f.weight"]))
         pooled = x.max(0).values
         obs = torch.from_numpy(st["robot_obs"]).double()
         arm = torch.relu(obs[:6] @ sd["lm_head.embed_arm_state.0.weight"].T + sd["lm_head.embed_arm_state.0.bias"])
@@ -307,6 +307,51 @@ def float64_spec(sd: dict, cfg: dict, pcfg: dict, steps, results) -> dict:
         out["gripper_prob"].append(prob)
         out["action"].append(torch.cat([pose, torch.tensor([1.0 if prob > 0.5 else -1.0], dtype=torch.float64)]))
     return out
+
+
+@torch.no_grad()
+def sensitivity(lang, head, tok, steps, cfg, res) -> None:
+    """Typical port mistakes must move the stored stages by much more than the tolerance."""
+    pad_id = tok.token_to_id("<PAD>")
+    errs = {"hidden": [], "alibi": [], "pad": [], "window": []}
+    media = None
+    carried = None
+    for st, r in zip(steps, res):
+        if st["media"] is not None:
+            media = torch.from_numpy(st["media"])[None, None]
+        ids = torch.tensor([r["ids"]])
+        hs, final = lang(ids, media)
+        # (1) every layer instead of the first layers - 1 (hidden_states[-1] misread)
+        x = hs[-1]
+        x = lang.gated_cross_attn_layers[-1](x, media, media_locations=ids == lang.media_token_id)
+        x = lang.transformer["blocks"][-1](x, attn_bias=lang.attn_bias(torch.ones_like(ids, dtype=torch.bool), x.dtype, x.device))
+        errs["hidden"].append(rel_err(x[0], r["hidden"]))
+        # (2) ALiBi slopes in reverse head order
+        orig = lang.attn_bias
+        lang.attn_bias = lambda m, d, dev: orig(m, d, dev).flip(1)
+        errs["alibi"].append(rel_err(lang(ids, media)[0][-1][0], r["hidden"]))
+        lang.attn_bias = orig
+        # (3) the training-time padding to 32 tokens (pads masked as keys, but max-pooled)
+        T = ids.shape[1]
+        if T < MAX_TOKENS:
+            pids = torch.cat([ids, torch.full((1, MAX_TOKENS - T), pad_id)], 1)
+            mask = torch.arange(MAX_TOKENS)[None] < T
+            ph = lang(pids, media, attention_mask=mask)[0][-1]
+            errs["pad"].append(rel_err(ph[0].max(0).values, r["pooled"]))
+        # (4) carrying the LSTM state past the window instead of re-running the last 12
+        if st["reset"]:
+            carried = None
+        y, carried = head.rnn(r["feature"][None, None], carried)
+        if r["rerun"]:
+            errs["window"].append(rel_err(y[0, -1], r["lstm_out"]))
+    print("the fixture catches (max over steps of the relative error):")
+    for name, what in (("hidden", "all layers instead of layers - 1 -> hidden"),
+                       ("alibi", "ALiBi slopes reversed -> hidden"),
+                       ("pad", "padding the prompt to 32 tokens -> pooled"),
+                       ("window", "no LSTM re-run past 12 steps -> lstm_out")):
+        lo, hi = min(errs[name]), max(errs[name])
+        print(f"  {what:45s} {hi:.1e} (min over steps {lo:.1e})")
+        assert hi > 1e-2, (name, hi)
 
 
 def rel_err(a, b) -> float:
@@ -362,6 +407,7 @@ def make(seed: int, tok_path: Path, out_path: Path, media_every: int) -> dict:
         assert e < 1e-5, f"{k}: {e}"
     for r, b in zip(res, f64["action"]):
         assert float(r["action"][6]) == float(b[6])
+    sensitivity(lang, head, tok, steps, cfg, res)
 
     # Tensors.
     tensors = dict(sd)
@@ -376,7 +422,7 @@ def make(seed: int, tok_path: Path, out_path: Path, media_every: int) -> dict:
         tensors[p + "reset"] = np.array([1 if st["reset"] else 0], np.uint8)
         e = f"expected.step.{s}."
         tensors[e + "token_ids"] = np.array(r["ids"], np.uint32)
-        for k in ("hidden", "hidden_after_ln_f", "pooled", "feature", "lstm_out", "action", "gripper_prob"):
+        for k in ("hidden", "hidden_final_norm", "pooled", "feature", "lstm_out", "action", "gripper_prob"):
             tensors[e + k] = r[k].detach().contiguous().numpy().astype(np.float32)
     config = {"vision": {"width": MEDIA_DIM}, "decoder": cfg, "policy": POLICY}
     meta = {

@@ -198,7 +198,8 @@ def main(argv=None) -> int:
     size = tok.get_vocab_size(with_added_tokens=True)
     print(f"tokenizers {tokenizers.__version__}: {len(INSTRUCTIONS)} instructions, vocab {size} "
           f"(<|endoftext|> 0, " + ", ".join(f"{t} {tok.token_to_id(t)}" for t in ADDED) + ")")
-    print(f"{out} {len(text)} bytes md5 {hashlib.md5(text.encode('utf-8')).hexdigest()}")
+    data = text.encode("utf-8")
+    print(f"{out} {len(data)} bytes md5 {hashlib.md5(data).hexdigest()}")
     return 0
 
 

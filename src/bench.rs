@@ -7,6 +7,8 @@ use std::time::Instant;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, PlanBuilder};
 use crate::model::config::ModelConfig;
+use crate::camera::Camera;
+use crate::model::media::MediaEncoder;
 use crate::model::vit::Vit;
 use crate::model::Loader;
 use crate::ops::{self, Activation, Linear};
@@ -14,7 +16,7 @@ use crate::preprocess::{CameraPreprocessor, RgbImage};
 use crate::weights::{SafetensorsFile, Synthetic, WeightSource};
 
 /// Stages `bench` knows, in pipeline order.
-pub const STAGES: &[&str] = &["preprocess", "vit"];
+pub const STAGES: &[&str] = &["preprocess", "cameras", "vit", "uvformer", "gripper"];
 
 #[derive(Debug, Clone)]
 pub struct StageTiming {
@@ -35,6 +37,8 @@ pub struct BenchReport {
     pub steps: usize,
     pub stages: Vec<StageTiming>,
     pub matmul: Option<(String, f64, f64)>, // (shape, median ms, GFLOP/s)
+    /// `--profile`: GPU ms per stage/kernel, one value per timed step.
+    pub profile: Vec<(String, Vec<f64>)>,
 }
 
 /// Median and 90th percentile (nearest rank).
@@ -73,6 +77,7 @@ fn report_base(ctx: &GpuContext, model: &str) -> BenchReport {
         steps: 0,
         stages: Vec::new(),
         matmul: None,
+        profile: Vec::new(),
     }
 }
 
@@ -142,7 +147,12 @@ impl ModelChoice {
     }
 }
 
-pub fn bench_model(ctx: &GpuContext, model: &ModelChoice, stages: &[String], steps: usize, warmup: usize, seed: u64) -> Result<BenchReport> {
+/// Per-stage latency of the model. `profile`: instead, GPU time per kernel (every dispatch timed
+/// on its own, summed by stage/kernel), which needs timestamp queries.
+pub fn bench_model(ctx: &GpuContext, model: &ModelChoice, stages: &[String], steps: usize, warmup: usize, seed: u64, profile: bool) -> Result<BenchReport> {
+    if profile && !ctx.has_timestamps() {
+        return Err(Error::BadInput { what: "--profile".into(), message: format!("adapter {} has no timestamp queries", ctx.info.name) });
+    }
     for s in stages {
         if !STAGES.contains(&s.as_str()) {
             return Err(Error::BadInput { what: "--stage".into(), message: format!("unknown stage `{s}` (known: {}, all)", STAGES.join(", ")) });
@@ -156,50 +166,96 @@ pub fn bench_model(ctx: &GpuContext, model: &ModelChoice, stages: &[String], ste
         ModelChoice::Tiny => (ModelConfig::tiny(), &synthetic, "tiny (synthetic weights)".into()),
         ModelChoice::File(p) => {
             file = SafetensorsFile::open(p)?;
-            let cfg = file.config()?;
-            file.validate(&crate::model::vit::tensor_specs(&cfg.vision))?;
-            (cfg, &file, p.clone())
+            (file.config()?, &file, p.clone())
         }
     };
-    let vc = &cfg.vision;
+    let vc = cfg.vision.clone();
     let loader = Loader { ctx, src };
-    let vit = Vit::load(ctx, &loader, vc, 2)?;
-    let mut plan = PlanBuilder::new(ctx);
-    plan.stage("vit");
-    vit.record(&mut plan)?;
+    // With the UVFormer and gripper branch configured, the vision half is benchmarked whole.
+    let mut media = None;
+    let mut _vit_only = None;
+    let mut plan = if profile { PlanBuilder::profiling(ctx) } else { PlanBuilder::new(ctx) };
+    let images = if cfg.has_media() {
+        src.validate(&crate::model::media::tensor_specs(&cfg)?)?;
+        let m = MediaEncoder::load(ctx, &loader, &cfg)?;
+        m.record(&mut plan)?;
+        let imgs = m.vit.images.clone();
+        media = Some(m);
+        imgs
+    } else {
+        src.validate(&crate::model::vit::tensor_specs(&vc))?;
+        let v = Vit::load(ctx, &loader, &vc, 2)?;
+        plan.stage("vit");
+        v.record(&mut plan)?;
+        let imgs = v.images.clone();
+        _vit_only = Some(v);
+        imgs
+    };
     let plan = plan.finish()?;
     ctx.wait(None)?;
     let mut report = report_base(ctx, &name);
     report.load_ms = t_load.elapsed().as_secs_f64() * 1e3;
 
-    let static_img = synthetic_image(200, 200, 0);
-    let gripper_img = synthetic_image(84, 84, 1);
+    let cams = (Camera::calvin_static(), Camera::example_gripper());
+    let static_img = synthetic_image(cams.0.width, cams.0.height, 0);
+    let gripper_img = synthetic_image(cams.1.width, cams.1.height, 1);
     let mut pre = CameraPreprocessor::new(2, vc.image_size, vc.mean, vc.std);
     let plane = 3 * vc.image_size * vc.image_size;
     let mut normalized = vec![0f32; 2 * plane];
-    let want = |s: &str| stages.iter().any(|x| x == s);
-    let mut t_pre = Vec::new();
-    let mut t_vit = Vec::new();
-    let mut g_vit = Vec::new();
-    for step in 0..warmup + steps.max(1) {
+    let names = plan.stage_names().iter().map(|s| s.to_string()).collect::<Vec<_>>();
+    let wanted: Vec<bool> = names.iter().map(|n| stages.iter().any(|s| s == n)).collect();
+    let mut host: Vec<(&str, Vec<f64>)> = vec![("preprocess", Vec::new()), ("cameras", Vec::new())];
+    let mut wall: Vec<Vec<f64>> = vec![Vec::new(); names.len()];
+    let mut gpu: Vec<Vec<f64>> = vec![Vec::new(); names.len()];
+    for step in 0..warmup.max(1) + steps.max(1) {
+        let timed = step >= warmup.max(1);
         let t = Instant::now();
         let (a, b) = normalized.split_at_mut(plane);
-        pre.process(0, "static camera", &RgbImage::new("static camera", 200, 200, &static_img)?, a)?;
-        pre.process(1, "gripper camera", &RgbImage::new("gripper camera", 84, 84, &gripper_img)?, b)?;
+        pre.process(0, "static camera", &RgbImage::new("static camera", cams.0.width, cams.0.height, &static_img)?, a)?;
+        pre.process(1, "gripper camera", &RgbImage::new("gripper camera", cams.1.width, cams.1.height, &gripper_img)?, b)?;
+        ctx.write(&images, &normalized)?;
         let pre_ms = t.elapsed().as_secs_f64() * 1e3;
-        let mut vit_ms = None;
-        if want("vit") {
-            ctx.write(&vit.images, &normalized)?;
-            let t = Instant::now();
-            plan.run(ctx)?;
-            vit_ms = Some(t.elapsed().as_secs_f64() * 1e3);
+        let t = Instant::now();
+        if let Some(m) = media.as_mut() {
+            m.set_cameras(ctx, [&cams.0, &cams.1])?;
         }
-        if step >= warmup {
-            t_pre.push(pre_ms);
-            if let Some(v) = vit_ms {
-                t_vit.push(v);
+        let cam_ms = t.elapsed().as_secs_f64() * 1e3;
+        if timed {
+            host[0].1.push(pre_ms);
+            host[1].1.push(cam_ms);
+        }
+        if profile {
+            plan.run(ctx)?;
+            if timed {
                 if let Some(g) = plan.stage_gpu_ms(ctx)? {
-                    g_vit.push(g[0].1);
+                    let mut sums: Vec<(String, f64)> = Vec::new();
+                    for (n, ms) in g {
+                        match sums.iter_mut().find(|(k, _)| *k == n) {
+                            Some(e) => e.1 += ms,
+                            None => sums.push((n, ms)),
+                        }
+                    }
+                    for (n, ms) in sums {
+                        match report.profile.iter_mut().find(|(k, _)| *k == n) {
+                            Some(e) => e.1.push(ms),
+                            None => report.profile.push((n, vec![ms])),
+                        }
+                    }
+                }
+            }
+            continue;
+        }
+        // The first (warm-up) step runs every stage so later stages read real inputs.
+        for (i, w) in wanted.iter().enumerate() {
+            if !w && timed {
+                continue;
+            }
+            let t = Instant::now();
+            plan.run_stages(ctx, i..i + 1)?;
+            if timed {
+                wall[i].push(t.elapsed().as_secs_f64() * 1e3);
+                if let Some(g) = plan.stage_gpu_ms(ctx)? {
+                    gpu[i].push(g[i].1);
                 }
             }
         }
@@ -209,11 +265,17 @@ pub fn bench_model(ctx: &GpuContext, model: &ModelChoice, stages: &[String], ste
         let (median, p90) = percentiles(t);
         StageTiming { name: name.into(), median_ms: median, p90_ms: p90, gpu_median_ms: if g.is_empty() { None } else { Some(percentiles(g).0) } }
     };
-    if want("preprocess") {
-        report.stages.push(timing("preprocess", &t_pre, &[]));
+    for (name, t) in &host {
+        // "cameras" (reference points) exists only with the UVFormer.
+        let exists = *name != "cameras" || media.is_some();
+        if exists && stages.iter().any(|s| s == name) {
+            report.stages.push(timing(name, t, &[]));
+        }
     }
-    if want("vit") {
-        report.stages.push(timing("vit", &t_vit, &g_vit));
+    for (i, n) in names.iter().enumerate() {
+        if wanted[i] {
+            report.stages.push(timing(n, &wall[i], &gpu[i]));
+        }
     }
     Ok(report)
 }
@@ -242,6 +304,13 @@ impl BenchReport {
         if let Some((shape, _, _)) = &self.matmul {
             j["matmul"] = serde_json::json!(shape);
         }
+        if !self.profile.is_empty() {
+            let mut p = serde_json::Map::new();
+            for (n, v) in &self.profile {
+                p.insert(n.clone(), serde_json::json!(percentiles(v).0));
+            }
+            j["profile_gpu_median_ms"] = serde_json::Value::Object(p);
+        }
         j.to_string()
     }
 
@@ -257,6 +326,15 @@ impl BenchReport {
         }
         if let Some((shape, ms, gf)) = &self.matmul {
             s.push_str(&format!("matmul {shape}: {ms:.3} ms, {gf:.2} GFLOP/s\n"));
+        }
+        if !self.profile.is_empty() {
+            let mut rows: Vec<(String, f64)> = self.profile.iter().map(|(n, v)| (n.clone(), percentiles(v).0)).collect();
+            let total: f64 = rows.iter().map(|r| r.1).sum();
+            rows.sort_by(|a, b| b.1.total_cmp(&a.1));
+            s.push_str(&format!("GPU time per stage/kernel (median of {} steps), total {total:.3} ms\n", self.steps));
+            for (n, ms) in rows {
+                s.push_str(&format!("  {n:<32} {ms:>12.3} ms {:>6.1}%\n", 100.0 * ms / total.max(1e-12)));
+            }
         }
         s
     }

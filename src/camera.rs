@@ -35,6 +35,47 @@ impl Camera {
         Self { extrinsic: e, intrinsic: k, width, height }
     }
 
+    /// PyBullet's `computeViewMatrix(eye, target, up)` (column-major, rounded to f32 as PyBullet
+    /// computes it), then [`Camera::from_calvin`].
+    pub fn look_at(eye: [f64; 3], target: [f64; 3], up: [f64; 3], fov_deg: f64, width: usize, height: usize) -> Self {
+        let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+        let norm = |a: [f64; 3]| {
+            let n = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+            [a[0] / n, a[1] / n, a[2] / n]
+        };
+        let cross = |a: [f64; 3], b: [f64; 3]| [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+        let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+        let f = norm(sub(target, eye));
+        let s = norm(cross(f, norm(up)));
+        let u = cross(s, f);
+        // Row-major world -> OpenGL camera; stored column-major.
+        let rows = [[s[0], s[1], s[2], -dot(s, eye)], [u[0], u[1], u[2], -dot(u, eye)], [-f[0], -f[1], -f[2], dot(f, eye)], [0.0, 0.0, 0.0, 1.0]];
+        let mut vm = [0f64; 16];
+        for r in 0..4 {
+            for c in 0..4 {
+                vm[4 * c + r] = rows[r][c] as f32 as f64;
+            }
+        }
+        Self::from_calvin(&vm, fov_deg, width, height)
+    }
+
+    /// CALVIN's static camera (`calvin_env` conf/cameras/static.yaml: fov 10, 200 x 200).
+    pub fn calvin_static() -> Self {
+        Self::look_at(
+            [2.871459009488717, -2.166602199425597, 2.555159848480571],
+            [-0.026242351159453392, -0.0302329882979393, 0.3920000493526459],
+            [0.4041403970338857, 0.22629790978217404, 0.8862616969685161],
+            10.0,
+            200,
+            200,
+        )
+    }
+
+    /// A gripper camera pose above the table (fov 75, 84 x 84), for benchmarks and examples.
+    pub fn example_gripper() -> Self {
+        Self::look_at([0.06, -0.14, 0.62], [0.36, 0.06, -0.31], [1.0, 0.1, 0.3], 75.0, 84, 84)
+    }
+
     /// Reject what would give garbage or NaN downstream; `name` is the camera's role.
     pub fn validate(&self, name: &str) -> Result<()> {
         let bad = |m: String| Err(Error::BadInput { what: format!("{name} camera calibration"), message: m });

@@ -18,3 +18,5 @@ pub mod bench;
 pub mod camera;
 pub mod tokenizer;
 pub mod verify_media;
+pub mod policy;
+pub mod verify_episode;

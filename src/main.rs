@@ -80,6 +80,9 @@ enum Cmd {
         /// One JSON object instead of a table.
         #[arg(long)]
         json: bool,
+        /// GPU time per kernel instead of per stage (needs timestamp queries).
+        #[arg(long)]
+        profile: bool,
         #[command(flatten)]
         device: DeviceArgs,
     },
@@ -133,7 +136,7 @@ fn verify(fixtures: &[String], device: &DeviceArgs) -> Result<bool> {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn run_bench(model: &str, stage: &str, steps: usize, warmup: usize, matmul: Option<&str>, seed: u64, json: bool, device: &DeviceArgs) -> Result<()> {
+fn run_bench(model: &str, stage: &str, steps: usize, warmup: usize, matmul: Option<&str>, seed: u64, json: bool, profile: bool, device: &DeviceArgs) -> Result<()> {
     let ctx = GpuContext::new(&device.options()?)?;
     let report = match matmul {
         Some(m) => bench::bench_matmul(&ctx, bench::parse_matmul(m)?, steps, warmup)?,
@@ -143,7 +146,7 @@ fn run_bench(model: &str, stage: &str, steps: usize, warmup: usize, matmul: Opti
             } else {
                 stage.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect()
             };
-            bench::bench_model(&ctx, &ModelChoice::parse(model), &stages, steps, warmup, seed)?
+            bench::bench_model(&ctx, &ModelChoice::parse(model), &stages, steps, warmup, seed, profile)?
         }
     };
     if json {
@@ -159,8 +162,8 @@ fn main() -> ExitCode {
     let result = match &cli.cmd {
         Cmd::Info { device } => info(device).map(|_| true),
         Cmd::Verify { fixtures, device } => verify(fixtures, device),
-        Cmd::Bench { model, stage, steps, warmup, matmul, seed, json, device } => {
-            run_bench(model, stage, *steps, *warmup, matmul.as_deref(), *seed, *json, device).map(|_| true)
+        Cmd::Bench { model, stage, steps, warmup, matmul, seed, json, profile, device } => {
+            run_bench(model, stage, *steps, *warmup, matmul.as_deref(), *seed, *json, *profile, device).map(|_| true)
         }
     };
     match result {

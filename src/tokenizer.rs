@@ -57,7 +57,7 @@ impl PromptTokenizer {
                 return Ok(enc.clone());
             }
         }
-        let trimmed = instruction.trim();
+        let trimmed = python_strip(instruction);
         if trimmed.is_empty() {
             return Err(Error::BadInput { what: "instruction".into(), message: "is empty".into() });
         }
@@ -73,4 +73,10 @@ impl PromptTokenizer {
         self.cache = Some((instruction.to_string(), out.clone()));
         Ok(out)
     }
+}
+
+/// Python's `str.strip()`: Unicode White_Space plus the separators U+001C..U+001F, which
+/// Python counts as whitespace and Rust's `trim` does not.
+pub fn python_strip(s: &str) -> &str {
+    s.trim_matches(|c: char| c.is_whitespace() || ('\u{1c}'..='\u{1f}').contains(&c))
 }

@@ -163,6 +163,9 @@ pub fn verify_file(ctx: &GpuContext, path: &str) -> Result<Vec<StageReport>> {
             reports.extend(crate::verify_media::verify_media(ctx, &f, &vit)?);
         }
     }
+    if f.contains("input.step.0.media") {
+        reports.extend(crate::verify_episode::verify_decoder(ctx, &f)?);
+    }
     if reports.is_empty() {
         return Err(Error::Format { path: path.into(), message: "no stage to verify (see docs/fixtures.md)".into() });
     }

@@ -86,3 +86,14 @@ fn bad_calibrations_are_named_errors() {
     let e = good.check_image("gripper", 200, 200).unwrap_err().to_string();
     assert!(e.contains("gripper camera") && e.contains("200x200") && e.contains("84x84"), "{e}");
 }
+
+#[test]
+fn look_at_matches_the_fixture_view_matrix() {
+    // The fixture's static camera was built by the reference's look_at (pybullet semantics).
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/uvformer_tiny.safetensors");
+    let f = robouniview::weights::SafetensorsFile::open(path).unwrap();
+    let (_, vm) = f.f64_any("input.calib.static.view_matrix").unwrap();
+    let want = Camera::from_calvin(&vm.try_into().unwrap(), 10.0, 200, 200);
+    assert_eq!(Camera::calvin_static(), want);
+    Camera::example_gripper().validate("gripper").unwrap();
+}

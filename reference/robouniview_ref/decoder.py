@@ -45,13 +45,12 @@ import importlib.util
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import einsum, nn
 
 # hidden_layers: which hidden state the policy reads.
 BEFORE_LAST = "before_last"  # mosaic_gpt.py of mpt-1b-redpajama-200b-dolly: input of the last block
-AFTER_LN_F = "after_ln_f"    # llm-foundry MPT: ln_f(output of the last block)
-HIDDEN_LAYERS = (BEFORE_LAST, AFTER_LN_F)
+FINAL_NORM = "final_norm"    # llm-foundry MPT: the final norm of the last block's output
+HIDDEN_LAYERS = (BEFORE_LAST, FINAL_NORM)
 
 
 def load_upstream_gated():
@@ -299,7 +298,8 @@ class FlamingoMPT(nn.Module):
 
         Returns ``hidden_states`` (a tuple of L tensors [B, T, D], the input of each block,
         as the original mosaic_gpt.py records them) and ``final`` = ln_f(last block output)
-        (what llm-foundry appends as the last hidden state)."""
+        (what llm-foundry, whose MPT names that norm ``norm_f``, appends as the last hidden
+        state: ``hidden_layers = "final_norm"``)."""
         if attention_mask is None:
             attention_mask = torch.ones_like(input_ids, dtype=torch.bool)
         attention_mask = attention_mask.bool()
@@ -319,7 +319,7 @@ class FlamingoMPT(nn.Module):
         hs, final = self(input_ids, media, attention_mask)
         if hidden_layers == BEFORE_LAST:
             return hs[-1]
-        if hidden_layers == AFTER_LN_F:
+        if hidden_layers == FINAL_NORM:
             return final
         raise ValueError(f"hidden_layers must be one of {HIDDEN_LAYERS}, got {hidden_layers!r}")
 

@@ -66,9 +66,16 @@ impl KernelSource {
     }
 }
 
+/// A compiled kernel: its pipeline and the name of its WGSL file (for profiles and errors).
+#[derive(Clone, Debug)]
+pub struct Kernel {
+    pub name: &'static str,
+    pub pipeline: wgpu::ComputePipeline,
+}
+
 impl GpuContext {
     /// The pipeline of a kernel, built on first use and cached.
-    pub fn kernel(&self, k: &KernelSource, constants: &[(&str, f64)]) -> Result<wgpu::ComputePipeline> {
-        self.pipeline(k.name, &k.full_source(), constants)
+    pub fn kernel(&self, k: &KernelSource, constants: &[(&str, f64)]) -> Result<Kernel> {
+        Ok(Kernel { name: k.name, pipeline: self.pipeline(k.name, &k.full_source(), constants)? })
     }
 }

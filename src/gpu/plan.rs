@@ -5,6 +5,7 @@
 //! Dispatches are grouped into named stages (one compute pass each), which get GPU timestamps
 //! when the adapter offers them.
 
+use super::kernels::Kernel;
 use super::GpuContext;
 use crate::error::{Error, Result};
 
@@ -34,6 +35,11 @@ pub struct PlanBuilder<'a> {
     uniforms: Vec<u8>,
     pending: Vec<Pending>,
     stages: Vec<Stage>,
+    /// Profile mode: every dispatch becomes a stage of its own, named `stage/kernel`.
+    profile: bool,
+    /// Record GPU timestamps per stage (when the adapter has them).
+    timestamps: bool,
+    current: String,
 }
 
 /// Split a 1-D workgroup count over x and y so no dimension exceeds the adapter limit. Kernels
@@ -50,7 +56,18 @@ pub fn groups_1d(ctx: &GpuContext, n: u32) -> [u32; 3] {
 
 impl<'a> PlanBuilder<'a> {
     pub fn new(ctx: &'a GpuContext) -> Self {
-        Self { ctx, uniforms: Vec::new(), pending: Vec::new(), stages: Vec::new() }
+        Self { ctx, uniforms: Vec::new(), pending: Vec::new(), stages: Vec::new(), profile: false, timestamps: true, current: "main".into() }
+    }
+
+    /// A builder whose every dispatch is timed as a stage of its own (see `bench --profile`).
+    pub fn profiling(ctx: &'a GpuContext) -> Self {
+        Self { profile: true, ..Self::new(ctx) }
+    }
+
+    /// No timestamp queries: for plans replayed every step by the runtime.
+    pub fn without_timestamps(mut self) -> Self {
+        self.timestamps = false;
+        self
     }
 
     pub fn ctx(&self) -> &'a GpuContext {
@@ -59,6 +76,11 @@ impl<'a> PlanBuilder<'a> {
 
     /// Start a named stage; following dispatches belong to it.
     pub fn stage(&mut self, name: &str) {
+        self.current = name.to_string();
+        self.push_stage(name);
+    }
+
+    fn push_stage(&mut self, name: &str) {
         let at = self.pending.len();
         if let Some(last) = self.stages.last_mut() {
             last.end = at;
@@ -67,16 +89,14 @@ impl<'a> PlanBuilder<'a> {
     }
 
     /// Add one dispatch: binding 0 is `params` (a uniform), bindings 1.. are `buffers` in order.
-    pub fn dispatch<P: bytemuck::Pod>(
-        &mut self,
-        pipeline: &wgpu::ComputePipeline,
-        params: &P,
-        buffers: &[&wgpu::Buffer],
-        groups: [u32; 3],
-    ) {
-        if self.stages.is_empty() {
+    pub fn dispatch<P: bytemuck::Pod>(&mut self, kernel: &Kernel, params: &P, buffers: &[&wgpu::Buffer], groups: [u32; 3]) {
+        if self.profile {
+            let name = format!("{}/{}", self.current, kernel.name);
+            self.push_stage(&name);
+        } else if self.stages.is_empty() {
             self.stage("main");
         }
+        let pipeline = &kernel.pipeline;
         let align = self.ctx.limits.min_uniform_buffer_offset_alignment.max(16) as usize;
         let offset = self.uniforms.len().next_multiple_of(align);
         self.uniforms.resize(offset, 0);
@@ -129,7 +149,7 @@ impl<'a> PlanBuilder<'a> {
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::Gpu(format!("building the dispatch plan: {e}")));
         }
-        let timestamps = if ctx.has_timestamps() && !self.stages.is_empty() {
+        let timestamps = if self.timestamps && ctx.has_timestamps() && !self.stages.is_empty() {
             Some(Timestamps::new(ctx, self.stages.len())?)
         } else {
             None
@@ -200,12 +220,9 @@ impl Plan {
             }
         }
         if let Some(t) = &self.timestamps {
-            let first = range.start.min(self.stages.len()) as u32 * 2;
-            let last = (range.end.min(self.stages.len()) as u32 * 2).min(t.count);
-            if last > first {
-                enc.resolve_query_set(&t.query_set, first..last, &t.resolve, first as u64 * 8);
-                enc.copy_buffer_to_buffer(&t.resolve, first as u64 * 8, &t.readback, first as u64 * 8, Some((last - first) as u64 * 8));
-            }
+            // Resolve the whole set (offsets must be 256-aligned); stages not run read 0.
+            enc.resolve_query_set(&t.query_set, 0..t.count, &t.resolve, 0);
+            enc.copy_buffer_to_buffer(&t.resolve, 0, &t.readback, 0, Some(t.count as u64 * 8));
         }
     }
 
@@ -214,12 +231,17 @@ impl Plan {
     }
 
     /// Record, submit once, wait.
+    /// Validation errors (an engine bug) become an Err instead of a panic or a log line.
     pub fn run(&self, ctx: &GpuContext) -> Result<()> {
+        self.run_stages(ctx, 0..self.stages.len())
+    }
+
+    /// Record, submit and wait for stages `range` only (per-stage wall-clock timing).
+    pub fn run_stages(&self, ctx: &GpuContext, range: std::ops::Range<usize>) -> Result<()> {
         ctx.check_lost()?;
-        // Validation errors (an engine bug) become an Err instead of a panic or a log line.
         let scope = ctx.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let mut enc = ctx.device.create_command_encoder(&Default::default());
-        self.encode(&mut enc);
+        self.encode_stages(&mut enc, range);
         let idx = ctx.queue.submit([enc.finish()]);
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::Gpu(format!("running the plan: {e}")));

@@ -71,6 +71,20 @@ impl GpuContext {
         Ok(())
     }
 
+    /// Write `data` at element `offset` of a tensor.
+    pub fn write_at(&self, t: &GpuTensor, offset: usize, data: &[f32]) -> Result<()> {
+        if offset + data.len() > t.numel() {
+            return Err(Error::BadInput {
+                what: "tensor upload".into(),
+                message: format!("{} values at {offset} exceed shape {:?}", data.len(), t.shape),
+            });
+        }
+        if !data.is_empty() {
+            self.queue.write_buffer(&t.buffer, (offset * 4) as u64, bytemuck::cast_slice(data));
+        }
+        Ok(())
+    }
+
     /// Copy a tensor back to the host (allocates a staging buffer: for tests and verify,
     /// the per-step path uses [`Readback`]).
     pub fn read(&self, t: &GpuTensor) -> Result<Vec<f32>> {

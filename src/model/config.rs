@@ -4,7 +4,9 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use super::decoder::DecoderConfig;
 use super::perceiver::PerceiverConfig;
+use super::policy_head::PolicyConfig;
 use super::uvformer::UvFormerConfig;
 use crate::ops::Activation;
 
@@ -137,6 +139,10 @@ pub struct ModelConfig {
     pub perceiver: Option<PerceiverConfig>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub cameras: Option<CamerasConfig>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub decoder: Option<DecoderConfig>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub policy: Option<PolicyConfig>,
 }
 
 impl ModelConfig {
@@ -147,7 +153,14 @@ impl ModelConfig {
             petr: Some(PetrConfig::default()),
             perceiver: Some(PerceiverConfig::default()),
             cameras: Some(CamerasConfig::default()),
+            decoder: Some(DecoderConfig::default()),
+            policy: Some(PolicyConfig::default()),
         }
+    }
+
+    /// True when the file describes the decoder and the policy head.
+    pub fn has_policy(&self) -> bool {
+        self.decoder.is_some() && self.policy.is_some()
     }
 
     /// True when the file describes the UVFormer and gripper branch (media output).
@@ -163,6 +176,8 @@ impl ModelConfig {
             petr: Some(PetrConfig { hidden: 256, ..Default::default() }),
             perceiver: Some(PerceiverConfig { layers: 2, heads: 2, dim_head: 32, latents: 64, ff_mult: 4 }),
             cameras: Some(CamerasConfig::default()),
+            decoder: Some(DecoderConfig { d_model: 64, heads: 4, layers: 3, vocab: 483, cross_heads: 2, cross_dim_head: 16, ..Default::default() }),
+            policy: Some(PolicyConfig { lstm_hidden: 32, lstm_layers: 4, window: 12, mlp: vec![32, 16, 8] }),
         }
     }
 
@@ -182,6 +197,12 @@ impl ModelConfig {
             u.validate(self.vision.width)?;
         }
         if let Some(p) = &self.perceiver {
+            p.validate()?;
+        }
+        if let Some(d) = &self.decoder {
+            d.validate()?;
+        }
+        if let Some(p) = &self.policy {
             p.validate()?;
         }
         if let Some(p) = &self.petr {

@@ -87,7 +87,8 @@ impl DecoderConfig {
 }
 
 pub const WTE: &str = "lang_encoder.transformer.wte.weight";
-pub const NORM_F: &str = "lang_encoder.transformer.norm_f.weight";
+/// The final LayerNorm, `ln_f` in the `mosaic_gpt.py` shipped with MPT-1B.
+pub const NORM_F: &str = "lang_encoder.transformer.ln_f.weight";
 
 struct CrossAttn {
     norm: LayerNormW,

@@ -1,6 +1,7 @@
 //! The model, one stage per file. Shared here: turning weight-source tensors into GPU tensors.
 pub mod config;
 pub mod decoder;
+pub mod media;
 pub mod perceiver;
 pub mod petr;
 pub mod policy_head;
