@@ -20,3 +20,4 @@ pub mod tokenizer;
 pub mod verify_media;
 pub mod policy;
 pub mod verify_episode;
+pub mod episode;

@@ -5,6 +5,7 @@ use std::process::ExitCode;
 use clap::{Args, Parser, Subcommand};
 use robouniview::bench::{self, ModelChoice};
 use robouniview::gpu::{list_adapters, AdapterKind, BackendChoice, GpuContext, GpuOptions};
+use robouniview::policy::PolicyOptions;
 use robouniview::Result;
 
 #[derive(Parser)]
@@ -50,10 +51,29 @@ enum Cmd {
         device: DeviceArgs,
     },
     /// Run every stage present in each fixture and compare with the PyTorch outputs.
+    /// Weight files are validated; episodes are replayed through the policy from `--weights`.
     Verify {
-        /// Fixture files (.safetensors, format in docs/fixtures.md).
+        /// Fixture, weight or episode files (.safetensors, formats in docs/fixtures.md).
         #[arg(required = true)]
         fixtures: Vec<String>,
+        /// Weights for episode files.
+        #[arg(long)]
+        weights: Option<String>,
+        /// tokenizer.json for episode files (default: the one in the weight file's metadata).
+        #[arg(long)]
+        tokenizer: Option<String>,
+        #[command(flatten)]
+        device: DeviceArgs,
+    },
+    /// Replay a recorded episode through the policy: one JSON line per step.
+    Run {
+        #[arg(long)]
+        weights: String,
+        /// tokenizer.json (default: the one in the weight file's metadata).
+        #[arg(long)]
+        tokenizer: Option<String>,
+        #[arg(long)]
+        episode: String,
         #[command(flatten)]
         device: DeviceArgs,
     },
@@ -112,13 +132,27 @@ fn info(device: &DeviceArgs) -> Result<()> {
     Ok(())
 }
 
-fn verify(fixtures: &[String], device: &DeviceArgs) -> Result<bool> {
+fn verify_one(ctx: &GpuContext, path: &str, weights: Option<&str>, tokenizer: Option<&str>, device: &DeviceArgs) -> Result<Vec<robouniview::verify::StageReport>> {
+    use robouniview::verify;
+    let f = robouniview::weights::SafetensorsFile::open(path)?;
+    match verify::file_format(&f).as_str() {
+        "weights" => Ok(vec![verify::verify_weights(&f)?]),
+        "episode" => {
+            let w = weights.ok_or_else(|| robouniview::Error::BadInput { what: path.into(), message: "is an episode: pass the policy's weights with --weights".into() })?;
+            let options = PolicyOptions { gpu: device.options()?, ..Default::default() };
+            robouniview::verify_episode::verify_policy_episode(w, tokenizer, path, &options)
+        }
+        _ => verify::verify_file(ctx, path),
+    }
+}
+
+fn verify(fixtures: &[String], weights: Option<&str>, tokenizer: Option<&str>, device: &DeviceArgs) -> Result<bool> {
     let ctx = GpuContext::new(&device.options()?)?;
     println!("adapter: {}", ctx.describe());
     let mut all_pass = true;
     for f in fixtures {
         println!("{f}:");
-        match robouniview::verify::verify_file(&ctx, f) {
+        match verify_one(&ctx, f, weights, tokenizer, device) {
             Ok(reports) => {
                 for r in &reports {
                     println!("  {}", r.line());
@@ -157,11 +191,45 @@ fn run_bench(model: &str, stage: &str, steps: usize, warmup: usize, matmul: Opti
     Ok(())
 }
 
+fn run_episode(weights: &str, tokenizer: Option<&str>, episode: &str, device: &DeviceArgs) -> Result<()> {
+    use robouniview::policy::{Observation, Policy};
+    use robouniview::preprocess::RgbImage;
+    let ep = robouniview::episode::Episode::open(episode)?;
+    let mut policy = Policy::load(weights, tokenizer, &PolicyOptions { gpu: device.options()?, ..Default::default() })?;
+    eprintln!("adapter: {}; loaded in {:.0} ms; {} steps", policy.ctx.describe(), policy.load_ms, ep.steps);
+    for s in 0..ep.steps {
+        let st = ep.step(s)?;
+        if st.reset {
+            policy.reset();
+        }
+        let obs = Observation {
+            rgb_static: RgbImage::new("static camera image", st.rgb_static.0, st.rgb_static.1, &st.rgb_static.2)?,
+            rgb_gripper: RgbImage::new("gripper camera image", st.rgb_gripper.0, st.rgb_gripper.1, &st.rgb_gripper.2)?,
+            calib_static: &st.calib_static,
+            calib_gripper: &st.calib_gripper,
+            robot_obs: &st.robot_obs,
+            instruction: &st.instruction,
+        };
+        let a = policy.step(&obs)?;
+        let line = serde_json::json!({
+            "step": s,
+            "reset": st.reset,
+            "action": a.as_array(),
+            "gripper_prob": a.gripper_prob,
+            "latency_ms": a.latency_ms,
+            "warnings": a.warnings,
+        });
+        println!("{line}");
+    }
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.cmd {
         Cmd::Info { device } => info(device).map(|_| true),
-        Cmd::Verify { fixtures, device } => verify(fixtures, device),
+        Cmd::Verify { fixtures, weights, tokenizer, device } => verify(fixtures, weights.as_deref(), tokenizer.as_deref(), device),
+        Cmd::Run { weights, tokenizer, episode, device } => run_episode(weights, tokenizer.as_deref(), episode, device).map(|_| true),
         Cmd::Bench { model, stage, steps, warmup, matmul, seed, json, profile, device } => {
             run_bench(model, stage, *steps, *warmup, matmul.as_deref(), *seed, *json, *profile, device).map(|_| true)
         }

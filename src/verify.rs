@@ -171,3 +171,26 @@ pub fn verify_file(ctx: &GpuContext, path: &str) -> Result<Vec<StageReport>> {
     }
     Ok(reports)
 }
+
+/// Every tensor the configuration needs, for whichever stages it describes.
+pub fn all_specs(cfg: &crate::model::config::ModelConfig) -> Result<Vec<crate::weights::TensorSpec>> {
+    let mut specs = if cfg.has_media() { crate::model::media::tensor_specs(cfg)? } else { crate::model::vit::tensor_specs(&cfg.vision) };
+    if cfg.has_policy() {
+        specs.extend(crate::policy::core_specs(cfg)?);
+    }
+    Ok(specs)
+}
+
+/// A weight file: every tensor its configuration needs present, of the right shape and dtype,
+/// and finite.
+pub fn verify_weights(f: &SafetensorsFile) -> Result<StageReport> {
+    let cfg = f.config()?;
+    let specs = all_specs(&cfg)?;
+    f.validate(&specs)?;
+    Ok(StageReport { stage: format!("weights ({} tensors)", specs.len()), max_abs: 0.0, rel: 0.0, mismatches: Some(0), tol: 0.0, pass: true })
+}
+
+/// What a file is, from its metadata: `fixture`, `weights` or `episode`.
+pub fn file_format(f: &SafetensorsFile) -> String {
+    f.metadata().get("robouniview.format").cloned().unwrap_or_else(|| "fixture".into())
+}

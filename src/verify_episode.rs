@@ -67,9 +67,8 @@ pub fn tokenizer_of(f: &SafetensorsFile) -> Result<PromptTokenizer> {
 
 /// Compare what a step computed with the fixture's expected values for step `s`.
 pub fn check_step(ctx: &GpuContext, f: &SafetensorsFile, core: &PolicyCore, s: usize, ids: &[u32], action: &crate::policy::Action, worst: &mut Worst) -> Result<()> {
-    let cfg = f.config()?;
-    let d = cfg.decoder.as_ref().map(|d| d.d_model).unwrap_or(0);
-    let h = cfg.policy.as_ref().map(|p| p.lstm_hidden).unwrap_or(0);
+    let d = core.decoder.cfg.d_model;
+    let h = core.head.cfg.lstm_hidden;
     let t = ids.len();
     let e = |k: &str| format!("expected.step.{s}.{k}");
     if f.contains(&e("token_ids")) {
@@ -151,6 +150,43 @@ pub fn verify_decoder(ctx: &GpuContext, f: &SafetensorsFile) -> Result<Vec<Stage
             }
         }
     }
+    let mut out = worst.0;
+    for r in &mut out {
+        r.stage = format!("{} ({n} steps)", r.stage);
+    }
+    Ok(out)
+}
+
+/// A recorded episode with expected actions, replayed through the whole policy loaded from
+/// `weights` (tokenizer from the weight file's metadata unless given).
+pub fn verify_policy_episode(weights: &str, tokenizer: Option<&str>, episode: &str, options: &crate::policy::PolicyOptions) -> Result<Vec<StageReport>> {
+    use crate::policy::{Observation, Policy};
+    use crate::preprocess::RgbImage;
+    let ep = crate::episode::Episode::open(episode)?;
+    let mut policy = Policy::load(weights, tokenizer, options)?;
+    let mut worst = Worst::default();
+    for s in 0..ep.steps {
+        let st = ep.step(s)?;
+        if st.reset {
+            policy.reset();
+        }
+        let obs = Observation {
+            rgb_static: RgbImage::new("static camera image", st.rgb_static.0, st.rgb_static.1, &st.rgb_static.2)?,
+            rgb_gripper: RgbImage::new("gripper camera image", st.rgb_gripper.0, st.rgb_gripper.1, &st.rgb_gripper.2)?,
+            calib_static: &st.calib_static,
+            calib_gripper: &st.calib_gripper,
+            robot_obs: &st.robot_obs,
+            instruction: &st.instruction,
+        };
+        let action = policy.step(&obs)?;
+        let ids = policy.tokenize(&st.instruction)?;
+        let d = policy.cfg.vision.width;
+        if let Some(want) = expect_f32(&ep.file, &format!("expected.step.{s}.media"), &[policy.media.media_rows(), d])? {
+            worst.add(StageReport::float("media", &policy.ctx.read(&policy.media.media)?, &want));
+        }
+        check_step(&policy.ctx, &ep.file, &policy.core, s, &ids, &action, &mut worst)?;
+    }
+    let n = ep.steps;
     let mut out = worst.0;
     for r in &mut out {
         r.stage = format!("{} ({n} steps)", r.stage);

@@ -1,0 +1,75 @@
+//! Recorded episodes (`docs/fixtures.md`, "Policy weights and episode fixtures"): per step both
+//! camera images, both calibrations, the robot state, the instruction and a reset flag. Read
+//! by `robouniview run` (replay) and `verify` (with expected actions).
+
+use crate::camera::Camera;
+use crate::error::{Error, Result};
+use crate::verify_episode::{instruction, reset_flag, steps};
+use crate::weights::SafetensorsFile;
+
+pub struct Episode {
+    pub file: SafetensorsFile,
+    pub steps: usize,
+}
+
+/// One recorded step, owned.
+pub struct RecordedStep {
+    pub rgb_static: (usize, usize, Vec<u8>),
+    pub rgb_gripper: (usize, usize, Vec<u8>),
+    pub calib_static: Camera,
+    pub calib_gripper: Camera,
+    pub robot_obs: Vec<f32>,
+    pub instruction: String,
+    pub reset: bool,
+}
+
+fn matrix<const R: usize, const C: usize>(f: &SafetensorsFile, key: &str) -> Result<[[f64; C]; R]> {
+    let (shape, v) = f.f64_any(key)?;
+    if shape != [R, C] {
+        return Err(Error::TensorShape { name: key.into(), expected: vec![R, C], found: shape });
+    }
+    let mut m = [[0f64; C]; R];
+    for (r, row) in m.iter_mut().enumerate() {
+        row.copy_from_slice(&v[r * C..(r + 1) * C]);
+    }
+    Ok(m)
+}
+
+impl Episode {
+    pub fn open(path: &str) -> Result<Self> {
+        let file = SafetensorsFile::open(path)?;
+        let steps = steps(&file)?;
+        Ok(Self { file, steps })
+    }
+
+    pub fn step(&self, s: usize) -> Result<RecordedStep> {
+        let f = &self.file;
+        let k = |x: &str| format!("input.step.{s}.{x}");
+        let image = |x: &str| -> Result<(usize, usize, Vec<u8>)> {
+            let (shape, data) = f.u8_any(&k(x))?;
+            if shape.len() != 3 || shape[2] != 3 {
+                return Err(Error::TensorShape { name: k(x), expected: vec![0, 0, 3], found: shape });
+            }
+            Ok((shape[1], shape[0], data.to_vec()))
+        };
+        let rgb_static = image("rgb_static")?;
+        let rgb_gripper = image("rgb_gripper")?;
+        let cam = |role: &str, (w, h): (usize, usize)| -> Result<Camera> {
+            Ok(Camera {
+                extrinsic: matrix::<4, 4>(f, &k(&format!("calib.{role}.extrinsic")))?,
+                intrinsic: matrix::<3, 3>(f, &k(&format!("calib.{role}.intrinsic")))?,
+                width: w,
+                height: h,
+            })
+        };
+        Ok(RecordedStep {
+            calib_static: cam("static", (rgb_static.0, rgb_static.1))?,
+            calib_gripper: cam("gripper", (rgb_gripper.0, rgb_gripper.1))?,
+            rgb_static,
+            rgb_gripper,
+            robot_obs: f.f32_any(&k("robot_obs"))?.1,
+            instruction: instruction(f, s)?,
+            reset: reset_flag(f, s)?,
+        })
+    }
+}
