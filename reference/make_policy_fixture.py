@@ -12,10 +12,9 @@ Writes, under --out (relative paths are taken from the repository root):
   RoboUniView model: the tiny vision half exactly as ``make_fixtures.py`` builds it (same
   builder functions and seeds, so the ViT, UVFormer, alignment layer, PETR and perceiver
   tensors equal those of ``uvformer_tiny.safetensors`` value for value) and the tiny decoder
-  and policy head exactly as ``make_decoder_fixtures.py`` builds them (the same weights as
-  ``decoder_tiny.safetensors`` unless a gripper probability of this episode falls within 1e-3
-  of 0.5, in which case the next sub-seed is drawn). The configuration and the tokenizer travel
-  in the metadata.
+  and policy head exactly as ``make_decoder_fixtures.py`` builds them (its first sub-seed, so
+  the same weights as ``decoder_tiny.safetensors``; see the gripper-probability check below).
+  The configuration and the tokenizer travel in the metadata.
 * ``episode_tiny.safetensors``: a recorded episode (``robouniview.format`` = ``episode``) of
   20 control steps: camera images, calibrations (the gripper camera moves), robot state,
   instruction and reset flag per step, and what the model does with them: token ids, media
@@ -43,7 +42,10 @@ Checks before writing (all must pass):
   ``make_fixtures.run_float64_spec``, ``robouniview_ref/spec64.py``,
   ``make_decoder_fixtures.float64_spec``) agrees with every stored stage (relative error < 1e-4)
   and makes the same gripper decisions;
-* every gripper probability is at least 1e-3 away from 0.5 and both gripper decisions occur;
+* every gripper probability is at least 1e-3 away from 0.5 and both gripper decisions occur
+  (otherwise the recorded inputs are drawn again from the next input variant, and after 10
+  variants the decoder weights from the next sub-seed; seed 0 ends at input variant 2 with the
+  decoder fixture's weights, sub-seed 0);
 * typical replay mistakes (a gripper calibration frozen at step 0, the reset ignored) move a
   stored stage by a relative error above 1e-2.
 

@@ -339,3 +339,73 @@ impl BenchReport {
         s
     }
 }
+
+/// The tokenizer used with synthetic weights (the committed tiny BPE; any prompt tokenises).
+pub const TINY_TOKENIZER: &str = include_str!("../weights/tokenizer_tiny.json");
+
+/// Full control steps through [`Policy`]: every stage's GPU time (timestamps, when offered),
+/// the host parts, and the whole step's wall-clock latency.
+pub fn bench_policy(gpu: &crate::gpu::GpuOptions, model: &ModelChoice, steps: usize, warmup: usize, seed: u64) -> Result<BenchReport> {
+    use crate::policy::{Observation, Policy, PolicyOptions};
+    let options = PolicyOptions { gpu: gpu.clone(), timestamps: true, ..Default::default() };
+    let synthetic = Synthetic { seed };
+    let (mut policy, name) = match model {
+        ModelChoice::Paper | ModelChoice::Tiny => {
+            let (cfg, name) = if matches!(model, ModelChoice::Paper) { (ModelConfig::paper(), "paper") } else { (ModelConfig::tiny(), "tiny") };
+            let tok = crate::tokenizer::PromptTokenizer::from_json(TINY_TOKENIZER)?;
+            (Policy::from_source(&synthetic, cfg, tok, &options)?, format!("{name} (synthetic weights)"))
+        }
+        ModelChoice::File(p) => (Policy::load(p, None, &options)?, p.clone()),
+    };
+    let mut report = report_base(&policy.ctx, &name);
+    report.load_ms = policy.load_ms;
+    let cams = (Camera::calvin_static(), Camera::example_gripper());
+    let static_img = synthetic_image(cams.0.width, cams.0.height, 0);
+    let gripper_img = synthetic_image(cams.1.width, cams.1.height, 1);
+    let mut robot_obs = [0f32; 15];
+    robot_obs[14] = 1.0;
+    let mut wall = Vec::new();
+    let mut host: Vec<(&str, Vec<f64>)> = ["text", "preprocess", "cameras"].iter().map(|n| (*n, Vec::new())).collect();
+    let mut gpu_stages: Vec<(String, Vec<f64>)> = Vec::new();
+    for step in 0..warmup + steps.max(1) {
+        let obs = Observation {
+            rgb_static: RgbImage::new("static camera image", cams.0.width, cams.0.height, &static_img)?,
+            rgb_gripper: RgbImage::new("gripper camera image", cams.1.width, cams.1.height, &gripper_img)?,
+            calib_static: &cams.0,
+            calib_gripper: &cams.1,
+            robot_obs: &robot_obs,
+            instruction: "push the pink block to the left",
+        };
+        let action = policy.step(&obs)?;
+        if step < warmup {
+            continue;
+        }
+        wall.push(action.latency_ms);
+        let t = &policy.timings;
+        for (name, v) in host.iter_mut() {
+            v.push(match *name {
+                "text" => t.text_ms,
+                "preprocess" => t.preprocess_ms,
+                _ => t.cameras_ms,
+            });
+        }
+        for (n, ms) in policy.stage_gpu_ms()? {
+            match gpu_stages.iter_mut().find(|(k, _)| *k == n) {
+                Some(e) => e.1.push(ms),
+                None => gpu_stages.push((n, vec![ms])),
+            }
+        }
+    }
+    report.steps = steps.max(1);
+    for (n, v) in &host {
+        let (median, p90) = percentiles(v);
+        report.stages.push(StageTiming { name: n.to_string(), median_ms: median, p90_ms: p90, gpu_median_ms: None });
+    }
+    for (n, v) in &gpu_stages {
+        let (median, p90) = percentiles(v);
+        report.stages.push(StageTiming { name: n.clone(), median_ms: median, p90_ms: p90, gpu_median_ms: Some(median) });
+    }
+    let (median, p90) = percentiles(&wall);
+    report.stages.push(StageTiming { name: "step".into(), median_ms: median, p90_ms: p90, gpu_median_ms: None });
+    Ok(report)
+}

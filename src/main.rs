@@ -82,7 +82,9 @@ enum Cmd {
         /// paper, tiny, or a weight file.
         #[arg(long, default_value = "paper")]
         model: String,
-        /// Comma-separated stages (preprocess, vit) or `all`.
+        /// `all` (default): full control steps through the policy, every stage and the whole
+        /// step. Or a comma-separated subset of the vision half: preprocess, cameras, vit,
+        /// uvformer, gripper.
         #[arg(long, default_value = "all")]
         stage: String,
         /// Timed steps.
@@ -171,7 +173,23 @@ fn verify(fixtures: &[String], weights: Option<&str>, tokenizer: Option<&str>, d
 
 #[allow(clippy::too_many_arguments)]
 fn run_bench(model: &str, stage: &str, steps: usize, warmup: usize, matmul: Option<&str>, seed: u64, json: bool, profile: bool, device: &DeviceArgs) -> Result<()> {
-    let ctx = GpuContext::new(&device.options()?)?;
+    let gpu = device.options()?;
+    let model_choice = ModelChoice::parse(model);
+    // The whole policy when the model has every stage and every stage is asked for.
+    let full = matmul.is_none() && !profile && stage == "all" && match &model_choice {
+        ModelChoice::File(p) => robouniview::weights::SafetensorsFile::open(p)?.config()?.has_policy(),
+        _ => true,
+    };
+    if full {
+        let report = bench::bench_policy(&gpu, &model_choice, steps, warmup, seed)?;
+        if json {
+            println!("{}", report.to_json());
+        } else {
+            print!("{}", report.to_text());
+        }
+        return Ok(());
+    }
+    let ctx = GpuContext::new(&gpu)?;
     let report = match matmul {
         Some(m) => bench::bench_matmul(&ctx, bench::parse_matmul(m)?, steps, warmup)?,
         None => {
@@ -180,7 +198,7 @@ fn run_bench(model: &str, stage: &str, steps: usize, warmup: usize, matmul: Opti
             } else {
                 stage.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect()
             };
-            bench::bench_model(&ctx, &ModelChoice::parse(model), &stages, steps, warmup, seed, profile)?
+            bench::bench_model(&ctx, &model_choice, &stages, steps, warmup, seed, profile)?
         }
     };
     if json {

@@ -29,6 +29,21 @@ pub struct PolicyOptions {
     pub gpu: GpuOptions,
     /// Override the configuration's choice of decoder hidden state (SPEC §6).
     pub hidden_layers: Option<HiddenLayers>,
+    /// Record GPU timestamps per stage (benchmarks; see [`Policy::stage_gpu_ms`]).
+    pub timestamps: bool,
+}
+
+/// Host-side time of the last step's parts, in milliseconds.
+#[derive(Debug, Clone, Default)]
+pub struct StepTimings {
+    /// Resize + normalise both images.
+    pub preprocess_ms: f64,
+    /// Reference points from the calibrations.
+    pub cameras_ms: f64,
+    /// Tokenise (cached), gather embeddings, upload the state.
+    pub text_ms: f64,
+    /// Record, submit, wait and read back.
+    pub gpu_ms: f64,
 }
 
 /// One control step's input.
@@ -78,6 +93,8 @@ pub struct PolicyCore {
     embed: Vec<f32>,
     grip: Vec<f32>,
     out: [f32; 8],
+    /// The plans the last step ran.
+    last: (usize, usize),
 }
 
 pub fn core_specs(cfg: &ModelConfig) -> Result<Vec<TensorSpec>> {
@@ -91,6 +108,11 @@ pub fn core_specs(cfg: &ModelConfig) -> Result<Vec<TensorSpec>> {
 
 impl PolicyCore {
     pub fn load(ctx: &GpuContext, loader: &Loader, cfg: &ModelConfig, media: &GpuTensor) -> Result<Self> {
+        Self::load_with(ctx, loader, cfg, media, false)
+    }
+
+    pub fn load_with(ctx: &GpuContext, loader: &Loader, cfg: &ModelConfig, media: &GpuTensor, timestamps: bool) -> Result<Self> {
+        let builder = |ctx| if timestamps { PlanBuilder::new(ctx) } else { PlanBuilder::new(ctx).without_timestamps() };
         let (Some(dc), Some(pc)) = (&cfg.decoder, &cfg.policy) else {
             return Err(Error::Config("the configuration lacks the decoder or policy section".into()));
         };
@@ -98,7 +120,7 @@ impl PolicyCore {
         let head = PolicyHead::load(ctx, loader, pc, dc.d_model)?;
         let mut decoder_plans = Vec::with_capacity(MAX_TOKENS);
         for t in 1..=MAX_TOKENS {
-            let mut plan = PlanBuilder::new(ctx).without_timestamps();
+            let mut plan = builder(ctx);
             plan.stage("decoder");
             decoder.record(&mut plan, t, media)?;
             plan.stage("head");
@@ -107,13 +129,20 @@ impl PolicyCore {
         }
         let mut head_plans = Vec::with_capacity(pc.window + 1);
         for (n, shift) in (1..=pc.window).map(|n| (n, false)).chain(std::iter::once((pc.window, true))) {
-            let mut plan = PlanBuilder::new(ctx).without_timestamps();
-            plan.stage("head");
+            let mut plan = builder(ctx);
+            plan.stage("lstm");
             head.record_step(&mut plan, n, shift)?;
             head_plans.push(plan.finish()?);
         }
         let readback = Readback::new(ctx, "policy.readback", 32)?;
-        Ok(Self { decoder, head, decoder_plans, head_plans, readback, steps: 0, embed: Vec::new(), grip: Vec::new(), out: [0.0; 8] })
+        Ok(Self { decoder, head, decoder_plans, head_plans, readback, steps: 0, embed: Vec::new(), grip: Vec::new(), out: [0.0; 8], last: (0, 0) })
+    }
+
+    /// GPU ms per stage of the last step (plans built with timestamps).
+    pub fn stage_gpu_ms(&self, ctx: &GpuContext) -> Result<Vec<(String, f64)>> {
+        let mut v = self.decoder_plans[self.last.0].stage_gpu_ms(ctx)?.unwrap_or_default();
+        v.extend(self.head_plans[self.last.1].stage_gpu_ms(ctx)?.unwrap_or_default());
+        Ok(v)
     }
 
     pub fn reset(&mut self) {
@@ -142,7 +171,8 @@ impl PolicyCore {
         Ok((t - 1, head))
     }
 
-    fn encode(&self, enc: &mut wgpu::CommandEncoder, plans: (usize, usize)) {
+    fn encode(&mut self, enc: &mut wgpu::CommandEncoder, plans: (usize, usize)) {
+        self.last = plans;
         self.decoder_plans[plans.0].encode(enc);
         self.head_plans[plans.1].encode(enc);
         self.readback.copy_from(enc, &self.head.out.buffer, 0, 32);
@@ -184,6 +214,7 @@ pub struct Policy {
     normalized: Vec<f32>,
     /// Milliseconds the load took.
     pub load_ms: f64,
+    pub timings: StepTimings,
 }
 
 impl Policy {
@@ -219,8 +250,8 @@ impl Policy {
         let ctx = GpuContext::new(&options.gpu)?;
         let loader = Loader { ctx: &ctx, src };
         let media = MediaEncoder::load(&ctx, &loader, &cfg)?;
-        let core = PolicyCore::load(&ctx, &loader, &cfg, &media.media)?;
-        let mut plan = PlanBuilder::new(&ctx).without_timestamps();
+        let core = PolicyCore::load_with(&ctx, &loader, &cfg, &media.media, options.timestamps)?;
+        let mut plan = if options.timestamps { PlanBuilder::new(&ctx) } else { PlanBuilder::new(&ctx).without_timestamps() };
         media.record(&mut plan)?;
         let media_plan = plan.finish()?;
         let vc = &cfg.vision;
@@ -228,7 +259,7 @@ impl Policy {
         let normalized = vec![0f32; 2 * 3 * vc.image_size * vc.image_size];
         ctx.wait(None)?;
         let load_ms = start.elapsed().as_secs_f64() * 1e3;
-        Ok(Self { ctx, cfg, media, core, media_plan, tokenizer, pre, normalized, load_ms })
+        Ok(Self { ctx, cfg, media, core, media_plan, tokenizer, pre, normalized, load_ms, timings: StepTimings::default() })
     }
 
     /// Start a new subtask: clears the LSTM history.
@@ -246,6 +277,14 @@ impl Policy {
         Ok(self.tokenizer.encode(instruction)?.ids)
     }
 
+    /// GPU ms per stage of the last step (vit, uvformer, gripper, decoder, head, lstm), when
+    /// loaded with `timestamps`.
+    pub fn stage_gpu_ms(&self) -> Result<Vec<(String, f64)>> {
+        let mut v = self.media_plan.stage_gpu_ms(&self.ctx)?.unwrap_or_default();
+        v.extend(self.core.stage_gpu_ms(&self.ctx)?);
+        Ok(v)
+    }
+
     pub fn step(&mut self, obs: &Observation) -> Result<Action> {
         let start = Instant::now();
         let mut warnings = Vec::new();
@@ -254,22 +293,29 @@ impl Policy {
             cam.validate(name)?;
             cam.check_image(name, img.width, img.height)?;
         }
+        let t0 = Instant::now();
         let enc = self.tokenizer.encode(obs.instruction)?;
         if let Some(n) = enc.truncated_from {
             warnings.push(format!("the instruction's prompt has {n} tokens; truncated to {MAX_TOKENS} as the authors do"));
         }
+        let plans = self.core.prepare(&self.ctx, &enc.ids, obs.robot_obs)?;
+        let t1 = Instant::now();
         let plane = self.normalized.len() / 2;
         let (a, b) = self.normalized.split_at_mut(plane);
         self.pre.process(0, "static camera image", &obs.rgb_static, a)?;
         self.pre.process(1, "gripper camera image", &obs.rgb_gripper, b)?;
-        let plans = self.core.prepare(&self.ctx, &enc.ids, obs.robot_obs)?;
         self.ctx.write(&self.media.vit.images, &self.normalized)?;
+        let t2 = Instant::now();
         warnings.extend(self.media.set_cameras(&self.ctx, [obs.calib_static, obs.calib_gripper])?);
+        let t3 = Instant::now();
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
         self.media_plan.encode(&mut encoder);
         self.core.encode(&mut encoder, plans);
         self.ctx.queue.submit([encoder.finish()]);
         let (gripper, arm, gripper_prob) = self.core.finish(&self.ctx)?;
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        let t4 = Instant::now();
+        self.timings = StepTimings { text_ms: ms(t0, t1), preprocess_ms: ms(t1, t2), cameras_ms: ms(t2, t3), gpu_ms: ms(t3, t4) };
         Ok(Action { arm, gripper, gripper_prob, warnings, latency_ms: start.elapsed().as_secs_f64() * 1e3 })
     }
 }
