@@ -5,6 +5,11 @@
 //! host wrapper per kernel (`shaders/*.wgsl`); [`model`] has one file per model stage;
 //! [`weights`] loads safetensors by the authors' tensor names; [`preprocess`] is the
 //! Pillow-exact image resize.
+// The README's example is compiled as a doctest, so it cannot drift from the API.
+#[doc = include_str!("../README.md")]
+#[cfg(doctest)]
+pub struct ReadmeDoctests;
+
 pub mod error;
 pub mod gpu;
 pub mod ops;
