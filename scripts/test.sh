@@ -29,5 +29,5 @@ fi
 
 cargo build --release --locked
 ./target/release/robouniview info
-./target/release/robouniview verify tests/fixtures/*.safetensors
+./target/release/robouniview verify --weights tests/fixtures/policy_tiny.safetensors tests/fixtures/*.safetensors
 cargo test --release --locked

@@ -170,7 +170,7 @@ pub fn bench_model(ctx: &GpuContext, model: &ModelChoice, stages: &[String], ste
         }
     };
     let vc = cfg.vision.clone();
-    let loader = Loader { ctx, src };
+    let loader = Loader::new(ctx, src);
     // With the UVFormer and gripper branch configured, the vision half is benchmarked whole.
     let mut media = None;
     let mut _vit_only = None;

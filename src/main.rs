@@ -237,7 +237,11 @@ fn run_episode(weights: &str, tokenizer: Option<&str>, episode: &str, device: &D
             "latency_ms": a.latency_ms,
             "warnings": a.warnings,
         });
-        println!("{line}");
+        // A closed pipe (`| head`) ends the replay quietly instead of panicking.
+        use std::io::Write;
+        if writeln!(std::io::stdout(), "{line}").is_err() {
+            break;
+        }
     }
     Ok(())
 }

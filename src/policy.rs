@@ -214,6 +214,8 @@ pub struct Policy {
     normalized: Vec<f32>,
     /// Milliseconds the load took.
     pub load_ms: f64,
+    /// What the load noticed but did not fail on (unused tensors).
+    pub load_warnings: Vec<String>,
     pub timings: StepTimings,
 }
 
@@ -248,7 +250,8 @@ impl Policy {
         specs.extend(core_specs(&cfg)?);
         src.validate(&specs)?;
         let ctx = GpuContext::new(&options.gpu)?;
-        let loader = Loader { ctx: &ctx, src };
+        let load_warnings: Vec<String> = src.extra(&specs).into_iter().map(|n| format!("weight file has an unused tensor `{n}`")).collect();
+        let loader = Loader::with_progress(&ctx, src, &specs);
         let media = MediaEncoder::load(&ctx, &loader, &cfg)?;
         let core = PolicyCore::load_with(&ctx, &loader, &cfg, &media.media, options.timestamps)?;
         let mut plan = if options.timestamps { PlanBuilder::new(&ctx) } else { PlanBuilder::new(&ctx).without_timestamps() };
@@ -259,7 +262,7 @@ impl Policy {
         let normalized = vec![0f32; 2 * 3 * vc.image_size * vc.image_size];
         ctx.wait(None)?;
         let load_ms = start.elapsed().as_secs_f64() * 1e3;
-        Ok(Self { ctx, cfg, media, core, media_plan, tokenizer, pre, normalized, load_ms, timings: StepTimings::default() })
+        Ok(Self { ctx, cfg, media, core, media_plan, tokenizer, pre, normalized, load_ms, load_warnings, timings: StepTimings::default() })
     }
 
     /// Start a new subtask: clears the LSTM history.

@@ -122,7 +122,7 @@ pub fn verify_vision(ctx: &GpuContext, f: &SafetensorsFile) -> Result<(Vec<Stage
 
     let specs = crate::model::vit::tensor_specs(vc);
     f.validate(&specs)?;
-    let loader = Loader { ctx, src: f };
+    let loader = Loader::new(ctx, f);
     let vit = Vit::load(ctx, &loader, vc, 2)?;
     ctx.write(&vit.images, &normalized)?;
 

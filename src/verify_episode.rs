@@ -111,7 +111,7 @@ pub fn verify_decoder(ctx: &GpuContext, f: &SafetensorsFile) -> Result<Vec<Stage
     let mut worst = Worst::default();
     let n = steps(f)?;
     let mut tok = tokenizer_of(f)?;
-    let loader = Loader { ctx, src: f };
+    let loader = Loader::new(ctx, f);
     let media = ctx.tensor("media", &[media_rows, cfg.vision.width])?;
     let mut core = PolicyCore::load(ctx, &loader, &cfg, &media)?;
     for s in 0..n {

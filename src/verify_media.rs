@@ -81,7 +81,7 @@ pub fn verify_media(ctx: &GpuContext, f: &SafetensorsFile, vit: &Vit) -> Result<
     specs.extend(petr::tensor_specs(pc, vit.cfg.width));
     specs.extend(crate::model::perceiver::tensor_specs(rc, vit.cfg.width));
     f.validate(&specs)?;
-    let loader = Loader { ctx, src: f };
+    let loader = Loader::new(ctx, f);
     let (d, g) = (vit.cfg.width, vit.cfg.grid());
     let t = vit.cfg.tokens();
     let uv = UvFormer::load(ctx, &loader, uc, d, g)?;

@@ -47,6 +47,16 @@ pub trait WeightSource {
     fn load(&self, spec: &TensorSpec) -> Result<Vec<f32>>;
     /// Check every spec at once, before any upload.
     fn validate(&self, specs: &[TensorSpec]) -> Result<()>;
+    /// The tensor has been uploaded: its host copy may be dropped (memory-mapped pages).
+    fn release(&self, _spec: &TensorSpec) {}
+    /// Tensor names the source holds that no spec asked for (a file: candidates for a warning).
+    fn extra(&self, _specs: &[TensorSpec]) -> Vec<String> {
+        Vec::new()
+    }
+    /// Total bytes of the specs' tensors as stored (for progress reports).
+    fn bytes(&self, specs: &[TensorSpec]) -> u64 {
+        specs.iter().map(|s| s.shape.iter().product::<usize>() as u64 * 4).sum()
+    }
 }
 
 /// A memory-mapped `.safetensors` file.
@@ -161,9 +171,51 @@ impl SafetensorsFile {
     }
 }
 
+/// Tensors a checkpoint carries that inference never reads (SPEC §2, §4, §10): not warned about.
+pub fn known_unused(name: &str) -> bool {
+    const UNUSED_SUFFIXES: &[&str] = &[".norm1.weight", ".norm1.bias", ".norm3.weight", ".norm3.bias", ".linear1.weight", ".linear1.bias", ".linear2.weight", ".linear2.bias"];
+    name.starts_with("vision_encoder.visual.ln_post.")
+        || name == "vision_encoder.visual.proj"
+        || (name.starts_with("vision_encoder.") && !name.starts_with("vision_encoder.visual."))
+        || name.starts_with("uvformer.cam_level_embed")
+        || name.starts_with("uvformer.feat_level_embed")
+        || name.starts_with("uvformer.level_embed")
+        || (name.starts_with("uvformer.") && UNUSED_SUFFIXES.iter().any(|s| name.ends_with(s)))
+        || name.starts_with("lang_encoder.transformer.ln_f.")
+        || name.starts_with("lang_encoder.transformer.norm_f.")
+}
+
 impl WeightSource for SafetensorsFile {
     fn describe(&self) -> String {
         self.path.clone()
+    }
+
+    fn release(&self, spec: &TensorSpec) {
+        #[cfg(unix)]
+        if let Some(info) = self.meta.info(&spec.name) {
+            let page = 4096;
+            let start = (self.data_start + info.data_offsets.0).next_multiple_of(page);
+            let end = (self.data_start + info.data_offsets.1) / page * page;
+            if end > start {
+                // SAFETY: a read-only, file-backed mapping: dropped pages are re-read from the
+                // file if touched again, so no data is lost.
+                let _ = unsafe { self.mmap.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, start, end - start) };
+            }
+        }
+        #[cfg(not(unix))]
+        let _ = spec;
+    }
+
+    fn extra(&self, specs: &[TensorSpec]) -> Vec<String> {
+        let wanted: std::collections::HashSet<&str> = specs.iter().map(|s| s.name.as_str()).collect();
+        self.names()
+            .into_iter()
+            .filter(|n| !wanted.contains(n.as_str()) && !known_unused(n) && !n.starts_with("input.") && !n.starts_with("expected.") && !n.starts_with("resize."))
+            .collect()
+    }
+
+    fn bytes(&self, specs: &[TensorSpec]) -> u64 {
+        specs.iter().filter_map(|s| self.meta.info(&s.name)).map(|i| (i.data_offsets.1 - i.data_offsets.0) as u64).sum()
     }
 
     fn load(&self, spec: &TensorSpec) -> Result<Vec<f32>> {

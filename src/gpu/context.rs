@@ -84,7 +84,12 @@ pub struct GpuContext {
     bytes_allocated: AtomicU64,
     lost: Arc<Mutex<Option<String>>>,
     dummy: wgpu::Buffer,
+    staged: AtomicU64,
 }
+
+/// Queued uploads are flushed past this many bytes, so loading a multi-GB model does not hold
+/// a second copy of it in wgpu's staging memory.
+const FLUSH_BYTES: u64 = 256 << 20;
 
 /// Rank adapters for `auto`: discrete GPU, integrated GPU, others, then the CPU adapter.
 fn rank(t: wgpu::DeviceType) -> u32 {
@@ -204,6 +209,7 @@ impl GpuContext {
             mapped_at_creation: false,
         });
         Ok(Self {
+            staged: AtomicU64::new(0),
             dummy,
             instance,
             adapter,
@@ -239,6 +245,16 @@ impl GpuContext {
             Some(m) => Err(Error::DeviceLost(m)),
             None => Ok(()),
         }
+    }
+
+    /// Account for `bytes` queued by `write_buffer`; flush the queue past [`FLUSH_BYTES`].
+    pub(crate) fn note_upload(&self, bytes: u64) -> Result<()> {
+        if self.staged.fetch_add(bytes, Ordering::Relaxed) + bytes >= FLUSH_BYTES {
+            self.staged.store(0, Ordering::Relaxed);
+            let idx = self.queue.submit(std::iter::empty());
+            self.wait(Some(idx))?;
+        }
+        Ok(())
     }
 
     /// Number of GPU buffers this context has created (for leak checks).

@@ -67,6 +67,7 @@ impl GpuContext {
         }
         if !data.is_empty() {
             self.queue.write_buffer(&t.buffer, 0, bytemuck::cast_slice(data));
+            self.note_upload(data.len() as u64 * 4)?;
         }
         Ok(())
     }

@@ -30,12 +30,59 @@ pub fn transpose(v: &[f32], rows: usize, cols: usize) -> Vec<f32> {
 pub struct Loader<'a> {
     pub ctx: &'a GpuContext,
     pub src: &'a dyn WeightSource,
+    progress: Option<Progress>,
+}
+
+/// A one-line progress report on stderr while a large file loads (terminals only).
+struct Progress {
+    total: u64,
+    done: std::cell::Cell<u64>,
+    shown: std::cell::Cell<u64>,
+}
+
+impl Progress {
+    fn add(&self, bytes: u64) {
+        let done = self.done.get() + bytes;
+        self.done.set(done);
+        let pct = done * 100 / self.total.max(1);
+        if pct != self.shown.get() {
+            self.shown.set(pct);
+            eprint!("\rloading weights: {pct:>3}% ({:.2} / {:.2} GB)", done as f64 / 1e9, self.total as f64 / 1e9);
+            if pct >= 100 {
+                eprintln!();
+            }
+        }
+    }
+}
+
+impl<'a> Loader<'a> {
+    pub fn new(ctx: &'a GpuContext, src: &'a dyn WeightSource) -> Self {
+        Self { ctx, src, progress: None }
+    }
+
+    /// Report progress on stderr when it is a terminal and the model is large (over 256 MB).
+    pub fn with_progress(ctx: &'a GpuContext, src: &'a dyn WeightSource, specs: &[TensorSpec]) -> Self {
+        use std::io::IsTerminal;
+        let total = src.bytes(specs);
+        let progress = (std::io::stderr().is_terminal() && total > 256 << 20)
+            .then(|| Progress { total, done: std::cell::Cell::new(0), shown: std::cell::Cell::new(u64::MAX) });
+        Self { ctx, src, progress }
+    }
+
+    fn uploaded(&self, spec: &TensorSpec) {
+        if let Some(p) = &self.progress {
+            p.add(self.src.bytes(std::slice::from_ref(spec)));
+        }
+        self.src.release(spec);
+    }
 }
 
 impl Loader<'_> {
     pub fn tensor(&self, spec: &TensorSpec) -> Result<GpuTensor> {
         let v = self.src.load(spec)?;
-        self.ctx.upload(&spec.name, &spec.shape, &v)
+        let t = self.ctx.upload(&spec.name, &spec.shape, &v)?;
+        self.uploaded(spec);
+        Ok(t)
     }
 
     /// An nn.Linear (weight [N, K], or any [N, ...] flattened to K), stored transposed [K, N].
@@ -52,6 +99,8 @@ impl Loader<'_> {
             v.iter_mut().for_each(|x| *x *= scale);
         }
         let w_t = self.ctx.upload(&w.name, &[k, n], &transpose(&v, n, k))?;
+        drop(v);
+        self.uploaded(w);
         let bias = match b {
             Some(b) => Some(self.tensor(b)?),
             None => None,

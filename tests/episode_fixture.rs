@@ -1,0 +1,29 @@
+//! The first end-to-end check: a recorded 20-step episode (moving gripper camera, two subtasks,
+//! a truncated instruction) replayed through `Policy` loaded from the tiny weight file, against
+//! the PyTorch reference (`reference/make_policy_fixture.py`): token ids and gripper decisions
+//! identical at every step, actions and intermediate features at relative error <= 1e-4.
+use robouniview::policy::PolicyOptions;
+use robouniview::verify_episode::verify_policy_episode;
+
+#[test]
+fn episode_matches_pytorch_end_to_end() {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures");
+    let reports = verify_policy_episode(&format!("{dir}/policy_tiny.safetensors"), None, &format!("{dir}/episode_tiny.safetensors"), &PolicyOptions::default())
+        .expect("episode replays");
+    let stages: Vec<String> = reports.iter().map(|r| r.stage.split(' ').next().unwrap_or("").to_string()).collect();
+    for want in ["media", "token_ids", "pooled", "feature", "lstm_out", "action.arm", "action.gripper", "gripper_prob"] {
+        assert!(stages.iter().any(|s| s == want), "stage {want} not checked; checked {stages:?}");
+    }
+    for r in &reports {
+        println!("{}", r.line());
+        assert!(r.pass, "{}", r.line());
+    }
+}
+
+#[test]
+fn tokenizer_file_and_embedded_tokenizer_agree() {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures");
+    let tok = concat!(env!("CARGO_MANIFEST_DIR"), "/weights/tokenizer_tiny.json");
+    let reports = verify_policy_episode(&format!("{dir}/policy_tiny.safetensors"), Some(tok), &format!("{dir}/episode_tiny.safetensors"), &PolicyOptions::default()).unwrap();
+    assert!(reports.iter().all(|r| r.pass));
+}
