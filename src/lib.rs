@@ -26,3 +26,4 @@ pub mod verify_media;
 pub mod policy;
 pub mod verify_episode;
 pub mod episode;
+pub mod soak;

@@ -65,6 +65,19 @@ enum Cmd {
         #[command(flatten)]
         device: DeviceArgs,
     },
+    /// Many control steps on the tiny model (or a weight file), reporting resident memory and
+    /// GPU buffers every `--every` steps; fails if either grows after the first sample.
+    Soak {
+        #[arg(long, default_value_t = 10000)]
+        steps: usize,
+        #[arg(long, default_value_t = 1000)]
+        every: usize,
+        /// A weight file instead of the tiny synthetic model.
+        #[arg(long)]
+        weights: Option<String>,
+        #[command(flatten)]
+        device: DeviceArgs,
+    },
     /// Replay a recorded episode through the policy: one JSON line per step.
     Run {
         #[arg(long)]
@@ -246,11 +259,41 @@ fn run_episode(weights: &str, tokenizer: Option<&str>, episode: &str, device: &D
     Ok(())
 }
 
+fn soak(steps: usize, every: usize, weights: Option<&str>, device: &DeviceArgs) -> Result<bool> {
+    use robouniview::soak;
+    let gpu = device.options()?;
+    let mut policy = match weights {
+        Some(w) => robouniview::policy::Policy::load(w, None, &PolicyOptions { gpu, ..Default::default() })?,
+        None => soak::tiny_policy(&gpu)?,
+    };
+    println!("adapter: {}; {steps} steps, a reset every 50", policy.ctx.describe());
+    let t = std::time::Instant::now();
+    let samples = soak::soak(&mut policy, steps, every, 50, |s| {
+        println!("step {:>7}  rss {:>8.1} MB  gpu buffers {}", s.step, s.rss_bytes as f64 / 1e6, s.gpu_buffers);
+    })?;
+    let (Some(first), Some(last)) = (samples.first(), samples.last()) else { return Ok(true) };
+    let growth = last.rss_bytes as f64 - first.rss_bytes as f64;
+    // Allocator noise of a few MB is not growth; a leak of even 1 KB per step over 10,000 steps is.
+    let ok = last.gpu_buffers == first.gpu_buffers && growth < 8e6;
+    println!(
+        "{:.1} ms per step; rss {:+.1} MB from step {} to {}, gpu buffers {} -> {}: {}",
+        t.elapsed().as_secs_f64() * 1e3 / steps.max(1) as f64,
+        growth / 1e6,
+        first.step,
+        last.step,
+        first.gpu_buffers,
+        last.gpu_buffers,
+        if ok { "no growth" } else { "GROWTH" }
+    );
+    Ok(ok)
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.cmd {
         Cmd::Info { device } => info(device).map(|_| true),
         Cmd::Verify { fixtures, weights, tokenizer, device } => verify(fixtures, weights.as_deref(), tokenizer.as_deref(), device),
+        Cmd::Soak { steps, every, weights, device } => soak(*steps, *every, weights.as_deref(), device),
         Cmd::Run { weights, tokenizer, episode, device } => run_episode(weights, tokenizer.as_deref(), episode, device).map(|_| true),
         Cmd::Bench { model, stage, steps, warmup, matmul, seed, json, profile, device } => {
             run_bench(model, stage, *steps, *warmup, matmul.as_deref(), *seed, *json, *profile, device).map(|_| true)
