@@ -39,6 +39,9 @@ pub struct BenchReport {
     pub matmul: Option<(String, f64, f64)>, // (shape, median ms, GFLOP/s)
     /// `--profile`: GPU ms per stage/kernel, one value per timed step.
     pub profile: Vec<(String, Vec<f64>)>,
+    /// Bytes of the model's weights as f32, and the process's peak resident memory.
+    pub weight_bytes: u64,
+    pub peak_rss_bytes: u64,
 }
 
 /// Median and 90th percentile (nearest rank).
@@ -78,6 +81,8 @@ fn report_base(ctx: &GpuContext, model: &str) -> BenchReport {
         stages: Vec::new(),
         matmul: None,
         profile: Vec::new(),
+        weight_bytes: 0,
+        peak_rss_bytes: 0,
     }
 }
 
@@ -304,6 +309,10 @@ impl BenchReport {
         if let Some((shape, _, _)) = &self.matmul {
             j["matmul"] = serde_json::json!(shape);
         }
+        if self.weight_bytes > 0 {
+            j["weight_mb"] = serde_json::json!(self.weight_bytes as f64 / 1e6);
+            j["peak_rss_mb"] = serde_json::json!(self.peak_rss_bytes as f64 / 1e6);
+        }
         if !self.profile.is_empty() {
             let mut p = serde_json::Map::new();
             for (n, v) in &self.profile {
@@ -318,6 +327,14 @@ impl BenchReport {
         let mut s = format!("adapter: {} ({}, {}), kernels: {}\nmodel: {}\n", self.adapter, self.backend, self.device_type, self.kernels, self.model);
         if self.load_ms > 0.0 {
             s.push_str(&format!("load: {:.0} ms\n", self.load_ms));
+        }
+        if self.weight_bytes > 0 {
+            s.push_str(&format!(
+                "weights {:.1} MB (f32), peak resident memory {:.1} MB ({:.2}x)\n",
+                self.weight_bytes as f64 / 1e6,
+                self.peak_rss_bytes as f64 / 1e6,
+                self.peak_rss_bytes as f64 / self.weight_bytes.max(1) as f64
+            ));
         }
         s.push_str(&format!("{} timed steps\n{:<12} {:>12} {:>12} {:>14}\n", self.steps, "stage", "median ms", "p90 ms", "gpu median ms"));
         for t in &self.stages {
@@ -407,5 +424,7 @@ pub fn bench_policy(gpu: &crate::gpu::GpuOptions, model: &ModelChoice, steps: us
     }
     let (median, p90) = percentiles(&wall);
     report.stages.push(StageTiming { name: "step".into(), median_ms: median, p90_ms: p90, gpu_median_ms: None });
+    report.weight_bytes = crate::verify::all_specs(&policy.cfg)?.iter().map(|s| s.shape.iter().product::<usize>() as u64 * 4).sum();
+    report.peak_rss_bytes = crate::soak::peak_rss_bytes().unwrap_or(0);
     Ok(report)
 }
