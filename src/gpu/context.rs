@@ -330,9 +330,9 @@ impl GpuContext {
 
     /// Block until all submitted work is done.
     pub fn wait(&self, submission: Option<wgpu::SubmissionIndex>) -> Result<()> {
-        self.device
-            .poll(wgpu::PollType::Wait { submission_index: submission, timeout: None })
-            .map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))?;
-        self.check_lost()
+        let polled = self.device.poll(wgpu::PollType::Wait { submission_index: submission, timeout: None });
+        // A lost device also fails the poll: report it as lost, which the caller can act on.
+        self.check_lost()?;
+        polled.map(|_| ()).map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))
     }
 }
