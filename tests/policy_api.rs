@@ -132,3 +132,14 @@ fn steady_loop_allocates_nothing_and_is_deterministic() {
     // After reset (step 15) the first output repeats step 0's.
     assert_eq!(a[15], a[0]);
 }
+
+#[test]
+fn lost_device_is_an_error_not_a_panic() {
+    let mut p = policy(4);
+    let i = inputs();
+    p.step(&observe(&i, "open the drawer")).unwrap();
+    p.ctx.device.destroy();
+    let err = p.step(&observe(&i, "open the drawer")).unwrap_err();
+    assert!(matches!(err, robouniview::Error::DeviceLost(_)), "{err}");
+    assert!(err.to_string().contains("load it again"), "{err}");
+}
