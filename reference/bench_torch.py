@@ -54,8 +54,20 @@ tiny configuration of docs/weights.md. ``--check-episode`` (tiny only) loads the
 With ``--json`` one JSON object is printed (progress goes to stderr):
 ``{"framework": "pytorch", "torch": ..., "threads": n, "device": "cpu", "model": "paper",
    "stages": {"vit": {"median_ms": .., "p90_ms": .., "steps": n}, ...}, "gflops": float or null,
-   "peak_rss_mb": ..}`` plus ``build_s``, ``wall_s``, ``prompt_tokens``, ``history`` and
-``notes``; ``"matmul": {"shape": [M, K, N], "median_ms": ..}`` when --matmul is given.
+   "peak_rss_mb": ..}`` plus ``build_s``, ``wall_s``, ``load_average`` (1-minute, at start and
+end: other processes skew the timings), ``prompt_tokens``, ``history`` and ``notes``;
+``"matmul": {"shape": [M, K, N], "median_ms": ..}`` when --matmul is given.
+
+Where the computation differs from the engine's (same results, other work):
+* ``uvformer`` runs the authors' modules: ``value_proj`` over the value sequence repeated once
+  per z anchor (2560 rows; the engine projects the 512 distinct rows once) and the pure-PyTorch
+  ``ms_deform_attn_core_pytorch`` (one ``grid_sample`` per level and head batch, stack, cat)
+  in place of the CUDA op.
+* The engine gathers the prompt embeddings and the gripper-state embedding on the host (its
+  ``text`` part); here ``wte`` is in ``decoder`` and the embedding in ``head``. There is no
+  tokenizer in the step: it takes token ids.
+* The engine's own ``bench`` does not reset the policy and starts with an empty history, so its
+  ``lstm`` reaches the steady state only after 12 steps (warm-up included).
 """
 
 import argparse
@@ -549,6 +561,7 @@ def main(argv=None):
         ap.error("--steps must be >= 1 and --warmup >= 0")
 
     t_start = time.perf_counter()
+    load_start = os.getloadavg()[0]  # other processes on the machine skew CPU timings
     # Pillow's arrays are read-only; make_fixtures.normalize only reads them.
     warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
     if args.threads is not None:
@@ -587,7 +600,7 @@ def main(argv=None):
 
     if stages:
         log(f"model {args.model}: {json.dumps({k: v for k, v in CONFIGS[args.model].items()})}")
-        log(f"torch {torch.__version__}, {result['threads']} threads, load average {os.getloadavg()[0]:.2f}; "
+        log(f"torch {torch.__version__}, {result['threads']} threads, load average {load_start:.2f}; "
             f"--steps {args.steps} --warmup {args.warmup}")
         for n_ in NOTES:
             log(f"  note: {n_}")
@@ -600,7 +613,9 @@ def main(argv=None):
 
     result["peak_rss_mb"] = peak_rss_mb()
     result["wall_s"] = time.perf_counter() - t_start
-    log(f"peak RSS {result['peak_rss_mb']:.0f} MB, wall {result['wall_s']:.1f} s")
+    result["load_average"] = [load_start, os.getloadavg()[0]]  # 1-minute, at start and end
+    log(f"peak RSS {result['peak_rss_mb']:.0f} MB, wall {result['wall_s']:.1f} s, "
+        f"1-min load average {load_start:.2f} at start, {result['load_average'][1]:.2f} at end")
     if args.json:
         print(json.dumps(result))
     return 0

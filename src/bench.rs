@@ -393,6 +393,11 @@ pub fn bench_policy(gpu: &crate::gpu::GpuOptions, model: &ModelChoice, steps: us
             robot_obs: &robot_obs,
             instruction: "push the pink block to the left",
         };
+        if step + 1 == warmup.max(1) {
+            // Time the steady state: the LSTM re-run over a full 12-step history, as every step
+            // past the 12th of a subtask does (the PyTorch benchmark does the same).
+            policy.assume_full_history();
+        }
         let action = policy.step(&obs)?;
         if step < warmup {
             continue;

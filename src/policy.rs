@@ -149,6 +149,12 @@ impl PolicyCore {
         self.steps = 0;
     }
 
+    /// Benchmarks: from now on run as if the history were full (the LSTM over `window`
+    /// features, the steady state of a long subtask), whatever the history holds.
+    pub fn assume_full_history(&mut self) {
+        self.steps = self.steps.max(self.head.cfg.window);
+    }
+
     /// Upload the prompt and robot state; returns the plans to run this step.
     fn prepare(&mut self, ctx: &GpuContext, ids: &[u32], robot_obs: &[f32]) -> Result<(usize, usize)> {
         if robot_obs.len() != ROBOT_OBS_LEN {
@@ -268,6 +274,12 @@ impl Policy {
     /// Start a new subtask: clears the LSTM history.
     pub fn reset(&mut self) {
         self.core.reset();
+    }
+
+    /// Benchmarks only: time the steady state (LSTM over a full history) without running
+    /// `window` steps first.
+    pub fn assume_full_history(&mut self) {
+        self.core.assume_full_history();
     }
 
     /// Steps since the last reset.
