@@ -62,6 +62,9 @@ enum Cmd {
         /// tokenizer.json for episode files (default: the one in the weight file's metadata).
         #[arg(long)]
         tokenizer: Option<String>,
+        /// Relative tolerance of float stages instead of 1e-4 (f16 weights: 5e-2, see README).
+        #[arg(long)]
+        rel_tol: Option<f64>,
         #[command(flatten)]
         device: DeviceArgs,
     },
@@ -161,7 +164,7 @@ fn verify_one(ctx: &GpuContext, path: &str, weights: Option<&str>, tokenizer: Op
     }
 }
 
-fn verify(fixtures: &[String], weights: Option<&str>, tokenizer: Option<&str>, device: &DeviceArgs) -> Result<bool> {
+fn verify(fixtures: &[String], weights: Option<&str>, tokenizer: Option<&str>, rel_tol: Option<f64>, device: &DeviceArgs) -> Result<bool> {
     let ctx = GpuContext::new(&device.options()?)?;
     println!("adapter: {}", ctx.describe());
     let mut all_pass = true;
@@ -169,6 +172,7 @@ fn verify(fixtures: &[String], weights: Option<&str>, tokenizer: Option<&str>, d
         println!("{f}:");
         match verify_one(&ctx, f, weights, tokenizer, device) {
             Ok(reports) => {
+                let reports: Vec<_> = reports.into_iter().map(|r| match rel_tol { Some(t) => r.with_tolerance(t), None => r }).collect();
                 for r in &reports {
                     println!("  {}", r.line());
                     all_pass &= r.pass;
@@ -292,7 +296,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.cmd {
         Cmd::Info { device } => info(device).map(|_| true),
-        Cmd::Verify { fixtures, weights, tokenizer, device } => verify(fixtures, weights.as_deref(), tokenizer.as_deref(), device),
+        Cmd::Verify { fixtures, weights, tokenizer, rel_tol, device } => verify(fixtures, weights.as_deref(), tokenizer.as_deref(), *rel_tol, device),
         Cmd::Soak { steps, every, weights, device } => soak(*steps, *every, weights.as_deref(), device),
         Cmd::Run { weights, tokenizer, episode, device } => run_episode(weights, tokenizer.as_deref(), episode, device).map(|_| true),
         Cmd::Bench { model, stage, steps, warmup, matmul, seed, json, profile, device } => {

@@ -35,12 +35,21 @@ impl StageReport {
         let max_abs = got.iter().zip(want).map(|(a, b)| a.abs_diff(*b) as f64).fold(0.0, f64::max);
         Self { stage: stage.into(), max_abs, rel: max_abs / 255.0, mismatches: Some(n), tol: 0.0, pass: n == 0 }
     }
+    /// Re-judge a float stage against another relative tolerance (f16 weights).
+    pub fn with_tolerance(mut self, tol: f64) -> Self {
+        if self.mismatches.is_none() {
+            self.tol = tol;
+            self.pass = self.rel <= tol;
+        }
+        self
+    }
+
     pub fn line(&self) -> String {
         let status = if self.pass { "ok  " } else { "FAIL" };
         match self.mismatches {
             Some(n) => format!("{status} {:<22} mismatches {n:>11}   max abs {:>10.3e}   tolerance: exact", self.stage, self.max_abs),
             None => format!(
-                "{status} {:<22} max abs {:>10.3e}   rel {:>10.3e}   tolerance: rel <= {:.0e}",
+                "{status} {:<22} max abs {:>10.3e}   rel {:>10.3e}   tolerance: rel <= {:.1e}",
                 self.stage, self.max_abs, self.rel, self.tol
             ),
         }

@@ -27,3 +27,31 @@ fn tokenizer_file_and_embedded_tokenizer_agree() {
     let reports = verify_policy_episode(&format!("{dir}/policy_tiny.safetensors"), Some(tok), &format!("{dir}/episode_tiny.safetensors"), &PolicyOptions::default()).unwrap();
     assert!(reports.iter().all(|r| r.pass));
 }
+
+#[test]
+fn converted_checkpoint_verifies_end_to_end() {
+    // Written by reference/convert_checkpoint.py from synthetic checkpoints in the authors'
+    // layout (reference/make_checkpoint_fixtures.py): must behave exactly like the original.
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures");
+    let reports = verify_policy_episode(&format!("{dir}/converted/policy_tiny_converted.safetensors"), None, &format!("{dir}/episode_tiny.safetensors"), &PolicyOptions::default()).unwrap();
+    for r in &reports {
+        assert!(r.pass, "{}", r.line());
+    }
+}
+
+/// f16 weights: token ids and every gripper decision identical; floats within 5e-2 relative.
+/// Half precision keeps 11 significant bits (rounding 2^-11 = 4.9e-4 per weight); through the
+/// 4-layer LSTM and its 12-step re-run that grows to the 2e-2 measured on `lstm_out`, so 5e-2
+/// passes f16 rounding and still fails a wrong tensor (errors of order 1).
+pub const F16_REL_TOL: f64 = 5e-2;
+
+#[test]
+fn f16_weights_verify_within_their_tolerance() {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures");
+    let reports = verify_policy_episode(&format!("{dir}/converted/policy_tiny_converted_f16.safetensors"), None, &format!("{dir}/episode_tiny.safetensors"), &PolicyOptions::default()).unwrap();
+    for r in reports {
+        let r = r.with_tolerance(F16_REL_TOL);
+        println!("{}", r.line());
+        assert!(r.pass, "{}", r.line());
+    }
+}
