@@ -1,31 +1,91 @@
-// y[m, n] = act(sum_k x[m, k] * w[k, n] + bias[n]) (+ y[m, n] when accumulating).
-// One invocation per output element: the slow, obviously-correct baseline the tiled kernels
-// are tested against, and the fallback for shapes nothing else takes.
+// y[m, n] = act(sum_k x[m, k] * w[k, n] + bias[n]) (+ y[m, n] when accumulating), for GPUs.
 // flags: bits 0-7 activation code, bit 8 has bias, bit 9 accumulate into y (fused residual).
+//
+// Classic shared-memory tiling: a 16x16 workgroup computes a 64x64 output tile, each invocation
+// 4 rows x 4 columns (one vec4 per row) in registers. K advances 16 at a time: the workgroup
+// stages a 64x16 block of x and a 16x64 block of w in workgroup memory (4 values per invocation
+// each), then every invocation runs 16 rank-1 updates out of it. Each staged value is read 64
+// times, so global memory traffic drops 64x against the naive kernel.
+//
+// Global loads are scalar and bounds-checked (zero outside the matrix), so any M, N, K and any
+// x/y offset and stride work. Invocation (tx, ty) owns rows ty + 16 i (i = 0..3) and columns
+// 4 tx .. 4 tx + 3: the x reads from workgroup memory are then broadcasts within a row of the
+// workgroup and the w reads are consecutive vec4s.
 struct Params {
     m: u32, n: u32, k: u32, flags: u32,
     x_offset: u32, ldx: u32, y_offset: u32, ldy: u32,
 }
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> w: array<f32>;      // [K, N] (transposed nn.Linear weight)
+@group(0) @binding(2) var<storage, read> w: array<f32>;      // [K, N]
 @group(0) @binding(3) var<storage, read> bias: array<f32>;   // [N], or a dummy
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let idx = gid.y * nwg.x * 64u + gid.x;
-    if (idx >= p.m * p.n) { return; }
-    let row = idx / p.n;
-    let col = idx % p.n;
-    var acc = 0.0;
-    let xb = p.x_offset + row * p.ldx;
-    for (var kk = 0u; kk < p.k; kk++) {
-        acc += x[xb + kk] * w[kk * p.n + col];
+const TM = 64u;   // tile rows
+const TN = 64u;   // tile columns
+const TK = 16u;   // k per stage
+
+var<workgroup> xs: array<array<f32, TK>, TM>;          // x block [row][k]
+var<workgroup> ws: array<array<vec4<f32>, 16>, TK>;    // w block [k][column / 4]
+
+@compute @workgroup_size(16, 16)
+fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
+    let tx = lid.x;
+    let ty = lid.y;
+    let t = ty * 16u + tx;              // 0..255
+    let row0 = wg.y * TM;
+    let col0 = wg.x * TN;
+
+    var acc: array<vec4<f32>, 4>;
+    for (var k0 = 0u; k0 < p.k; k0 += TK) {
+        // Stage x: 64 rows x 16 k, invocation t loads row t / 4, k (t % 4) * 4 .. + 3.
+        {
+            let r = t / 4u;
+            let kk = (t % 4u) * 4u;
+            let gr = row0 + r;
+            for (var i = 0u; i < 4u; i++) {
+                let gk = k0 + kk + i;
+                var v = 0.0;
+                if (gr < p.m && gk < p.k) { v = x[p.x_offset + gr * p.ldx + gk]; }
+                xs[r][kk + i] = v;
+            }
+        }
+        // Stage w: 16 k x 64 columns, invocation t loads k t / 16, columns (t % 16) * 4 .. + 3.
+        {
+            let kk = t / 16u;
+            let c4 = t % 16u;
+            let gk = k0 + kk;
+            var v = vec4<f32>();
+            for (var i = 0u; i < 4u; i++) {
+                let gc = col0 + c4 * 4u + i;
+                if (gk < p.k && gc < p.n) { v[i] = w[gk * p.n + gc]; }
+            }
+            ws[kk][c4] = v;
+        }
+        workgroupBarrier();
+        for (var kk = 0u; kk < TK; kk++) {
+            let b = ws[kk][tx];
+            acc[0] = fma(vec4(xs[ty][kk]), b, acc[0]);
+            acc[1] = fma(vec4(xs[ty + 16u][kk]), b, acc[1]);
+            acc[2] = fma(vec4(xs[ty + 32u][kk]), b, acc[2]);
+            acc[3] = fma(vec4(xs[ty + 48u][kk]), b, acc[3]);
+        }
+        workgroupBarrier();
     }
-    if ((p.flags & 0x100u) != 0u) { acc += bias[col]; }
-    var v = activate(acc, p.flags & 0xffu);
-    let yi = p.y_offset + row * p.ldy + col;
-    if ((p.flags & 0x200u) != 0u) { v += y[yi]; }
-    y[yi] = v;
+
+    let act = p.flags & 0xffu;
+    for (var i = 0u; i < 4u; i++) {
+        let row = row0 + ty + 16u * i;
+        if (row >= p.m) { continue; }
+        for (var j = 0u; j < 4u; j++) {
+            let col = col0 + tx * 4u + j;
+            if (col >= p.n) { continue; }
+            var v = acc[i][j];
+            if ((p.flags & 0x100u) != 0u) { v += bias[col]; }
+            v = activate(v, act);
+            let yi = p.y_offset + row * p.ldy + col;
+            if ((p.flags & 0x200u) != 0u) { v += y[yi]; }
+            y[yi] = v;
+        }
+    }
 }

@@ -105,6 +105,60 @@ fn matmul_strided_views() {
     }
 }
 
+/// Shapes the CPU register-tile kernel takes (N % 8 == 0): ragged M across its 32-row blocks and
+/// 8/16/24-row remainders, ragged K (tails of 1..7), M = 1, every activation, bias, accumulate.
+/// The GPU kernel gets the same shapes (ragged against its 64x64 tiles).
+#[test]
+fn matmul_tiled_ragged_shapes() {
+    let ctx = context();
+    let mut rng = Rng::new(7);
+    let shapes = [
+        (1, 1, 8), (1, 9, 64), (7, 8, 8), (8, 17, 16), (9, 3, 72), (31, 64, 128), (32, 65, 64),
+        (33, 100, 200), (47, 7, 8), (57, 33, 136), (64, 588, 64), (96, 31, 32), (257, 40, 64), (130, 1024, 24),
+    ];
+    for variant in [MatmulVariant::Cpu, MatmulVariant::Gpu] {
+        for (i, &(m, k, n)) in shapes.iter().enumerate() {
+            let act = acts()[i % 6];
+            check_matmul(&ctx, variant, m, k, n, act, i % 2 == 1, i % 3 == 1, &mut rng);
+        }
+    }
+}
+
+/// Views whose rows do not start on 8-float boundaries (the CPU kernel's shifted x loads), an
+/// aligned strided view, and outputs inside wider rows, with N % 8 == 0.
+#[test]
+fn matmul_strided_views_wide() {
+    let ctx = context();
+    let mut rng = Rng::new(8);
+    // (m, k, n, ldx, ldy, x offset, y offset)
+    let cases = [(19, 24, 16, 40, 36, 8, 4), (45, 37, 24, 37, 30, 3, 5), (33, 20, 8, 21, 8, 1, 0), (40, 16, 32, 3072, 33, 1024, 1)];
+    for variant in [MatmulVariant::Cpu, MatmulVariant::Gpu] {
+        for &(m, k, n, ldx, ldy, xo, yo) in &cases {
+            let xbuf = rng.vec(xo + m * ldx, 1.0);
+            let w = rng.vec(k * n, 0.3);
+            let b = rng.vec(n, 0.5);
+            let ybuf0 = rng.vec(yo + m * ldy, 1.0);
+            let xt = ctx.upload("x", &[xbuf.len()], &xbuf).unwrap();
+            let yt = ctx.upload("y", &[ybuf0.len()], &ybuf0).unwrap();
+            let lin = Linear { w_t: ctx.upload("w", &[k, n], &w).unwrap(), bias: Some(ctx.upload("b", &[n], &b).unwrap()) };
+            let mut plan = PlanBuilder::new(&ctx);
+            let (xv, yv) = (MatView { t: &xt, offset: xo, ld: ldx }, MatView { t: &yt, offset: yo, ld: ldy });
+            matmul_with(&mut plan, variant, xv, m, &lin, yv, Activation::Gelu, true).unwrap();
+            plan.finish().unwrap().run(&ctx).unwrap();
+            let got = ctx.read(&yt).unwrap();
+            let xd: Vec<f32> = (0..m).flat_map(|r| xbuf[xo + r * ldx..xo + r * ldx + k].to_vec()).collect();
+            let y0: Vec<f32> = (0..m).flat_map(|r| ybuf0[yo + r * ldy..yo + r * ldy + n].to_vec()).collect();
+            let want = matmul_ref(&xd, &w, Some(&b), m, k, n, 2, Some(&y0));
+            let mut expect = ybuf0.clone();
+            for r in 0..m {
+                expect[yo + r * ldy..yo + r * ldy + n].copy_from_slice(&want[r * n..(r + 1) * n]);
+            }
+            let (rel, _) = rel_err(&got, &expect);
+            assert!(rel <= TOL, "{variant:?} strided {m}x{k}x{n} ldx {ldx} ldy {ldy} xo {xo} yo {yo}: rel {rel:e}");
+        }
+    }
+}
+
 #[test]
 fn layernorm_matches_reference() {
     let ctx = context();

@@ -136,14 +136,90 @@ pub fn matmul_with(
         y_offset: y.offset as u32,
         ldy: y.ld as u32,
     };
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
     let bias = lin.bias.as_ref().map(|b| &b.buffer).unwrap_or(ctx.dummy());
     let buffers = [&x.t.buffer, &lin.w_t.buffer, bias, &y.t.buffer];
-    let (kernel, groups) = match variant {
-        MatmulVariant::Naive => (&kernels::MATMUL_NAIVE, groups_1d(ctx, (m * n).div_ceil(64) as u32)),
-        MatmulVariant::Cpu => (&kernels::MATMUL_CPU, groups_1d(ctx, (m * n).div_ceil(64) as u32)),
-        MatmulVariant::Gpu => (&kernels::MATMUL_GPU, groups_1d(ctx, (m * n).div_ceil(64) as u32)),
-    };
-    let pipeline = ctx.kernel(kernel, &[])?;
-    plan.dispatch(&pipeline, &params, &buffers, groups);
+    match variant {
+        MatmulVariant::Naive => {
+            let pipeline = ctx.kernel(&kernels::MATMUL_NAIVE, &[])?;
+            plan.dispatch(&pipeline, &params, &buffers, groups_1d(ctx, (m * n).div_ceil(64) as u32));
+        }
+        MatmulVariant::Cpu if cpu_tiles_fit(ctx, &x, m, k, n) => {
+            // Rows in blocks of 32, then the remainder with the smallest block of 8, 16 or 24 that
+            // covers it (257 rows: 8 x 32 + 8 instead of 9 x 32).
+            let x_aligned = x.offset % 8 == 0 && x.ld % 8 == 0;
+            let bulk = m / CPU_ROWS * CPU_ROWS;
+            for (start, rows, tile) in [(0, bulk, CPU_ROWS), (bulk, m - bulk, (m - bulk).next_multiple_of(8))] {
+                if rows == 0 {
+                    continue;
+                }
+                let consts = [("ROWS", tile as f64), ("X_ALIGNED", if x_aligned { 1.0 } else { 0.0 })];
+                let pipeline = ctx.kernel(&kernels::MATMUL_CPU, &consts)?;
+                dispatch_rows(plan, &pipeline, &params, &buffers, start, rows, tile, n.div_ceil(CPU_COLS))?;
+            }
+        }
+        // Shapes the CPU kernel does not take (N % 8 != 0, no 64-bit integers or 8-wide
+        // subgroups) run the portable tiled kernel.
+        MatmulVariant::Cpu | MatmulVariant::Gpu => {
+            let pipeline = ctx.kernel(&kernels::MATMUL_GPU, &[])?;
+            dispatch_rows(plan, &pipeline, &params, &buffers, 0, m, GPU_TILE, n.div_ceil(GPU_TILE))?;
+        }
+    }
+    Ok(())
+}
+
+/// Output tile of `matmul_cpu.wgsl`: up to 32 rows by 64 columns (8 lanes x 8 columns).
+const CPU_ROWS: usize = 32;
+const CPU_COLS: usize = 64;
+/// Output tile of `matmul_gpu.wgsl`: 64 x 64.
+const GPU_TILE: usize = 64;
+
+/// Whether `matmul_cpu.wgsl` can run this product. It reads x and w as vec4<u64> (8 floats), so
+/// w rows must start on 8-float boundaries (N % 8 == 0) and every x value must lie in a whole
+/// 32-byte element of its buffer; it hands x values between the 8 lanes of a workgroup with
+/// subgroup broadcasts, so the adapter must have subgroups of at least 8.
+fn cpu_tiles_fit(ctx: &crate::gpu::GpuContext, x: &MatView, m: usize, k: usize, n: usize) -> bool {
+    let features = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_INT64;
+    let x_end = (x.offset + (m - 1) * x.ld + k) as u64 * 4;
+    ctx.features.contains(features)
+        && ctx.info.subgroup_min_size >= 8
+        && n % 8 == 0
+        && x_end <= x.t.buffer.size() / 32 * 32
+}
+
+/// Dispatch `rows` output rows from row `start` in blocks of `tile` rows (workgroup y) and
+/// `col_groups` column tiles (workgroup x). The kernels index rows from 0, so a later start is
+/// expressed by moving the x and y offsets; very tall products are split to respect the
+/// per-dimension workgroup limit.
+#[allow(clippy::too_many_arguments)]
+fn dispatch_rows(
+    plan: &mut PlanBuilder,
+    pipeline: &wgpu::ComputePipeline,
+    params: &Params,
+    buffers: &[&wgpu::Buffer],
+    start: usize,
+    rows: usize,
+    tile: usize,
+    col_groups: usize,
+) -> Result<()> {
+    let max = plan.ctx().limits.max_compute_workgroups_per_dimension.max(1) as usize;
+    if col_groups > max {
+        return Err(Error::Gpu(format!("matmul: {col_groups} column tiles exceed the {max} workgroup limit")));
+    }
+    let chunk = max * tile;
+    let mut r = start;
+    while r < start + rows {
+        let count = chunk.min(start + rows - r);
+        let p = Params {
+            m: count as u32,
+            x_offset: params.x_offset + (r * params.ldx as usize) as u32,
+            y_offset: params.y_offset + (r * params.ldy as usize) as u32,
+            ..*params
+        };
+        plan.dispatch(pipeline, &p, buffers, [col_groups as u32, count.div_ceil(tile) as u32, 1]);
+        r += count;
+    }
     Ok(())
 }
