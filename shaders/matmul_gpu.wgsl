@@ -7,10 +7,10 @@
 // each), then every invocation runs 16 rank-1 updates out of it. Each staged value is read 64
 // times, so global memory traffic drops 64x against the naive kernel.
 //
-// Global loads are scalar and bounds-checked (zero outside the matrix), so any M, N, K and any
-// x/y offset and stride work. Invocation (tx, ty) owns rows ty + 16 i (i = 0..3) and columns
-// 4 tx .. 4 tx + 3: the x reads from workgroup memory are then broadcasts within a row of the
-// workgroup and the w reads are consecutive vec4s.
+// Global loads are scalar, coalesced and bounds-checked (zero outside the matrix), so any M, N,
+// K and any x/y offset and stride work. Invocation (tx, ty) owns rows ty + 16 i (i = 0..3) and
+// columns 4 tx .. 4 tx + 3: its x reads from workgroup memory are broadcasts within a row of the
+// workgroup and its w reads are consecutive vec4s.
 struct Params {
     m: u32, n: u32, k: u32, flags: u32,
     x_offset: u32, ldx: u32, y_offset: u32, ldy: u32,
@@ -38,29 +38,26 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
 
     var acc: array<vec4<f32>, 4>;
     for (var k0 = 0u; k0 < p.k; k0 += TK) {
-        // Stage x: 64 rows x 16 k, invocation t loads row t / 4, k (t % 4) * 4 .. + 3.
-        {
-            let r = t / 4u;
-            let kk = (t % 4u) * 4u;
+        // Stage x, 64 rows x 16 k: invocation t loads k t % 16 of rows t / 16 + 16 i, so each group
+        // of 16 consecutive invocations reads 16 consecutive floats of one row.
+        for (var i = 0u; i < 4u; i++) {
+            let r = t / 16u + 16u * i;
             let gr = row0 + r;
-            for (var i = 0u; i < 4u; i++) {
-                let gk = k0 + kk + i;
-                var v = 0.0;
-                if (gr < p.m && gk < p.k) { v = x[p.x_offset + gr * p.ldx + gk]; }
-                xs[r][kk + i] = v;
-            }
+            let gk = k0 + t % 16u;
+            var v = 0.0;
+            if (gr < p.m && gk < p.k) { v = x[p.x_offset + gr * p.ldx + gk]; }
+            xs[r][t % 16u] = v;
         }
-        // Stage w: 16 k x 64 columns, invocation t loads k t / 16, columns (t % 16) * 4 .. + 3.
-        {
-            let kk = t / 16u;
-            let c4 = t % 16u;
+        // Stage w, 16 k x 64 columns: invocation t loads column t % 64 of k rows t / 64 + 4 i
+        // (64 consecutive invocations read 64 consecutive floats).
+        for (var i = 0u; i < 4u; i++) {
+            let kk = t / 64u + 4u * i;
+            let c = t % 64u;
             let gk = k0 + kk;
-            var v = vec4<f32>();
-            for (var i = 0u; i < 4u; i++) {
-                let gc = col0 + c4 * 4u + i;
-                if (gk < p.k && gc < p.n) { v[i] = w[gk * p.n + gc]; }
-            }
-            ws[kk][c4] = v;
+            let gc = col0 + c;
+            var v = 0.0;
+            if (gk < p.k && gc < p.n) { v = w[gk * p.n + gc]; }
+            ws[kk][c / 4u][c % 4u] = v;
         }
         workgroupBarrier();
         for (var kk = 0u; kk < TK; kk++) {
