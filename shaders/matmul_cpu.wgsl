@@ -34,6 +34,9 @@ override ROWS: u32 = 32u;
 // Every x row starts on an 8-float boundary (x_offset % 8 == 0 and ldx % 8 == 0). When false,
 // each row's 8 values are shifted out of two loaded elements (about 15% slower).
 override X_ALIGNED: bool = true;
+// K % 8 != 0: the last k block is partial and its missing x and w values are zeroed. The selects
+// cost about 5% when compiled in, so K % 8 == 0 gets a pipeline without them.
+override K_TAIL: bool = false;
 
 fn lo(v: u64) -> f32 { return bitcast<f32>(u32(v & 0xfffffffflu)); }
 fn hi(v: u64) -> f32 { return bitcast<f32>(u32(v >> 32u)); }
@@ -72,12 +75,19 @@ fn load_x(xi: u32, kb: u32, valid: u32) -> mat2x4<f32> {
     if (!X_ALIGNED) {
         v = shift8(v, unpack8(x8[e + 1u]), xi % 8u);
     }
-    return mask8(v, valid);
+    if (K_TAIL) {
+        v = mask8(v, valid);
+    }
+    return v;
 }
 
-// One w row (this lane's 8 columns), zero past the end of K.
+// One w row (this lane's 8 columns), zero past the end of K (rows past K lie outside w: the
+// robust-access rules make such reads return zero or some in-bounds value, never a fault).
 fn load_w(e: u32, live: bool) -> mat2x4<f32> {
     let v = unpack8(w8[e]);
+    if (!K_TAIL) {
+        return v;
+    }
     let z = vec4<f32>();
     return mat2x4<f32>(select(z, v[0], live), select(z, v[1], live));
 }

@@ -155,7 +155,11 @@ pub fn matmul_with(
                 if rows == 0 {
                     continue;
                 }
-                let consts = [("ROWS", tile as f64), ("X_ALIGNED", if x_aligned { 1.0 } else { 0.0 })];
+                let consts = [
+                    ("ROWS", tile as f64),
+                    ("X_ALIGNED", if x_aligned { 1.0 } else { 0.0 }),
+                    ("K_TAIL", if k % 8 != 0 { 1.0 } else { 0.0 }),
+                ];
                 let pipeline = ctx.kernel(&kernels::MATMUL_CPU, &consts)?;
                 dispatch_rows(plan, &pipeline, &params, &buffers, start, rows, tile, n.div_ceil(CPU_COLS))?;
             }
