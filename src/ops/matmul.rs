@@ -21,9 +21,10 @@ pub enum Activation {
 pub enum MatmulVariant {
     /// One output per invocation: the reference kernel.
     Naive,
-    /// Register tiles, no workgroup memory, no barriers: for CPU adapters (lavapipe).
+    /// Register tiles, no workgroup memory, no barriers: for CPU adapters (lavapipe). Needs
+    /// N % 8 == 0, 64-bit integers and subgroups of 8 or more; other products run `Gpu`.
     Cpu,
-    /// Workgroup-memory tiles: for GPUs.
+    /// Workgroup-memory tiles: for GPUs. Takes any shape, offset and stride.
     Gpu,
 }
 
