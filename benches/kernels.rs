@@ -74,11 +74,14 @@ fn main() {
             let mut plan = PlanBuilder::new(&ctx);
             matmul_with(&mut plan, variant, x.mat(), m, &lin, y.mat(), Activation::None, false).unwrap();
             let plan = plan.finish().unwrap();
-            // Warm-up: the first run compiles the pipeline (lavapipe compiles at first dispatch).
+            // Warm-up: the first run compiles the pipeline (lavapipe compiles at first dispatch);
+            // a second one warms caches unless runs are slow anyway.
             let t0 = Instant::now();
             plan.run(&ctx).unwrap();
             let first = t0.elapsed();
-            plan.run(&ctx).unwrap();
+            if first < Duration::from_secs(1) {
+                plan.run(&ctx).unwrap();
+            }
             let mut times = Vec::new();
             let jiffies0 = cpu_jiffies();
             let start = Instant::now();
