@@ -1,4 +1,4 @@
-//! Matmul timing: `cargo bench --bench kernels [-- MxKxN ...] [-- --naive]`.
+//! Matmul timing: `cargo bench --bench kernels [-- [MxKxN ...] [--naive] [--only=cpu|gpu|naive]]`.
 //!
 //! For each shape (default: the ViT-L linear layers at batch 2, and one image) and each variant,
 //! records a plan with that one matmul (bias, no activation), runs it until the pipeline is
@@ -52,6 +52,7 @@ fn cpu_jiffies() -> Option<(u64, u64)> {
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let force_naive = args.iter().any(|a| a == "--naive");
+    let only = args.iter().find_map(|a| a.strip_prefix("--only="));
     let mut shapes: Vec<_> = args.iter().filter_map(|a| parse_shape(a)).collect();
     if shapes.is_empty() {
         shapes = DEFAULT_SHAPES.to_vec();
@@ -67,9 +68,10 @@ fn main() {
         };
         let y = ctx.tensor("y", &[m, n]).unwrap();
         let mut variants = vec![MatmulVariant::Cpu, MatmulVariant::Gpu];
-        if force_naive || flop <= NAIVE_MAX_FLOP {
+        if force_naive || flop <= NAIVE_MAX_FLOP || only == Some("naive") {
             variants.push(MatmulVariant::Naive);
         }
+        variants.retain(|v| only.is_none_or(|o| format!("{v:?}").eq_ignore_ascii_case(o)));
         for variant in variants {
             let mut plan = PlanBuilder::new(&ctx);
             matmul_with(&mut plan, variant, x.mat(), m, &lin, y.mat(), Activation::None, false).unwrap();
