@@ -201,7 +201,7 @@ fn cpu_tiles_fit(ctx: &crate::gpu::GpuContext, x: &MatView, m: usize, k: usize, 
 #[allow(clippy::too_many_arguments)]
 fn dispatch_rows(
     plan: &mut PlanBuilder,
-    pipeline: &wgpu::ComputePipeline,
+    pipeline: &crate::gpu::kernels::Kernel,
     params: &Params,
     buffers: &[&wgpu::Buffer],
     start: usize,
