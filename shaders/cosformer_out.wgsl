@@ -4,9 +4,8 @@ struct Params { seq: u32, heads: u32, head_dim: u32, m: f32 }
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> q: array<f32>;    // [seq, heads*hd], after ReLU
 @group(0) @binding(2) var<storage, read> kv: array<f32>;   // [heads, 2hd, hd+1]
-@group(0) @binding(3) var<storage, read_write> o: array<f32>;  // [seq, heads*hd]
-
-const HALF_PI: f32 = 1.5707963267948966;
+@group(0) @binding(3) var<storage, read> trig: array<f32>; // [2, seq]: sines, then cosines
+@group(0) @binding(4) var<storage, read_write> o: array<f32>;  // [seq, heads*hd]
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -17,9 +16,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let i = idx / width;
     let h = (idx % width) / hd;
     let d = idx % hd;
-    let ang = HALF_PI * f32(i + 1u) / p.m;
-    let s = sin(ang);
-    let c = cos(ang);
+    let s = trig[i];
+    let c = trig[p.seq + i];
     let cols = hd + 1u;
     let base = h * 2u * hd * cols;
     var num = 0.0;

@@ -5,7 +5,7 @@ mod common;
 
 use common::*;
 use robouniview::gpu::PlanBuilder;
-use robouniview::ops::cosformer::{cosformer, kv_scratch};
+use robouniview::ops::cosformer::{cosformer, kv_scratch, trig_table};
 use robouniview::ops::deform::{ms_deform_attn, DeformShape};
 
 fn cosformer_ref(q: &[f32], k: &[f32], v: &[f32], seq: usize, heads: usize, hd: usize) -> Vec<f32> {
@@ -58,8 +58,9 @@ fn cosformer_matches_reference() {
         let vt = ctx.upload("v", &[seq, w], &v).unwrap();
         let ot = ctx.tensor("o", &[seq, w]).unwrap();
         let kv = kv_scratch(&ctx, heads, hd).unwrap();
+        let trig = trig_table(&ctx, seq).unwrap();
         let mut plan = PlanBuilder::new(&ctx);
-        cosformer(&mut plan, &qt, &kt, &vt, &kv, &ot, heads).unwrap();
+        cosformer(&mut plan, &qt, &kt, &vt, &trig, &kv, &ot, heads).unwrap();
         plan.finish().unwrap().run(&ctx).unwrap();
         let (rel, _) = rel_err(&ctx.read(&ot).unwrap(), &cosformer_ref(&q, &k, &v, seq, heads, hd));
         assert!(rel <= 1e-5, "cosformer seq {seq} heads {heads} hd {hd}: rel {rel:e}");

@@ -151,6 +151,7 @@ pub struct UvFormer {
     k: GpuTensor,
     v: GpuTensor,
     kv: GpuTensor,
+    trig: GpuTensor,
     attn: GpuTensor,
     sum: GpuTensor,
     value: GpuTensor,
@@ -212,6 +213,7 @@ impl UvFormer {
             k: t("uvformer.k", &[qn, width])?,
             v: t("uvformer.v", &[qn, width])?,
             kv: ops::cosformer::kv_scratch(ctx, c.heads, width / c.heads)?,
+            trig: ops::cosformer::trig_table(ctx, qn)?,
             attn: t("uvformer.attn", &[qn, width])?,
             sum: t("uvformer.sum", &[qn, width])?,
             value: t("uvformer.value", &[CAMERAS * grid * grid, width])?,
@@ -241,7 +243,7 @@ impl UvFormer {
         ops::matmul(plan, self.qk_in.mat(), qn, &l.q_proj, self.q.mat(), Activation::Relu, false)?;
         ops::matmul(plan, self.qk_in.mat(), qn, &l.k_proj, self.k.mat(), Activation::Relu, false)?;
         ops::matmul(plan, tgt_in.mat(), qn, &l.v_proj, self.v.mat(), Activation::None, false)?;
-        ops::cosformer::cosformer(plan, &self.q, &self.k, &self.v, &self.kv, &self.attn, c.heads)?;
+        ops::cosformer::cosformer(plan, &self.q, &self.k, &self.v, &self.trig, &self.kv, &self.attn, c.heads)?;
         ops::matmul(plan, self.attn.mat(), qn, &l.out_proj, self.sum.mat(), Activation::None, false)?;
         // q and k are computed, so qk_in is free to hold the residual sum.
         ops::add(plan, tgt_in, &self.sum, &self.qk_in)?;
