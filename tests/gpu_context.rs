@@ -19,7 +19,7 @@ fn unknown_backend_is_an_error() {
 #[test]
 fn auto_picks_an_adapter_and_raises_limits() {
     let ctx = GpuContext::new(&GpuOptions::default()).unwrap();
-    // The model binds single weights up to 64 MiB (ViT-L's MLP) and needs 6 storage buffers per kernel.
+    // The model binds single weights up to 64 MiB (MPT-1B's MLP) and needs 6 storage buffers per kernel.
     assert!(ctx.limits.max_storage_buffer_binding_size >= 64 << 20, "{:?}", ctx.limits.max_storage_buffer_binding_size);
     assert!(ctx.limits.max_storage_buffers_per_shader_stage >= 6);
 }
