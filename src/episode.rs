@@ -35,6 +35,21 @@ fn matrix<const R: usize, const C: usize>(f: &SafetensorsFile, key: &str) -> Res
     Ok(m)
 }
 
+impl RecordedStep {
+    /// The step as the policy's input (borrows this step's buffers).
+    pub fn observation(&self) -> Result<crate::policy::Observation<'_>> {
+        use crate::preprocess::RgbImage;
+        Ok(crate::policy::Observation {
+            rgb_static: RgbImage::new("static camera image", self.rgb_static.0, self.rgb_static.1, &self.rgb_static.2)?,
+            rgb_gripper: RgbImage::new("gripper camera image", self.rgb_gripper.0, self.rgb_gripper.1, &self.rgb_gripper.2)?,
+            calib_static: &self.calib_static,
+            calib_gripper: &self.calib_gripper,
+            robot_obs: &self.robot_obs,
+            instruction: &self.instruction,
+        })
+    }
+}
+
 impl Episode {
     pub fn open(path: &str) -> Result<Self> {
         let file = SafetensorsFile::open(path)?;

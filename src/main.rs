@@ -227,8 +227,7 @@ fn run_bench(model: &str, stage: &str, steps: usize, warmup: usize, matmul: Opti
 }
 
 fn run_episode(weights: &str, tokenizer: Option<&str>, episode: &str, device: &DeviceArgs) -> Result<()> {
-    use robouniview::policy::{Observation, Policy};
-    use robouniview::preprocess::RgbImage;
+    use robouniview::policy::Policy;
     let ep = robouniview::episode::Episode::open(episode)?;
     let mut policy = Policy::load(weights, tokenizer, &PolicyOptions { gpu: device.options()?, ..Default::default() })?;
     eprintln!("adapter: {}; loaded in {:.0} ms; {} steps", policy.ctx.describe(), policy.load_ms, ep.steps);
@@ -237,15 +236,7 @@ fn run_episode(weights: &str, tokenizer: Option<&str>, episode: &str, device: &D
         if st.reset {
             policy.reset();
         }
-        let obs = Observation {
-            rgb_static: RgbImage::new("static camera image", st.rgb_static.0, st.rgb_static.1, &st.rgb_static.2)?,
-            rgb_gripper: RgbImage::new("gripper camera image", st.rgb_gripper.0, st.rgb_gripper.1, &st.rgb_gripper.2)?,
-            calib_static: &st.calib_static,
-            calib_gripper: &st.calib_gripper,
-            robot_obs: &st.robot_obs,
-            instruction: &st.instruction,
-        };
-        let a = policy.step(&obs)?;
+        let a = policy.step(&st.observation()?)?;
         let line = serde_json::json!({
             "step": s,
             "reset": st.reset,

@@ -160,8 +160,7 @@ pub fn verify_decoder(ctx: &GpuContext, f: &SafetensorsFile) -> Result<Vec<Stage
 /// A recorded episode with expected actions, replayed through the whole policy loaded from
 /// `weights` (tokenizer from the weight file's metadata unless given).
 pub fn verify_policy_episode(weights: &str, tokenizer: Option<&str>, episode: &str, options: &crate::policy::PolicyOptions) -> Result<Vec<StageReport>> {
-    use crate::policy::{Observation, Policy};
-    use crate::preprocess::RgbImage;
+    use crate::policy::Policy;
     let ep = crate::episode::Episode::open(episode)?;
     let mut policy = Policy::load(weights, tokenizer, options)?;
     let mut worst = Worst::default();
@@ -170,15 +169,7 @@ pub fn verify_policy_episode(weights: &str, tokenizer: Option<&str>, episode: &s
         if st.reset {
             policy.reset();
         }
-        let obs = Observation {
-            rgb_static: RgbImage::new("static camera image", st.rgb_static.0, st.rgb_static.1, &st.rgb_static.2)?,
-            rgb_gripper: RgbImage::new("gripper camera image", st.rgb_gripper.0, st.rgb_gripper.1, &st.rgb_gripper.2)?,
-            calib_static: &st.calib_static,
-            calib_gripper: &st.calib_gripper,
-            robot_obs: &st.robot_obs,
-            instruction: &st.instruction,
-        };
-        let action = policy.step(&obs)?;
+        let action = policy.step(&st.observation()?)?;
         let ids = policy.tokenize(&st.instruction)?;
         let d = policy.cfg.vision.width;
         if let Some(want) = expect_f32(&ep.file, &format!("expected.step.{s}.media"), &[policy.media.media_rows(), d])? {

@@ -38,6 +38,21 @@ impl TensorSpec {
     pub fn new(name: impl Into<String>, shape: &[usize], init: Init) -> Self {
         Self { name: name.into(), shape: shape.to_vec(), init }
     }
+
+    /// `{prefix}.weight` of an nn.Linear without bias, `[n, k]`.
+    pub fn weight(prefix: &str, n: usize, k: usize) -> Self {
+        Self::new(format!("{prefix}.weight"), &[n, k], Init::FanIn(k))
+    }
+
+    /// `{prefix}.weight` `[n, k]` and `{prefix}.bias` `[n]` of an nn.Linear.
+    pub fn linear(prefix: &str, n: usize, k: usize) -> [Self; 2] {
+        [Self::weight(prefix, n, k), Self::new(format!("{prefix}.bias"), &[n], Init::Small)]
+    }
+
+    /// `{prefix}.weight` and `{prefix}.bias` of an nn.LayerNorm over `d`.
+    pub fn layernorm(prefix: &str, d: usize) -> [Self; 2] {
+        [Self::new(format!("{prefix}.weight"), &[d], Init::One), Self::new(format!("{prefix}.bias"), &[d], Init::Small)]
+    }
 }
 
 pub trait WeightSource {

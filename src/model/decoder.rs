@@ -113,6 +113,7 @@ struct Block {
     mlp_down: Linear,
 }
 
+/// A bias-free weight `[n, k]`; `name` is the full tensor name.
 fn w(name: String, n: usize, k: usize) -> TensorSpec {
     TensorSpec::new(name, &[n, k], Init::FanIn(k))
 }

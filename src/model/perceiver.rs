@@ -49,11 +49,11 @@ struct Layer {
 }
 
 fn ln(name: String, d: usize) -> [TensorSpec; 2] {
-    [TensorSpec::new(format!("{name}.weight"), &[d], Init::One), TensorSpec::new(format!("{name}.bias"), &[d], Init::Small)]
+    TensorSpec::layernorm(&name, d)
 }
 
 fn w(name: String, n: usize, k: usize) -> TensorSpec {
-    TensorSpec::new(format!("{name}.weight"), &[n, k], Init::FanIn(k))
+    TensorSpec::weight(&name, n, k)
 }
 
 struct Specs {

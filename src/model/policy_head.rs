@@ -38,7 +38,7 @@ pub const PREFIX: &str = "lm_head.";
 pub const ARM_DIMS: usize = 6;
 
 fn lin(name: String, n: usize, k: usize) -> [TensorSpec; 2] {
-    [TensorSpec::new(format!("{name}.weight"), &[n, k], Init::FanIn(k)), TensorSpec::new(format!("{name}.bias"), &[n], Init::Small)]
+    TensorSpec::linear(&name, n, k)
 }
 
 struct Specs {

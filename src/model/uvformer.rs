@@ -95,7 +95,7 @@ struct Layer {
 }
 
 fn lin(name: &str, n: usize, k: usize) -> [TensorSpec; 2] {
-    [TensorSpec::new(format!("{name}.weight"), &[n, k], Init::FanIn(k)), TensorSpec::new(format!("{name}.bias"), &[n], Init::Small)]
+    TensorSpec::linear(name, n, k)
 }
 
 pub const PREFIX: &str = "uvformer.";
@@ -109,7 +109,7 @@ fn layer_specs(c: &UvFormerConfig, width: usize, i: usize) -> Vec<[TensorSpec; 2
         lin(&p("self_attn.k_proj"), width, width),
         lin(&p("self_attn.v_proj"), width, width),
         lin(&p("self_attn.out_proj"), width, width),
-        [TensorSpec::new(p("norm2.weight"), &[width], Init::One), TensorSpec::new(p("norm2.bias"), &[width], Init::Small)],
+        TensorSpec::layernorm(&p("norm2"), width),
         lin(&p("cross_attn.sampling_offsets"), hlp * 2, width),
         lin(&p("cross_attn.attention_weights"), hlp, width),
         lin(&p("cross_attn.value_proj"), width, width),

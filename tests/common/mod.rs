@@ -37,20 +37,10 @@ pub fn context_kind(kind: robouniview::gpu::AdapterKind) -> GpuContext {
     GpuContext::new(&GpuOptions { kernel_kind: Some(kind), ..Default::default() }).expect("a wgpu adapter")
 }
 
-/// max |a - b| / max |b|, and max |a - b|.
+/// max |a - b| / max |b|, and max |a - b| (the measure `verify` reports).
 pub fn rel_err(got: &[f32], want: &[f32]) -> (f64, f64) {
     assert_eq!(got.len(), want.len(), "length mismatch");
-    let mut max_abs = 0f64;
-    let mut max_ref = 0f64;
-    for (g, w) in got.iter().zip(want) {
-        let d = (*g as f64 - *w as f64).abs();
-        if !d.is_finite() {
-            return (f64::INFINITY, f64::INFINITY);
-        }
-        max_abs = max_abs.max(d);
-        max_ref = max_ref.max((*w as f64).abs());
-    }
-    (max_abs / max_ref.max(1e-30), max_abs)
+    robouniview::verify::rel_err(got, want)
 }
 
 pub fn act_ref(x: f64, act: u32) -> f64 {
