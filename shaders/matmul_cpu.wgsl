@@ -3,7 +3,7 @@
 //
 // Why it looks like this (measured on lavapipe, Mesa 22.3 + LLVM 15, 8 lanes per SIMD vector):
 // - A storage-buffer load whose offset is not a constant becomes a loop over the 8 lanes with a
-//   bounds check per component, about 50 instructions per lane for a 4-component load. Loads cost
+//   bounds check per component, 40-50 instructions per lane for a 4-component load. Loads cost
 //   far more than arithmetic, so the kernel is built to need as few load *instructions* as
 //   possible, not as few bytes.
 // - A load of vec4<u64> moves 8 floats per lane for the price of 4 components: x and w are read
@@ -14,7 +14,7 @@
 // - No workgroup memory and no barriers: a barrier switches coroutines in lavapipe.
 // - Each lane keeps ROWS x 8 accumulators (8 columns, as mat2x4 = two vec4) and the K loop takes 8
 //   k per iteration. Everything is unrolled by hand: NIR does not unroll loops over the
-//   accumulator arrays, and indexing them dynamically puts them in memory (20x slower).
+//   accumulator arrays, and indexing them dynamically puts them in memory (15x slower).
 //
 // Tile: ROWS rows x 64 columns per workgroup (8 per lane). The host picks ROWS (8, 16, 24 or 32;
 // the unused row blocks are compiled out) and X_ALIGNED, and only uses this kernel when
@@ -32,10 +32,12 @@ struct Params {
 // Rows per workgroup: 8, 16, 24 or 32.
 override ROWS: u32 = 32u;
 // Every x row starts on an 8-float boundary (x_offset % 8 == 0 and ldx % 8 == 0). When false,
-// each row's 8 values are shifted out of two loaded elements (about 15% slower).
+// each row's 8 values are shifted out of two loaded elements (one more load per 8 rows and 29
+// selects: a few percent, within this machine's timing noise).
 override X_ALIGNED: bool = true;
 // K % 8 != 0: the last k block is partial and its missing x and w values are zeroed. The selects
-// cost about 5% when compiled in, so K % 8 == 0 gets a pipeline without them.
+// run in every block; they cost about 5% in single-threaded runs, so K % 8 == 0 gets a pipeline
+// without them.
 override K_TAIL: bool = false;
 
 fn lo(v: u64) -> f32 { return bitcast<f32>(u32(v & 0xfffffffflu)); }
