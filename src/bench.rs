@@ -42,6 +42,8 @@ pub struct BenchReport {
     /// Bytes of the model's weights as f32, and the process's peak resident memory.
     pub weight_bytes: u64,
     pub peak_rss_bytes: u64,
+    /// Bytes of GPU buffers the engine allocated.
+    pub gpu_bytes: u64,
 }
 
 /// Median and 90th percentile (nearest rank).
@@ -83,6 +85,7 @@ fn report_base(ctx: &GpuContext, model: &str) -> BenchReport {
         profile: Vec::new(),
         weight_bytes: 0,
         peak_rss_bytes: 0,
+        gpu_bytes: 0,
     }
 }
 
@@ -312,6 +315,7 @@ impl BenchReport {
         if self.weight_bytes > 0 {
             j["weight_mb"] = serde_json::json!(self.weight_bytes as f64 / 1e6);
             j["peak_rss_mb"] = serde_json::json!(self.peak_rss_bytes as f64 / 1e6);
+            j["gpu_mb"] = serde_json::json!(self.gpu_bytes as f64 / 1e6);
         }
         if !self.profile.is_empty() {
             let mut p = serde_json::Map::new();
@@ -330,8 +334,9 @@ impl BenchReport {
         }
         if self.weight_bytes > 0 {
             s.push_str(&format!(
-                "weights {:.1} MB (f32), peak resident memory {:.1} MB ({:.2}x)\n",
+                "weights {:.1} MB (f32), GPU buffers {:.1} MB, peak resident memory {:.1} MB ({:.2}x the weights)\n",
                 self.weight_bytes as f64 / 1e6,
+                self.gpu_bytes as f64 / 1e6,
                 self.peak_rss_bytes as f64 / 1e6,
                 self.peak_rss_bytes as f64 / self.weight_bytes.max(1) as f64
             ));
@@ -431,5 +436,6 @@ pub fn bench_policy(gpu: &crate::gpu::GpuOptions, model: &ModelChoice, steps: us
     report.stages.push(StageTiming { name: "step".into(), median_ms: median, p90_ms: p90, gpu_median_ms: None });
     report.weight_bytes = crate::verify::all_specs(&policy.cfg)?.iter().map(|s| s.shape.iter().product::<usize>() as u64 * 4).sum();
     report.peak_rss_bytes = crate::soak::peak_rss_bytes().unwrap_or(0);
+    report.gpu_bytes = policy.ctx.bytes_allocated();
     Ok(report)
 }

@@ -115,7 +115,10 @@ pub fn make_instance(backend: BackendChoice) -> wgpu::Instance {
 
 /// All adapters the backend choice sees, best first.
 pub fn list_adapters(backend: BackendChoice) -> Vec<wgpu::Adapter> {
-    let instance = make_instance(backend);
+    sorted_adapters(&make_instance(backend), backend)
+}
+
+fn sorted_adapters(instance: &wgpu::Instance, backend: BackendChoice) -> Vec<wgpu::Adapter> {
     let mut adapters = pollster::block_on(instance.enumerate_adapters(backend.backends()));
     adapters.sort_by_key(|a| {
         let i = a.get_info();
@@ -128,11 +131,7 @@ pub fn list_adapters(backend: BackendChoice) -> Vec<wgpu::Adapter> {
 impl GpuContext {
     pub fn new(opts: &GpuOptions) -> Result<Self> {
         let instance = make_instance(opts.backend);
-        let mut adapters = pollster::block_on(instance.enumerate_adapters(opts.backend.backends()));
-        adapters.sort_by_key(|a| {
-            let i = a.get_info();
-            (rank(i.device_type), if i.backend == wgpu::Backend::Vulkan { 0 } else { 1 })
-        });
+        let adapters = sorted_adapters(&instance, opts.backend);
         let found: Vec<String> = adapters.iter().map(|a| describe_adapter(&a.get_info())).collect();
         let chosen = adapters.into_iter().find(|a| match &opts.adapter_filter {
             Some(f) => a.get_info().name.to_lowercase().contains(&f.to_lowercase()),

@@ -13,9 +13,6 @@ use crate::weights::{Init, TensorSpec};
 
 pub const PREFIX: &str = "vision_encoder.visual.";
 
-/// Tensors of the checkpoint's vision tower that inference never reads.
-pub const UNUSED: &[&str] = &["ln_post.weight", "ln_post.bias", "proj"];
-
 struct Block {
     ln_1: LayerNormW,
     in_proj: Linear,
