@@ -103,8 +103,9 @@ enum Cmd {
         /// uvformer, gripper.
         #[arg(long, default_value = "all")]
         stage: String,
-        /// Timed steps.
-        #[arg(long, default_value_t = 10)]
+        /// Timed steps (the default keeps the paper model on a 2-core CPU adapter near 5 minutes,
+        /// its load included).
+        #[arg(long, default_value_t = 5)]
         steps: usize,
         /// Untimed steps first (the software adapter compiles kernels on first use).
         #[arg(long, default_value_t = 1)]
