@@ -9,7 +9,7 @@
 mod common;
 
 use common::*;
-use robouniview::gpu::{GpuContext, PlanBuilder};
+use robouniview::gpu::{AdapterKind, GpuContext, PlanBuilder};
 use robouniview::ops::{self, matmul::matmul_with, matmul::MatView, Activation, AttentionShape, Linear, MatmulVariant};
 use robouniview::ops::layernorm::LayerNormW;
 
@@ -214,16 +214,51 @@ fn run_attention(ctx: &GpuContext, batch: usize, heads: usize, d: usize, sq: usi
     assert!(rel <= TOL, "attention b{batch} h{heads} d{d} sq{sq} sk{sk} causal {causal} alibi {alibi} mask {masked}: rel {rel:e}");
 }
 
+fn attention_cases(ctx: &GpuContext) {
+    let mut rng = Rng::new(4);
+    run_attention(ctx, 2, 4, 16, 17, 17, false, 0.0, false, &mut rng); // ViT-like
+    run_attention(ctx, 1, 3, 64, 1, 1, false, 0.0, false, &mut rng);
+    run_attention(ctx, 2, 2, 128, 13, 13, true, 8.0, false, &mut rng); // MPT-like
+    run_attention(ctx, 2, 2, 32, 11, 11, true, 8.0, true, &mut rng); // padded batch
+    run_attention(ctx, 1, 8, 64, 9, 70, false, 0.0, false, &mut rng); // cross-attention
+    run_attention(ctx, 3, 1, 4, 5, 9, false, 0.0, true, &mut rng);
+    // Head dims the CPU kernel takes, over its tile edges: full 64-query tiles plus a rest
+    // (hd 64: 8 queries per lane; hd 128: 4), key counts not a multiple of 8, masks, causal
+    // with fewer queries than keys, ALiBi.
+    run_attention(ctx, 2, 3, 64, 77, 77, false, 0.0, false, &mut rng);
+    run_attention(ctx, 1, 2, 64, 130, 130, true, 8.0, true, &mut rng);
+    run_attention(ctx, 2, 2, 64, 12, 45, true, 0.0, true, &mut rng);
+    run_attention(ctx, 1, 2, 128, 40, 40, true, 8.0, true, &mut rng);
+    run_attention(ctx, 2, 3, 128, 5, 33, false, 4.0, false, &mut rng);
+    run_attention(ctx, 1, 1, 128, 70, 3, false, 0.0, true, &mut rng);
+}
+
 #[test]
 fn attention_matches_reference() {
-    let ctx = context();
-    let mut rng = Rng::new(4);
-    run_attention(&ctx, 2, 4, 16, 17, 17, false, 0.0, false, &mut rng); // ViT-like
-    run_attention(&ctx, 1, 3, 64, 1, 1, false, 0.0, false, &mut rng);
-    run_attention(&ctx, 2, 2, 128, 13, 13, true, 8.0, false, &mut rng); // MPT-like
-    run_attention(&ctx, 2, 2, 32, 11, 11, true, 8.0, true, &mut rng); // padded batch
-    run_attention(&ctx, 1, 8, 64, 9, 70, false, 0.0, false, &mut rng); // cross-attention
-    run_attention(&ctx, 3, 1, 4, 5, 9, false, 0.0, true, &mut rng);
+    attention_cases(&context());
+}
+
+/// Both kernel families on whatever adapter runs the tests: the generic kernel (the GPU path)
+/// and the CPU one (which falls back to the generic kernel for head dims other than 64 / 128).
+#[test]
+fn attention_both_families_match_reference() {
+    for kind in [AdapterKind::Gpu, AdapterKind::Cpu] {
+        attention_cases(&context_kind(kind));
+    }
+}
+
+#[test]
+fn attention_cpu_kernel_is_used_for_its_shapes() {
+    let ctx = context_kind(AdapterKind::Cpu);
+    if !ctx.features.contains(wgpu::Features::SUBGROUP | wgpu::Features::SHADER_INT64) || ctx.info.subgroup_min_size < 8 {
+        return;
+    }
+    let x = ctx.tensor("x", &[2 * 10, 3 * 4 * 64]).unwrap();
+    let y = ctx.tensor("y", &[2 * 10, 4 * 64]).unwrap();
+    let mut plan = PlanBuilder::profiling(&ctx);
+    ops::attention(&mut plan, &AttentionShape::fused_qkv(2, 10, 4, 64), &x, &x, None, &y).unwrap();
+    let plan = plan.finish().unwrap();
+    assert!(plan.stage_names().iter().any(|n| n.ends_with("/attention_cpu")), "{:?}", plan.stage_names());
 }
 
 #[test]

@@ -25,6 +25,7 @@ kernel!(MATMUL_CPU, "matmul_cpu", true);
 kernel!(MATMUL_GPU, "matmul_gpu", true);
 kernel!(LAYERNORM, "layernorm", false);
 kernel!(ATTENTION, "attention", false);
+kernel!(ATTENTION_CPU, "attention_cpu", false);
 kernel!(ADD, "add", false);
 kernel!(PATCHIFY, "patchify", false);
 kernel!(VIT_EMBED, "vit_embed", false);
@@ -44,6 +45,7 @@ pub const ALL: &[&KernelSource] =
     &MATMUL_GPU,
     &LAYERNORM,
     &ATTENTION,
+    &ATTENTION_CPU,
     &ADD,
     &PATCHIFY,
     &VIT_EMBED,

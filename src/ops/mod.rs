@@ -7,7 +7,7 @@ pub mod elementwise;
 pub mod layernorm;
 pub mod matmul;
 
-pub use attention::{attention, attention_kv, AttentionShape};
+pub use attention::{attention, attention_kv, attention_with, AttentionShape, AttentionVariant};
 pub use elementwise::{add, add_slices, copy, lstm_cell, max_rows, patchify, scale_rows, vit_embed};
 pub use layernorm::layernorm;
 pub use matmul::{matmul, Activation, Linear, MatmulVariant};
