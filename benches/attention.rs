@@ -1,11 +1,13 @@
-//! Attention timing: `cargo bench --bench attention [-- [--only=cpu|gpu] [--runs=N]]`.
+//! Attention timing: `cargo bench --bench attention [-- [--only=cpu|gpu] [--shape=NAME] [--runs=N] [--budget=SECONDS]]`.
 //!
 //! The shapes the model runs: the ViT-L self-attention (2 images x 16 heads x 257 tokens x 64,
 //! fused QKV), the MPT decoder's causal ALiBi self-attention (16 heads x 12 tokens x 128, q and
 //! k in buffers of their own, v inside fused QKV) and the gated cross-attention (12 query rows x
 //! 8 heads x 64 over 464 media keys, K and V packed). Each shape and kernel family gets a plan
 //! with that one dispatch, warmed up (the first run compiles the pipeline), then timed as
-//! submit + wait. Prints median and best, and one greppable line per result:
+//! submit + wait. Prints median and best wall time, CPU time per run of all the process's threads
+//! (on a CPU adapter: the kernel's cost, less sensitive than wall time to other processes on the
+//! machine), and one greppable line per result:
 //! `attention BxHxSxD[-kSK] variant median_ms`.
 use std::time::{Duration, Instant};
 
@@ -86,13 +88,30 @@ fn cases(ctx: &GpuContext) -> Vec<Case> {
     out
 }
 
+/// Nanoseconds of CPU time all threads of this process have run (Linux schedstat; lavapipe
+/// runs the kernels on threads of its own), to tell cost from contention when another process
+/// competes for the cores.
+fn cpu_ns() -> Option<u64> {
+    let mut total = 0;
+    for t in std::fs::read_dir("/proc/self/task").ok()? {
+        let stat = std::fs::read_to_string(t.ok()?.path().join("schedstat")).ok()?;
+        total += stat.split_whitespace().next()?.parse::<u64>().ok()?;
+    }
+    Some(total)
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let only = args.iter().find_map(|a| a.strip_prefix("--only="));
+    let filter = args.iter().find_map(|a| a.strip_prefix("--shape="));
     let runs = args.iter().find_map(|a| a.strip_prefix("--runs=")).and_then(|r| r.parse().ok()).unwrap_or(RUNS);
+    let budget = args.iter().find_map(|a| a.strip_prefix("--budget=")).and_then(|r| r.parse().ok()).map(Duration::from_secs_f64).unwrap_or(TIME_BUDGET);
     let ctx = GpuContext::new(&GpuOptions::default()).expect("a wgpu adapter");
     println!("adapter: {}", ctx.describe());
     for case in cases(&ctx) {
+        if filter.is_some_and(|f| !case.name.contains(f)) {
+            continue;
+        }
         let mut variants = vec![AttentionVariant::Gpu, AttentionVariant::Cpu];
         variants.retain(|v| only.is_none_or(|o| format!("{v:?}").eq_ignore_ascii_case(o)));
         for variant in variants {
@@ -104,17 +123,22 @@ fn main() {
             let first = t0.elapsed();
             plan.run(&ctx).unwrap();
             let mut times = Vec::new();
+            let cpu0 = cpu_ns();
             let start = Instant::now();
-            while times.len() < runs && (times.len() < MIN_RUNS || start.elapsed() < TIME_BUDGET) {
+            while times.len() < runs && (times.len() < MIN_RUNS || start.elapsed() < budget) {
                 let t = Instant::now();
                 plan.run(&ctx).unwrap();
                 times.push(t.elapsed().as_secs_f64() * 1e3);
             }
+            let cpu = match (cpu0, cpu_ns()) {
+                (Some(a), Some(b)) => format!("  cpu {:.3} ms/run", (b - a) as f64 / 1e6 / times.len() as f64),
+                _ => String::new(),
+            };
             times.sort_by(|a, b| a.total_cmp(b));
             let med = times[times.len() / 2];
             let name = format!("{variant:?}").to_lowercase();
             println!(
-                "{:>16} {name:>4}: median {med:8.3} ms  best {:8.3} ms  ({} runs, first run {:.2} s)",
+                "{:>16} {name:>4}: median {med:8.3} ms  best {:8.3} ms{cpu}  ({} runs, first run {:.2} s)",
                 case.name,
                 times[0],
                 times.len(),

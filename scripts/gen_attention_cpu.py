@@ -36,6 +36,12 @@ HEADER = """\
 // - Scores are kept in base 2 (q pre-multiplied by scale * log2 e, exp2).
 // - Everything is unrolled (see the script); queries g >= QPL and the second half of a 128-wide
 //   head are compiled out through the override constants. No workgroup memory, no barriers.
+// Measured (ViT-L 2 x 16 x 257 x 64, one lavapipe thread): ~20 ms, of which K/V loads ~11%;
+// the rest is arithmetic (lavapipe lowers fma to mul + add) and LLVM's spills of the per-lane
+// state. 6 to 16 queries per lane all time within 3%; reordering the unrolled arithmetic (dot
+// products as scalar chains, p*v per column or per key, tree sums) changes nothing, since LLVM
+// reschedules each basic block as a whole; splitting phase 2 with one-pass loops (new basic
+// blocks) is 40% slower.
 struct Params {
     batch: u32, heads: u32, seq_q: u32, seq_k: u32,
     head_dim4: u32, q_stride4: u32, k_stride4: u32, o_stride4: u32,
@@ -44,11 +50,11 @@ struct Params {
     q_first: u32, pad0: u32, pad1: u32, pad2: u32,
 }
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> q8: array<vec4<u64>>;
-@group(0) @binding(2) var<storage, read> k8: array<vec4<u64>>;
-@group(0) @binding(3) var<storage, read> v8: array<vec4<u64>>;  // may be the same buffer as k8
+@group(0) @binding(1) var<storage, read> qbuf: array<vec4<u64>>;
+@group(0) @binding(2) var<storage, read> kbuf: array<vec4<u64>>;
+@group(0) @binding(3) var<storage, read> vbuf: array<vec4<u64>>;  // may be the same buffer as kbuf
 @group(0) @binding(4) var<storage, read> key_mask: array<f32>;  // [batch, seq_k] or a dummy
-@group(0) @binding(5) var<storage, read_write> o8: array<vec4<u64>>;
+@group(0) @binding(5) var<storage, read_write> obuf: array<vec4<u64>>;
 
 // Queries per lane, 1..8 (a workgroup owns 8 * QPL queries).
 override QPL: u32 = 8u;
@@ -135,10 +141,10 @@ def gen():
     for g in range(NQ):
         body = [f"let e = p.q_offset4 / 2u + (b * sq + i{g}) * qst + h * d8;"]
         for c8 in range(8):
-            body.append(f"let r{c8} = unpack8(q8[e + {c8}u]); q{g}[{2 * c8}] = r{c8}[0] * sc; q{g}[{2 * c8 + 1}] = r{c8}[1] * sc;")
+            body.append(f"let r{c8} = unpack8(qbuf[e + {c8}u]); q{g}[{2 * c8}] = r{c8}[0] * sc; q{g}[{2 * c8 + 1}] = r{c8}[1] * sc;")
         hi_ = []
         for c8 in range(8, 16):
-            hi_.append(f"let r{c8} = unpack8(q8[e + {c8}u]); q{g}[{2 * c8}] = r{c8}[0] * sc; q{g}[{2 * c8 + 1}] = r{c8}[1] * sc;")
+            hi_.append(f"let r{c8} = unpack8(qbuf[e + {c8}u]); q{g}[{2 * c8}] = r{c8}[0] * sc; q{g}[{2 * c8 + 1}] = r{c8}[1] * sc;")
         w("    " + ("{" if g == 0 else f"if (QPL > {g}u) {{") + "\n")
         for s in body:
             w(f"        {s}\n")
@@ -158,9 +164,9 @@ def gen():
     for t in range(NK):
         w(f"        {{  // key j0 + {t}\n")
         w(f"            let e = kb + min(j0 + {t}u, last) * kst;\n")
-        w("            let k0 = unpack8(k8[e]);\n")
+        w("            let k0 = unpack8(kbuf[e]);\n")
         w("            var k1 = mat2x4<f32>();\n")
-        w("            if (HD128) { k1 = unpack8(k8[e + 8u]); }\n")
+        w("            if (HD128) { k1 = unpack8(kbuf[e + 8u]); }\n")
         w("            " + " ".join(f"var d{g} = vec4<f32>();" for g in range(NQ)) + "\n")
         for c4 in range(C4):
             w(f"            {{ let kv = subgroupBroadcast(k0[{c4 % 2}], {c4 // 2}u); "
@@ -198,9 +204,9 @@ def gen():
         w("        " + gate(g, "{ " + body + " }" if g == 0 else body) + "\n")
     # Phase 2: accumulate p * v.
     for t in range(NK):
-        w(f"        let v{t} = unpack8(v8[vb + min(j0 + {t}u, last) * vst]);\n")
+        w(f"        let v{t} = unpack8(vbuf[vb + min(j0 + {t}u, last) * vst]);\n")
     w("        " + " ".join(f"var x{t} = mat2x4<f32>();" for t in range(NK)) + "\n")
-    w("        if (HD128) { " + " ".join(f"x{t} = unpack8(v8[vb + min(j0 + {t}u, last) * vst + 8u]);" for t in range(NK)) + " }\n")
+    w("        if (HD128) { " + " ".join(f"x{t} = unpack8(vbuf[vb + min(j0 + {t}u, last) * vst + 8u]);" for t in range(NK)) + " }\n")
 
     def pv(g, c4, src):
         ps = [f"pl{g}.{comp[t]}" for t in range(4)] + [f"ph{g}.{comp[t]}" for t in range(4)]
@@ -223,8 +229,8 @@ def gen():
         body = [f"let inv = select(0.0, 1.0 / l{g}, l{g} > 0.0);",
                 f"let e = ((b * sq + i{g}) * p.o_stride4 + h * p.head_dim4) / 2u;"]
         for c8 in range(8):
-            body.append(f"o8[e + {c8}u] = pack8(a{g}[{2 * c8}] * inv, a{g}[{2 * c8 + 1}] * inv);")
-        hi_ = [f"o8[e + {c8}u] = pack8(a{g}[{2 * c8}] * inv, a{g}[{2 * c8 + 1}] * inv);" for c8 in range(8, 16)]
+            body.append(f"obuf[e + {c8}u] = pack8(a{g}[{2 * c8}] * inv, a{g}[{2 * c8 + 1}] * inv);")
+        hi_ = [f"obuf[e + {c8}u] = pack8(a{g}[{2 * c8}] * inv, a{g}[{2 * c8 + 1}] * inv);" for c8 in range(8, 16)]
         cond = f"first + lane + {8 * g}u < sq"
         w(f"    if (QPL > {g}u) {{ if ({cond}) {{\n" if g > 0 else f"    if ({cond}) {{\n")
         for s in body:

@@ -44,7 +44,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         slope = exp2(-p.alibi_max * f32(h + 1u) / f32(p.heads));
     }
     var n_keys = p.seq_k;
-    if (p.causal != 0u) { n_keys = min(p.seq_k, i + 1u + p.seq_k - p.seq_q); }
+    if (p.causal != 0u) { n_keys = u32(clamp(i32(i) + 1 + i32(p.seq_k) - i32(p.seq_q), 0, i32(p.seq_k))); }
     let use_mask = (p.flags & 1u) != 0u;
 
     var m = -3.0e38;

@@ -21,6 +21,12 @@
 // - Scores are kept in base 2 (q pre-multiplied by scale * log2 e, exp2).
 // - Everything is unrolled (see the script); queries g >= QPL and the second half of a 128-wide
 //   head are compiled out through the override constants. No workgroup memory, no barriers.
+// Measured (ViT-L 2 x 16 x 257 x 64, one lavapipe thread): ~20 ms, of which K/V loads ~11%;
+// the rest is arithmetic (lavapipe lowers fma to mul + add) and LLVM's spills of the per-lane
+// state. 6 to 16 queries per lane all time within 3%; reordering the unrolled arithmetic (dot
+// products as scalar chains, p*v per column or per key, tree sums) changes nothing, since LLVM
+// reschedules each basic block as a whole; splitting phase 2 with one-pass loops (new basic
+// blocks) is 40% slower.
 struct Params {
     batch: u32, heads: u32, seq_q: u32, seq_k: u32,
     head_dim4: u32, q_stride4: u32, k_stride4: u32, o_stride4: u32,
@@ -29,11 +35,11 @@ struct Params {
     q_first: u32, pad0: u32, pad1: u32, pad2: u32,
 }
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> q8: array<vec4<u64>>;
-@group(0) @binding(2) var<storage, read> k8: array<vec4<u64>>;
-@group(0) @binding(3) var<storage, read> v8: array<vec4<u64>>;  // may be the same buffer as k8
+@group(0) @binding(1) var<storage, read> qbuf: array<vec4<u64>>;
+@group(0) @binding(2) var<storage, read> kbuf: array<vec4<u64>>;
+@group(0) @binding(3) var<storage, read> vbuf: array<vec4<u64>>;  // may be the same buffer as kbuf
 @group(0) @binding(4) var<storage, read> key_mask: array<f32>;  // [batch, seq_k] or a dummy
-@group(0) @binding(5) var<storage, read_write> o8: array<vec4<u64>>;
+@group(0) @binding(5) var<storage, read_write> obuf: array<vec4<u64>>;
 
 // Queries per lane, 1..8 (a workgroup owns 8 * QPL queries).
 override QPL: u32 = 8u;
@@ -122,170 +128,170 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     var q7: array<vec4<f32>, 32>;
     {
         let e = p.q_offset4 / 2u + (b * sq + i0) * qst + h * d8;
-        let r0 = unpack8(q8[e + 0u]); q0[0] = r0[0] * sc; q0[1] = r0[1] * sc;
-        let r1 = unpack8(q8[e + 1u]); q0[2] = r1[0] * sc; q0[3] = r1[1] * sc;
-        let r2 = unpack8(q8[e + 2u]); q0[4] = r2[0] * sc; q0[5] = r2[1] * sc;
-        let r3 = unpack8(q8[e + 3u]); q0[6] = r3[0] * sc; q0[7] = r3[1] * sc;
-        let r4 = unpack8(q8[e + 4u]); q0[8] = r4[0] * sc; q0[9] = r4[1] * sc;
-        let r5 = unpack8(q8[e + 5u]); q0[10] = r5[0] * sc; q0[11] = r5[1] * sc;
-        let r6 = unpack8(q8[e + 6u]); q0[12] = r6[0] * sc; q0[13] = r6[1] * sc;
-        let r7 = unpack8(q8[e + 7u]); q0[14] = r7[0] * sc; q0[15] = r7[1] * sc;
+        let r0 = unpack8(qbuf[e + 0u]); q0[0] = r0[0] * sc; q0[1] = r0[1] * sc;
+        let r1 = unpack8(qbuf[e + 1u]); q0[2] = r1[0] * sc; q0[3] = r1[1] * sc;
+        let r2 = unpack8(qbuf[e + 2u]); q0[4] = r2[0] * sc; q0[5] = r2[1] * sc;
+        let r3 = unpack8(qbuf[e + 3u]); q0[6] = r3[0] * sc; q0[7] = r3[1] * sc;
+        let r4 = unpack8(qbuf[e + 4u]); q0[8] = r4[0] * sc; q0[9] = r4[1] * sc;
+        let r5 = unpack8(qbuf[e + 5u]); q0[10] = r5[0] * sc; q0[11] = r5[1] * sc;
+        let r6 = unpack8(qbuf[e + 6u]); q0[12] = r6[0] * sc; q0[13] = r6[1] * sc;
+        let r7 = unpack8(qbuf[e + 7u]); q0[14] = r7[0] * sc; q0[15] = r7[1] * sc;
         if (HD128) {
-            let r8 = unpack8(q8[e + 8u]); q0[16] = r8[0] * sc; q0[17] = r8[1] * sc;
-            let r9 = unpack8(q8[e + 9u]); q0[18] = r9[0] * sc; q0[19] = r9[1] * sc;
-            let r10 = unpack8(q8[e + 10u]); q0[20] = r10[0] * sc; q0[21] = r10[1] * sc;
-            let r11 = unpack8(q8[e + 11u]); q0[22] = r11[0] * sc; q0[23] = r11[1] * sc;
-            let r12 = unpack8(q8[e + 12u]); q0[24] = r12[0] * sc; q0[25] = r12[1] * sc;
-            let r13 = unpack8(q8[e + 13u]); q0[26] = r13[0] * sc; q0[27] = r13[1] * sc;
-            let r14 = unpack8(q8[e + 14u]); q0[28] = r14[0] * sc; q0[29] = r14[1] * sc;
-            let r15 = unpack8(q8[e + 15u]); q0[30] = r15[0] * sc; q0[31] = r15[1] * sc;
+            let r8 = unpack8(qbuf[e + 8u]); q0[16] = r8[0] * sc; q0[17] = r8[1] * sc;
+            let r9 = unpack8(qbuf[e + 9u]); q0[18] = r9[0] * sc; q0[19] = r9[1] * sc;
+            let r10 = unpack8(qbuf[e + 10u]); q0[20] = r10[0] * sc; q0[21] = r10[1] * sc;
+            let r11 = unpack8(qbuf[e + 11u]); q0[22] = r11[0] * sc; q0[23] = r11[1] * sc;
+            let r12 = unpack8(qbuf[e + 12u]); q0[24] = r12[0] * sc; q0[25] = r12[1] * sc;
+            let r13 = unpack8(qbuf[e + 13u]); q0[26] = r13[0] * sc; q0[27] = r13[1] * sc;
+            let r14 = unpack8(qbuf[e + 14u]); q0[28] = r14[0] * sc; q0[29] = r14[1] * sc;
+            let r15 = unpack8(qbuf[e + 15u]); q0[30] = r15[0] * sc; q0[31] = r15[1] * sc;
         }
     }
     if (QPL > 1u) {
         let e = p.q_offset4 / 2u + (b * sq + i1) * qst + h * d8;
-        let r0 = unpack8(q8[e + 0u]); q1[0] = r0[0] * sc; q1[1] = r0[1] * sc;
-        let r1 = unpack8(q8[e + 1u]); q1[2] = r1[0] * sc; q1[3] = r1[1] * sc;
-        let r2 = unpack8(q8[e + 2u]); q1[4] = r2[0] * sc; q1[5] = r2[1] * sc;
-        let r3 = unpack8(q8[e + 3u]); q1[6] = r3[0] * sc; q1[7] = r3[1] * sc;
-        let r4 = unpack8(q8[e + 4u]); q1[8] = r4[0] * sc; q1[9] = r4[1] * sc;
-        let r5 = unpack8(q8[e + 5u]); q1[10] = r5[0] * sc; q1[11] = r5[1] * sc;
-        let r6 = unpack8(q8[e + 6u]); q1[12] = r6[0] * sc; q1[13] = r6[1] * sc;
-        let r7 = unpack8(q8[e + 7u]); q1[14] = r7[0] * sc; q1[15] = r7[1] * sc;
+        let r0 = unpack8(qbuf[e + 0u]); q1[0] = r0[0] * sc; q1[1] = r0[1] * sc;
+        let r1 = unpack8(qbuf[e + 1u]); q1[2] = r1[0] * sc; q1[3] = r1[1] * sc;
+        let r2 = unpack8(qbuf[e + 2u]); q1[4] = r2[0] * sc; q1[5] = r2[1] * sc;
+        let r3 = unpack8(qbuf[e + 3u]); q1[6] = r3[0] * sc; q1[7] = r3[1] * sc;
+        let r4 = unpack8(qbuf[e + 4u]); q1[8] = r4[0] * sc; q1[9] = r4[1] * sc;
+        let r5 = unpack8(qbuf[e + 5u]); q1[10] = r5[0] * sc; q1[11] = r5[1] * sc;
+        let r6 = unpack8(qbuf[e + 6u]); q1[12] = r6[0] * sc; q1[13] = r6[1] * sc;
+        let r7 = unpack8(qbuf[e + 7u]); q1[14] = r7[0] * sc; q1[15] = r7[1] * sc;
         if (HD128) {
-            let r8 = unpack8(q8[e + 8u]); q1[16] = r8[0] * sc; q1[17] = r8[1] * sc;
-            let r9 = unpack8(q8[e + 9u]); q1[18] = r9[0] * sc; q1[19] = r9[1] * sc;
-            let r10 = unpack8(q8[e + 10u]); q1[20] = r10[0] * sc; q1[21] = r10[1] * sc;
-            let r11 = unpack8(q8[e + 11u]); q1[22] = r11[0] * sc; q1[23] = r11[1] * sc;
-            let r12 = unpack8(q8[e + 12u]); q1[24] = r12[0] * sc; q1[25] = r12[1] * sc;
-            let r13 = unpack8(q8[e + 13u]); q1[26] = r13[0] * sc; q1[27] = r13[1] * sc;
-            let r14 = unpack8(q8[e + 14u]); q1[28] = r14[0] * sc; q1[29] = r14[1] * sc;
-            let r15 = unpack8(q8[e + 15u]); q1[30] = r15[0] * sc; q1[31] = r15[1] * sc;
+            let r8 = unpack8(qbuf[e + 8u]); q1[16] = r8[0] * sc; q1[17] = r8[1] * sc;
+            let r9 = unpack8(qbuf[e + 9u]); q1[18] = r9[0] * sc; q1[19] = r9[1] * sc;
+            let r10 = unpack8(qbuf[e + 10u]); q1[20] = r10[0] * sc; q1[21] = r10[1] * sc;
+            let r11 = unpack8(qbuf[e + 11u]); q1[22] = r11[0] * sc; q1[23] = r11[1] * sc;
+            let r12 = unpack8(qbuf[e + 12u]); q1[24] = r12[0] * sc; q1[25] = r12[1] * sc;
+            let r13 = unpack8(qbuf[e + 13u]); q1[26] = r13[0] * sc; q1[27] = r13[1] * sc;
+            let r14 = unpack8(qbuf[e + 14u]); q1[28] = r14[0] * sc; q1[29] = r14[1] * sc;
+            let r15 = unpack8(qbuf[e + 15u]); q1[30] = r15[0] * sc; q1[31] = r15[1] * sc;
         }
     }
     if (QPL > 2u) {
         let e = p.q_offset4 / 2u + (b * sq + i2) * qst + h * d8;
-        let r0 = unpack8(q8[e + 0u]); q2[0] = r0[0] * sc; q2[1] = r0[1] * sc;
-        let r1 = unpack8(q8[e + 1u]); q2[2] = r1[0] * sc; q2[3] = r1[1] * sc;
-        let r2 = unpack8(q8[e + 2u]); q2[4] = r2[0] * sc; q2[5] = r2[1] * sc;
-        let r3 = unpack8(q8[e + 3u]); q2[6] = r3[0] * sc; q2[7] = r3[1] * sc;
-        let r4 = unpack8(q8[e + 4u]); q2[8] = r4[0] * sc; q2[9] = r4[1] * sc;
-        let r5 = unpack8(q8[e + 5u]); q2[10] = r5[0] * sc; q2[11] = r5[1] * sc;
-        let r6 = unpack8(q8[e + 6u]); q2[12] = r6[0] * sc; q2[13] = r6[1] * sc;
-        let r7 = unpack8(q8[e + 7u]); q2[14] = r7[0] * sc; q2[15] = r7[1] * sc;
+        let r0 = unpack8(qbuf[e + 0u]); q2[0] = r0[0] * sc; q2[1] = r0[1] * sc;
+        let r1 = unpack8(qbuf[e + 1u]); q2[2] = r1[0] * sc; q2[3] = r1[1] * sc;
+        let r2 = unpack8(qbuf[e + 2u]); q2[4] = r2[0] * sc; q2[5] = r2[1] * sc;
+        let r3 = unpack8(qbuf[e + 3u]); q2[6] = r3[0] * sc; q2[7] = r3[1] * sc;
+        let r4 = unpack8(qbuf[e + 4u]); q2[8] = r4[0] * sc; q2[9] = r4[1] * sc;
+        let r5 = unpack8(qbuf[e + 5u]); q2[10] = r5[0] * sc; q2[11] = r5[1] * sc;
+        let r6 = unpack8(qbuf[e + 6u]); q2[12] = r6[0] * sc; q2[13] = r6[1] * sc;
+        let r7 = unpack8(qbuf[e + 7u]); q2[14] = r7[0] * sc; q2[15] = r7[1] * sc;
         if (HD128) {
-            let r8 = unpack8(q8[e + 8u]); q2[16] = r8[0] * sc; q2[17] = r8[1] * sc;
-            let r9 = unpack8(q8[e + 9u]); q2[18] = r9[0] * sc; q2[19] = r9[1] * sc;
-            let r10 = unpack8(q8[e + 10u]); q2[20] = r10[0] * sc; q2[21] = r10[1] * sc;
-            let r11 = unpack8(q8[e + 11u]); q2[22] = r11[0] * sc; q2[23] = r11[1] * sc;
-            let r12 = unpack8(q8[e + 12u]); q2[24] = r12[0] * sc; q2[25] = r12[1] * sc;
-            let r13 = unpack8(q8[e + 13u]); q2[26] = r13[0] * sc; q2[27] = r13[1] * sc;
-            let r14 = unpack8(q8[e + 14u]); q2[28] = r14[0] * sc; q2[29] = r14[1] * sc;
-            let r15 = unpack8(q8[e + 15u]); q2[30] = r15[0] * sc; q2[31] = r15[1] * sc;
+            let r8 = unpack8(qbuf[e + 8u]); q2[16] = r8[0] * sc; q2[17] = r8[1] * sc;
+            let r9 = unpack8(qbuf[e + 9u]); q2[18] = r9[0] * sc; q2[19] = r9[1] * sc;
+            let r10 = unpack8(qbuf[e + 10u]); q2[20] = r10[0] * sc; q2[21] = r10[1] * sc;
+            let r11 = unpack8(qbuf[e + 11u]); q2[22] = r11[0] * sc; q2[23] = r11[1] * sc;
+            let r12 = unpack8(qbuf[e + 12u]); q2[24] = r12[0] * sc; q2[25] = r12[1] * sc;
+            let r13 = unpack8(qbuf[e + 13u]); q2[26] = r13[0] * sc; q2[27] = r13[1] * sc;
+            let r14 = unpack8(qbuf[e + 14u]); q2[28] = r14[0] * sc; q2[29] = r14[1] * sc;
+            let r15 = unpack8(qbuf[e + 15u]); q2[30] = r15[0] * sc; q2[31] = r15[1] * sc;
         }
     }
     if (QPL > 3u) {
         let e = p.q_offset4 / 2u + (b * sq + i3) * qst + h * d8;
-        let r0 = unpack8(q8[e + 0u]); q3[0] = r0[0] * sc; q3[1] = r0[1] * sc;
-        let r1 = unpack8(q8[e + 1u]); q3[2] = r1[0] * sc; q3[3] = r1[1] * sc;
-        let r2 = unpack8(q8[e + 2u]); q3[4] = r2[0] * sc; q3[5] = r2[1] * sc;
-        let r3 = unpack8(q8[e + 3u]); q3[6] = r3[0] * sc; q3[7] = r3[1] * sc;
-        let r4 = unpack8(q8[e + 4u]); q3[8] = r4[0] * sc; q3[9] = r4[1] * sc;
-        let r5 = unpack8(q8[e + 5u]); q3[10] = r5[0] * sc; q3[11] = r5[1] * sc;
-        let r6 = unpack8(q8[e + 6u]); q3[12] = r6[0] * sc; q3[13] = r6[1] * sc;
-        let r7 = unpack8(q8[e + 7u]); q3[14] = r7[0] * sc; q3[15] = r7[1] * sc;
+        let r0 = unpack8(qbuf[e + 0u]); q3[0] = r0[0] * sc; q3[1] = r0[1] * sc;
+        let r1 = unpack8(qbuf[e + 1u]); q3[2] = r1[0] * sc; q3[3] = r1[1] * sc;
+        let r2 = unpack8(qbuf[e + 2u]); q3[4] = r2[0] * sc; q3[5] = r2[1] * sc;
+        let r3 = unpack8(qbuf[e + 3u]); q3[6] = r3[0] * sc; q3[7] = r3[1] * sc;
+        let r4 = unpack8(qbuf[e + 4u]); q3[8] = r4[0] * sc; q3[9] = r4[1] * sc;
+        let r5 = unpack8(qbuf[e + 5u]); q3[10] = r5[0] * sc; q3[11] = r5[1] * sc;
+        let r6 = unpack8(qbuf[e + 6u]); q3[12] = r6[0] * sc; q3[13] = r6[1] * sc;
+        let r7 = unpack8(qbuf[e + 7u]); q3[14] = r7[0] * sc; q3[15] = r7[1] * sc;
         if (HD128) {
-            let r8 = unpack8(q8[e + 8u]); q3[16] = r8[0] * sc; q3[17] = r8[1] * sc;
-            let r9 = unpack8(q8[e + 9u]); q3[18] = r9[0] * sc; q3[19] = r9[1] * sc;
-            let r10 = unpack8(q8[e + 10u]); q3[20] = r10[0] * sc; q3[21] = r10[1] * sc;
-            let r11 = unpack8(q8[e + 11u]); q3[22] = r11[0] * sc; q3[23] = r11[1] * sc;
-            let r12 = unpack8(q8[e + 12u]); q3[24] = r12[0] * sc; q3[25] = r12[1] * sc;
-            let r13 = unpack8(q8[e + 13u]); q3[26] = r13[0] * sc; q3[27] = r13[1] * sc;
-            let r14 = unpack8(q8[e + 14u]); q3[28] = r14[0] * sc; q3[29] = r14[1] * sc;
-            let r15 = unpack8(q8[e + 15u]); q3[30] = r15[0] * sc; q3[31] = r15[1] * sc;
+            let r8 = unpack8(qbuf[e + 8u]); q3[16] = r8[0] * sc; q3[17] = r8[1] * sc;
+            let r9 = unpack8(qbuf[e + 9u]); q3[18] = r9[0] * sc; q3[19] = r9[1] * sc;
+            let r10 = unpack8(qbuf[e + 10u]); q3[20] = r10[0] * sc; q3[21] = r10[1] * sc;
+            let r11 = unpack8(qbuf[e + 11u]); q3[22] = r11[0] * sc; q3[23] = r11[1] * sc;
+            let r12 = unpack8(qbuf[e + 12u]); q3[24] = r12[0] * sc; q3[25] = r12[1] * sc;
+            let r13 = unpack8(qbuf[e + 13u]); q3[26] = r13[0] * sc; q3[27] = r13[1] * sc;
+            let r14 = unpack8(qbuf[e + 14u]); q3[28] = r14[0] * sc; q3[29] = r14[1] * sc;
+            let r15 = unpack8(qbuf[e + 15u]); q3[30] = r15[0] * sc; q3[31] = r15[1] * sc;
         }
     }
     if (QPL > 4u) {
         let e = p.q_offset4 / 2u + (b * sq + i4) * qst + h * d8;
-        let r0 = unpack8(q8[e + 0u]); q4[0] = r0[0] * sc; q4[1] = r0[1] * sc;
-        let r1 = unpack8(q8[e + 1u]); q4[2] = r1[0] * sc; q4[3] = r1[1] * sc;
-        let r2 = unpack8(q8[e + 2u]); q4[4] = r2[0] * sc; q4[5] = r2[1] * sc;
-        let r3 = unpack8(q8[e + 3u]); q4[6] = r3[0] * sc; q4[7] = r3[1] * sc;
-        let r4 = unpack8(q8[e + 4u]); q4[8] = r4[0] * sc; q4[9] = r4[1] * sc;
-        let r5 = unpack8(q8[e + 5u]); q4[10] = r5[0] * sc; q4[11] = r5[1] * sc;
-        let r6 = unpack8(q8[e + 6u]); q4[12] = r6[0] * sc; q4[13] = r6[1] * sc;
-        let r7 = unpack8(q8[e + 7u]); q4[14] = r7[0] * sc; q4[15] = r7[1] * sc;
+        let r0 = unpack8(qbuf[e + 0u]); q4[0] = r0[0] * sc; q4[1] = r0[1] * sc;
+        let r1 = unpack8(qbuf[e + 1u]); q4[2] = r1[0] * sc; q4[3] = r1[1] * sc;
+        let r2 = unpack8(qbuf[e + 2u]); q4[4] = r2[0] * sc; q4[5] = r2[1] * sc;
+        let r3 = unpack8(qbuf[e + 3u]); q4[6] = r3[0] * sc; q4[7] = r3[1] * sc;
+        let r4 = unpack8(qbuf[e + 4u]); q4[8] = r4[0] * sc; q4[9] = r4[1] * sc;
+        let r5 = unpack8(qbuf[e + 5u]); q4[10] = r5[0] * sc; q4[11] = r5[1] * sc;
+        let r6 = unpack8(qbuf[e + 6u]); q4[12] = r6[0] * sc; q4[13] = r6[1] * sc;
+        let r7 = unpack8(qbuf[e + 7u]); q4[14] = r7[0] * sc; q4[15] = r7[1] * sc;
         if (HD128) {
-            let r8 = unpack8(q8[e + 8u]); q4[16] = r8[0] * sc; q4[17] = r8[1] * sc;
-            let r9 = unpack8(q8[e + 9u]); q4[18] = r9[0] * sc; q4[19] = r9[1] * sc;
-            let r10 = unpack8(q8[e + 10u]); q4[20] = r10[0] * sc; q4[21] = r10[1] * sc;
-            let r11 = unpack8(q8[e + 11u]); q4[22] = r11[0] * sc; q4[23] = r11[1] * sc;
-            let r12 = unpack8(q8[e + 12u]); q4[24] = r12[0] * sc; q4[25] = r12[1] * sc;
-            let r13 = unpack8(q8[e + 13u]); q4[26] = r13[0] * sc; q4[27] = r13[1] * sc;
-            let r14 = unpack8(q8[e + 14u]); q4[28] = r14[0] * sc; q4[29] = r14[1] * sc;
-            let r15 = unpack8(q8[e + 15u]); q4[30] = r15[0] * sc; q4[31] = r15[1] * sc;
+            let r8 = unpack8(qbuf[e + 8u]); q4[16] = r8[0] * sc; q4[17] = r8[1] * sc;
+            let r9 = unpack8(qbuf[e + 9u]); q4[18] = r9[0] * sc; q4[19] = r9[1] * sc;
+            let r10 = unpack8(qbuf[e + 10u]); q4[20] = r10[0] * sc; q4[21] = r10[1] * sc;
+            let r11 = unpack8(qbuf[e + 11u]); q4[22] = r11[0] * sc; q4[23] = r11[1] * sc;
+            let r12 = unpack8(qbuf[e + 12u]); q4[24] = r12[0] * sc; q4[25] = r12[1] * sc;
+            let r13 = unpack8(qbuf[e + 13u]); q4[26] = r13[0] * sc; q4[27] = r13[1] * sc;
+            let r14 = unpack8(qbuf[e + 14u]); q4[28] = r14[0] * sc; q4[29] = r14[1] * sc;
+            let r15 = unpack8(qbuf[e + 15u]); q4[30] = r15[0] * sc; q4[31] = r15[1] * sc;
         }
     }
     if (QPL > 5u) {
         let e = p.q_offset4 / 2u + (b * sq + i5) * qst + h * d8;
-        let r0 = unpack8(q8[e + 0u]); q5[0] = r0[0] * sc; q5[1] = r0[1] * sc;
-        let r1 = unpack8(q8[e + 1u]); q5[2] = r1[0] * sc; q5[3] = r1[1] * sc;
-        let r2 = unpack8(q8[e + 2u]); q5[4] = r2[0] * sc; q5[5] = r2[1] * sc;
-        let r3 = unpack8(q8[e + 3u]); q5[6] = r3[0] * sc; q5[7] = r3[1] * sc;
-        let r4 = unpack8(q8[e + 4u]); q5[8] = r4[0] * sc; q5[9] = r4[1] * sc;
-        let r5 = unpack8(q8[e + 5u]); q5[10] = r5[0] * sc; q5[11] = r5[1] * sc;
-        let r6 = unpack8(q8[e + 6u]); q5[12] = r6[0] * sc; q5[13] = r6[1] * sc;
-        let r7 = unpack8(q8[e + 7u]); q5[14] = r7[0] * sc; q5[15] = r7[1] * sc;
+        let r0 = unpack8(qbuf[e + 0u]); q5[0] = r0[0] * sc; q5[1] = r0[1] * sc;
+        let r1 = unpack8(qbuf[e + 1u]); q5[2] = r1[0] * sc; q5[3] = r1[1] * sc;
+        let r2 = unpack8(qbuf[e + 2u]); q5[4] = r2[0] * sc; q5[5] = r2[1] * sc;
+        let r3 = unpack8(qbuf[e + 3u]); q5[6] = r3[0] * sc; q5[7] = r3[1] * sc;
+        let r4 = unpack8(qbuf[e + 4u]); q5[8] = r4[0] * sc; q5[9] = r4[1] * sc;
+        let r5 = unpack8(qbuf[e + 5u]); q5[10] = r5[0] * sc; q5[11] = r5[1] * sc;
+        let r6 = unpack8(qbuf[e + 6u]); q5[12] = r6[0] * sc; q5[13] = r6[1] * sc;
+        let r7 = unpack8(qbuf[e + 7u]); q5[14] = r7[0] * sc; q5[15] = r7[1] * sc;
         if (HD128) {
-            let r8 = unpack8(q8[e + 8u]); q5[16] = r8[0] * sc; q5[17] = r8[1] * sc;
-            let r9 = unpack8(q8[e + 9u]); q5[18] = r9[0] * sc; q5[19] = r9[1] * sc;
-            let r10 = unpack8(q8[e + 10u]); q5[20] = r10[0] * sc; q5[21] = r10[1] * sc;
-            let r11 = unpack8(q8[e + 11u]); q5[22] = r11[0] * sc; q5[23] = r11[1] * sc;
-            let r12 = unpack8(q8[e + 12u]); q5[24] = r12[0] * sc; q5[25] = r12[1] * sc;
-            let r13 = unpack8(q8[e + 13u]); q5[26] = r13[0] * sc; q5[27] = r13[1] * sc;
-            let r14 = unpack8(q8[e + 14u]); q5[28] = r14[0] * sc; q5[29] = r14[1] * sc;
-            let r15 = unpack8(q8[e + 15u]); q5[30] = r15[0] * sc; q5[31] = r15[1] * sc;
+            let r8 = unpack8(qbuf[e + 8u]); q5[16] = r8[0] * sc; q5[17] = r8[1] * sc;
+            let r9 = unpack8(qbuf[e + 9u]); q5[18] = r9[0] * sc; q5[19] = r9[1] * sc;
+            let r10 = unpack8(qbuf[e + 10u]); q5[20] = r10[0] * sc; q5[21] = r10[1] * sc;
+            let r11 = unpack8(qbuf[e + 11u]); q5[22] = r11[0] * sc; q5[23] = r11[1] * sc;
+            let r12 = unpack8(qbuf[e + 12u]); q5[24] = r12[0] * sc; q5[25] = r12[1] * sc;
+            let r13 = unpack8(qbuf[e + 13u]); q5[26] = r13[0] * sc; q5[27] = r13[1] * sc;
+            let r14 = unpack8(qbuf[e + 14u]); q5[28] = r14[0] * sc; q5[29] = r14[1] * sc;
+            let r15 = unpack8(qbuf[e + 15u]); q5[30] = r15[0] * sc; q5[31] = r15[1] * sc;
         }
     }
     if (QPL > 6u) {
         let e = p.q_offset4 / 2u + (b * sq + i6) * qst + h * d8;
-        let r0 = unpack8(q8[e + 0u]); q6[0] = r0[0] * sc; q6[1] = r0[1] * sc;
-        let r1 = unpack8(q8[e + 1u]); q6[2] = r1[0] * sc; q6[3] = r1[1] * sc;
-        let r2 = unpack8(q8[e + 2u]); q6[4] = r2[0] * sc; q6[5] = r2[1] * sc;
-        let r3 = unpack8(q8[e + 3u]); q6[6] = r3[0] * sc; q6[7] = r3[1] * sc;
-        let r4 = unpack8(q8[e + 4u]); q6[8] = r4[0] * sc; q6[9] = r4[1] * sc;
-        let r5 = unpack8(q8[e + 5u]); q6[10] = r5[0] * sc; q6[11] = r5[1] * sc;
-        let r6 = unpack8(q8[e + 6u]); q6[12] = r6[0] * sc; q6[13] = r6[1] * sc;
-        let r7 = unpack8(q8[e + 7u]); q6[14] = r7[0] * sc; q6[15] = r7[1] * sc;
+        let r0 = unpack8(qbuf[e + 0u]); q6[0] = r0[0] * sc; q6[1] = r0[1] * sc;
+        let r1 = unpack8(qbuf[e + 1u]); q6[2] = r1[0] * sc; q6[3] = r1[1] * sc;
+        let r2 = unpack8(qbuf[e + 2u]); q6[4] = r2[0] * sc; q6[5] = r2[1] * sc;
+        let r3 = unpack8(qbuf[e + 3u]); q6[6] = r3[0] * sc; q6[7] = r3[1] * sc;
+        let r4 = unpack8(qbuf[e + 4u]); q6[8] = r4[0] * sc; q6[9] = r4[1] * sc;
+        let r5 = unpack8(qbuf[e + 5u]); q6[10] = r5[0] * sc; q6[11] = r5[1] * sc;
+        let r6 = unpack8(qbuf[e + 6u]); q6[12] = r6[0] * sc; q6[13] = r6[1] * sc;
+        let r7 = unpack8(qbuf[e + 7u]); q6[14] = r7[0] * sc; q6[15] = r7[1] * sc;
         if (HD128) {
-            let r8 = unpack8(q8[e + 8u]); q6[16] = r8[0] * sc; q6[17] = r8[1] * sc;
-            let r9 = unpack8(q8[e + 9u]); q6[18] = r9[0] * sc; q6[19] = r9[1] * sc;
-            let r10 = unpack8(q8[e + 10u]); q6[20] = r10[0] * sc; q6[21] = r10[1] * sc;
-            let r11 = unpack8(q8[e + 11u]); q6[22] = r11[0] * sc; q6[23] = r11[1] * sc;
-            let r12 = unpack8(q8[e + 12u]); q6[24] = r12[0] * sc; q6[25] = r12[1] * sc;
-            let r13 = unpack8(q8[e + 13u]); q6[26] = r13[0] * sc; q6[27] = r13[1] * sc;
-            let r14 = unpack8(q8[e + 14u]); q6[28] = r14[0] * sc; q6[29] = r14[1] * sc;
-            let r15 = unpack8(q8[e + 15u]); q6[30] = r15[0] * sc; q6[31] = r15[1] * sc;
+            let r8 = unpack8(qbuf[e + 8u]); q6[16] = r8[0] * sc; q6[17] = r8[1] * sc;
+            let r9 = unpack8(qbuf[e + 9u]); q6[18] = r9[0] * sc; q6[19] = r9[1] * sc;
+            let r10 = unpack8(qbuf[e + 10u]); q6[20] = r10[0] * sc; q6[21] = r10[1] * sc;
+            let r11 = unpack8(qbuf[e + 11u]); q6[22] = r11[0] * sc; q6[23] = r11[1] * sc;
+            let r12 = unpack8(qbuf[e + 12u]); q6[24] = r12[0] * sc; q6[25] = r12[1] * sc;
+            let r13 = unpack8(qbuf[e + 13u]); q6[26] = r13[0] * sc; q6[27] = r13[1] * sc;
+            let r14 = unpack8(qbuf[e + 14u]); q6[28] = r14[0] * sc; q6[29] = r14[1] * sc;
+            let r15 = unpack8(qbuf[e + 15u]); q6[30] = r15[0] * sc; q6[31] = r15[1] * sc;
         }
     }
     if (QPL > 7u) {
         let e = p.q_offset4 / 2u + (b * sq + i7) * qst + h * d8;
-        let r0 = unpack8(q8[e + 0u]); q7[0] = r0[0] * sc; q7[1] = r0[1] * sc;
-        let r1 = unpack8(q8[e + 1u]); q7[2] = r1[0] * sc; q7[3] = r1[1] * sc;
-        let r2 = unpack8(q8[e + 2u]); q7[4] = r2[0] * sc; q7[5] = r2[1] * sc;
-        let r3 = unpack8(q8[e + 3u]); q7[6] = r3[0] * sc; q7[7] = r3[1] * sc;
-        let r4 = unpack8(q8[e + 4u]); q7[8] = r4[0] * sc; q7[9] = r4[1] * sc;
-        let r5 = unpack8(q8[e + 5u]); q7[10] = r5[0] * sc; q7[11] = r5[1] * sc;
-        let r6 = unpack8(q8[e + 6u]); q7[12] = r6[0] * sc; q7[13] = r6[1] * sc;
-        let r7 = unpack8(q8[e + 7u]); q7[14] = r7[0] * sc; q7[15] = r7[1] * sc;
+        let r0 = unpack8(qbuf[e + 0u]); q7[0] = r0[0] * sc; q7[1] = r0[1] * sc;
+        let r1 = unpack8(qbuf[e + 1u]); q7[2] = r1[0] * sc; q7[3] = r1[1] * sc;
+        let r2 = unpack8(qbuf[e + 2u]); q7[4] = r2[0] * sc; q7[5] = r2[1] * sc;
+        let r3 = unpack8(qbuf[e + 3u]); q7[6] = r3[0] * sc; q7[7] = r3[1] * sc;
+        let r4 = unpack8(qbuf[e + 4u]); q7[8] = r4[0] * sc; q7[9] = r4[1] * sc;
+        let r5 = unpack8(qbuf[e + 5u]); q7[10] = r5[0] * sc; q7[11] = r5[1] * sc;
+        let r6 = unpack8(qbuf[e + 6u]); q7[12] = r6[0] * sc; q7[13] = r6[1] * sc;
+        let r7 = unpack8(qbuf[e + 7u]); q7[14] = r7[0] * sc; q7[15] = r7[1] * sc;
         if (HD128) {
-            let r8 = unpack8(q8[e + 8u]); q7[16] = r8[0] * sc; q7[17] = r8[1] * sc;
-            let r9 = unpack8(q8[e + 9u]); q7[18] = r9[0] * sc; q7[19] = r9[1] * sc;
-            let r10 = unpack8(q8[e + 10u]); q7[20] = r10[0] * sc; q7[21] = r10[1] * sc;
-            let r11 = unpack8(q8[e + 11u]); q7[22] = r11[0] * sc; q7[23] = r11[1] * sc;
-            let r12 = unpack8(q8[e + 12u]); q7[24] = r12[0] * sc; q7[25] = r12[1] * sc;
-            let r13 = unpack8(q8[e + 13u]); q7[26] = r13[0] * sc; q7[27] = r13[1] * sc;
-            let r14 = unpack8(q8[e + 14u]); q7[28] = r14[0] * sc; q7[29] = r14[1] * sc;
-            let r15 = unpack8(q8[e + 15u]); q7[30] = r15[0] * sc; q7[31] = r15[1] * sc;
+            let r8 = unpack8(qbuf[e + 8u]); q7[16] = r8[0] * sc; q7[17] = r8[1] * sc;
+            let r9 = unpack8(qbuf[e + 9u]); q7[18] = r9[0] * sc; q7[19] = r9[1] * sc;
+            let r10 = unpack8(qbuf[e + 10u]); q7[20] = r10[0] * sc; q7[21] = r10[1] * sc;
+            let r11 = unpack8(qbuf[e + 11u]); q7[22] = r11[0] * sc; q7[23] = r11[1] * sc;
+            let r12 = unpack8(qbuf[e + 12u]); q7[24] = r12[0] * sc; q7[25] = r12[1] * sc;
+            let r13 = unpack8(qbuf[e + 13u]); q7[26] = r13[0] * sc; q7[27] = r13[1] * sc;
+            let r14 = unpack8(qbuf[e + 14u]); q7[28] = r14[0] * sc; q7[29] = r14[1] * sc;
+            let r15 = unpack8(qbuf[e + 15u]); q7[30] = r15[0] * sc; q7[31] = r15[1] * sc;
         }
     }
     var a0: array<vec4<f32>, 32>;
@@ -302,9 +308,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         var sl0 = vec4<f32>(); var sh0 = vec4<f32>(); var sl1 = vec4<f32>(); var sh1 = vec4<f32>(); var sl2 = vec4<f32>(); var sh2 = vec4<f32>(); var sl3 = vec4<f32>(); var sh3 = vec4<f32>(); var sl4 = vec4<f32>(); var sh4 = vec4<f32>(); var sl5 = vec4<f32>(); var sh5 = vec4<f32>(); var sl6 = vec4<f32>(); var sh6 = vec4<f32>(); var sl7 = vec4<f32>(); var sh7 = vec4<f32>();
         {  // key j0 + 0
             let e = kb + min(j0 + 0u, last) * kst;
-            let k0 = unpack8(k8[e]);
+            let k0 = unpack8(kbuf[e]);
             var k1 = mat2x4<f32>();
-            if (HD128) { k1 = unpack8(k8[e + 8u]); }
+            if (HD128) { k1 = unpack8(kbuf[e + 8u]); }
             var d0 = vec4<f32>(); var d1 = vec4<f32>(); var d2 = vec4<f32>(); var d3 = vec4<f32>(); var d4 = vec4<f32>(); var d5 = vec4<f32>(); var d6 = vec4<f32>(); var d7 = vec4<f32>();
             { let kv = subgroupBroadcast(k0[0], 0u); d0 = fma(q0[0], kv, d0); if (QPL > 1u) { d1 = fma(q1[0], kv, d1); if (QPL > 2u) { d2 = fma(q2[0], kv, d2); if (QPL > 3u) { d3 = fma(q3[0], kv, d3); if (QPL > 4u) { d4 = fma(q4[0], kv, d4); if (QPL > 5u) { d5 = fma(q5[0], kv, d5); if (QPL > 6u) { d6 = fma(q6[0], kv, d6); if (QPL > 7u) { d7 = fma(q7[0], kv, d7); } } } } } } } }
             { let kv = subgroupBroadcast(k0[1], 0u); d0 = fma(q0[1], kv, d0); if (QPL > 1u) { d1 = fma(q1[1], kv, d1); if (QPL > 2u) { d2 = fma(q2[1], kv, d2); if (QPL > 3u) { d3 = fma(q3[1], kv, d3); if (QPL > 4u) { d4 = fma(q4[1], kv, d4); if (QPL > 5u) { d5 = fma(q5[1], kv, d5); if (QPL > 6u) { d6 = fma(q6[1], kv, d6); if (QPL > 7u) { d7 = fma(q7[1], kv, d7); } } } } } } } }
@@ -344,9 +350,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         }
         {  // key j0 + 1
             let e = kb + min(j0 + 1u, last) * kst;
-            let k0 = unpack8(k8[e]);
+            let k0 = unpack8(kbuf[e]);
             var k1 = mat2x4<f32>();
-            if (HD128) { k1 = unpack8(k8[e + 8u]); }
+            if (HD128) { k1 = unpack8(kbuf[e + 8u]); }
             var d0 = vec4<f32>(); var d1 = vec4<f32>(); var d2 = vec4<f32>(); var d3 = vec4<f32>(); var d4 = vec4<f32>(); var d5 = vec4<f32>(); var d6 = vec4<f32>(); var d7 = vec4<f32>();
             { let kv = subgroupBroadcast(k0[0], 0u); d0 = fma(q0[0], kv, d0); if (QPL > 1u) { d1 = fma(q1[0], kv, d1); if (QPL > 2u) { d2 = fma(q2[0], kv, d2); if (QPL > 3u) { d3 = fma(q3[0], kv, d3); if (QPL > 4u) { d4 = fma(q4[0], kv, d4); if (QPL > 5u) { d5 = fma(q5[0], kv, d5); if (QPL > 6u) { d6 = fma(q6[0], kv, d6); if (QPL > 7u) { d7 = fma(q7[0], kv, d7); } } } } } } } }
             { let kv = subgroupBroadcast(k0[1], 0u); d0 = fma(q0[1], kv, d0); if (QPL > 1u) { d1 = fma(q1[1], kv, d1); if (QPL > 2u) { d2 = fma(q2[1], kv, d2); if (QPL > 3u) { d3 = fma(q3[1], kv, d3); if (QPL > 4u) { d4 = fma(q4[1], kv, d4); if (QPL > 5u) { d5 = fma(q5[1], kv, d5); if (QPL > 6u) { d6 = fma(q6[1], kv, d6); if (QPL > 7u) { d7 = fma(q7[1], kv, d7); } } } } } } } }
@@ -386,9 +392,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         }
         {  // key j0 + 2
             let e = kb + min(j0 + 2u, last) * kst;
-            let k0 = unpack8(k8[e]);
+            let k0 = unpack8(kbuf[e]);
             var k1 = mat2x4<f32>();
-            if (HD128) { k1 = unpack8(k8[e + 8u]); }
+            if (HD128) { k1 = unpack8(kbuf[e + 8u]); }
             var d0 = vec4<f32>(); var d1 = vec4<f32>(); var d2 = vec4<f32>(); var d3 = vec4<f32>(); var d4 = vec4<f32>(); var d5 = vec4<f32>(); var d6 = vec4<f32>(); var d7 = vec4<f32>();
             { let kv = subgroupBroadcast(k0[0], 0u); d0 = fma(q0[0], kv, d0); if (QPL > 1u) { d1 = fma(q1[0], kv, d1); if (QPL > 2u) { d2 = fma(q2[0], kv, d2); if (QPL > 3u) { d3 = fma(q3[0], kv, d3); if (QPL > 4u) { d4 = fma(q4[0], kv, d4); if (QPL > 5u) { d5 = fma(q5[0], kv, d5); if (QPL > 6u) { d6 = fma(q6[0], kv, d6); if (QPL > 7u) { d7 = fma(q7[0], kv, d7); } } } } } } } }
             { let kv = subgroupBroadcast(k0[1], 0u); d0 = fma(q0[1], kv, d0); if (QPL > 1u) { d1 = fma(q1[1], kv, d1); if (QPL > 2u) { d2 = fma(q2[1], kv, d2); if (QPL > 3u) { d3 = fma(q3[1], kv, d3); if (QPL > 4u) { d4 = fma(q4[1], kv, d4); if (QPL > 5u) { d5 = fma(q5[1], kv, d5); if (QPL > 6u) { d6 = fma(q6[1], kv, d6); if (QPL > 7u) { d7 = fma(q7[1], kv, d7); } } } } } } } }
@@ -428,9 +434,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         }
         {  // key j0 + 3
             let e = kb + min(j0 + 3u, last) * kst;
-            let k0 = unpack8(k8[e]);
+            let k0 = unpack8(kbuf[e]);
             var k1 = mat2x4<f32>();
-            if (HD128) { k1 = unpack8(k8[e + 8u]); }
+            if (HD128) { k1 = unpack8(kbuf[e + 8u]); }
             var d0 = vec4<f32>(); var d1 = vec4<f32>(); var d2 = vec4<f32>(); var d3 = vec4<f32>(); var d4 = vec4<f32>(); var d5 = vec4<f32>(); var d6 = vec4<f32>(); var d7 = vec4<f32>();
             { let kv = subgroupBroadcast(k0[0], 0u); d0 = fma(q0[0], kv, d0); if (QPL > 1u) { d1 = fma(q1[0], kv, d1); if (QPL > 2u) { d2 = fma(q2[0], kv, d2); if (QPL > 3u) { d3 = fma(q3[0], kv, d3); if (QPL > 4u) { d4 = fma(q4[0], kv, d4); if (QPL > 5u) { d5 = fma(q5[0], kv, d5); if (QPL > 6u) { d6 = fma(q6[0], kv, d6); if (QPL > 7u) { d7 = fma(q7[0], kv, d7); } } } } } } } }
             { let kv = subgroupBroadcast(k0[1], 0u); d0 = fma(q0[1], kv, d0); if (QPL > 1u) { d1 = fma(q1[1], kv, d1); if (QPL > 2u) { d2 = fma(q2[1], kv, d2); if (QPL > 3u) { d3 = fma(q3[1], kv, d3); if (QPL > 4u) { d4 = fma(q4[1], kv, d4); if (QPL > 5u) { d5 = fma(q5[1], kv, d5); if (QPL > 6u) { d6 = fma(q6[1], kv, d6); if (QPL > 7u) { d7 = fma(q7[1], kv, d7); } } } } } } } }
@@ -470,9 +476,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         }
         {  // key j0 + 4
             let e = kb + min(j0 + 4u, last) * kst;
-            let k0 = unpack8(k8[e]);
+            let k0 = unpack8(kbuf[e]);
             var k1 = mat2x4<f32>();
-            if (HD128) { k1 = unpack8(k8[e + 8u]); }
+            if (HD128) { k1 = unpack8(kbuf[e + 8u]); }
             var d0 = vec4<f32>(); var d1 = vec4<f32>(); var d2 = vec4<f32>(); var d3 = vec4<f32>(); var d4 = vec4<f32>(); var d5 = vec4<f32>(); var d6 = vec4<f32>(); var d7 = vec4<f32>();
             { let kv = subgroupBroadcast(k0[0], 0u); d0 = fma(q0[0], kv, d0); if (QPL > 1u) { d1 = fma(q1[0], kv, d1); if (QPL > 2u) { d2 = fma(q2[0], kv, d2); if (QPL > 3u) { d3 = fma(q3[0], kv, d3); if (QPL > 4u) { d4 = fma(q4[0], kv, d4); if (QPL > 5u) { d5 = fma(q5[0], kv, d5); if (QPL > 6u) { d6 = fma(q6[0], kv, d6); if (QPL > 7u) { d7 = fma(q7[0], kv, d7); } } } } } } } }
             { let kv = subgroupBroadcast(k0[1], 0u); d0 = fma(q0[1], kv, d0); if (QPL > 1u) { d1 = fma(q1[1], kv, d1); if (QPL > 2u) { d2 = fma(q2[1], kv, d2); if (QPL > 3u) { d3 = fma(q3[1], kv, d3); if (QPL > 4u) { d4 = fma(q4[1], kv, d4); if (QPL > 5u) { d5 = fma(q5[1], kv, d5); if (QPL > 6u) { d6 = fma(q6[1], kv, d6); if (QPL > 7u) { d7 = fma(q7[1], kv, d7); } } } } } } } }
@@ -512,9 +518,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         }
         {  // key j0 + 5
             let e = kb + min(j0 + 5u, last) * kst;
-            let k0 = unpack8(k8[e]);
+            let k0 = unpack8(kbuf[e]);
             var k1 = mat2x4<f32>();
-            if (HD128) { k1 = unpack8(k8[e + 8u]); }
+            if (HD128) { k1 = unpack8(kbuf[e + 8u]); }
             var d0 = vec4<f32>(); var d1 = vec4<f32>(); var d2 = vec4<f32>(); var d3 = vec4<f32>(); var d4 = vec4<f32>(); var d5 = vec4<f32>(); var d6 = vec4<f32>(); var d7 = vec4<f32>();
             { let kv = subgroupBroadcast(k0[0], 0u); d0 = fma(q0[0], kv, d0); if (QPL > 1u) { d1 = fma(q1[0], kv, d1); if (QPL > 2u) { d2 = fma(q2[0], kv, d2); if (QPL > 3u) { d3 = fma(q3[0], kv, d3); if (QPL > 4u) { d4 = fma(q4[0], kv, d4); if (QPL > 5u) { d5 = fma(q5[0], kv, d5); if (QPL > 6u) { d6 = fma(q6[0], kv, d6); if (QPL > 7u) { d7 = fma(q7[0], kv, d7); } } } } } } } }
             { let kv = subgroupBroadcast(k0[1], 0u); d0 = fma(q0[1], kv, d0); if (QPL > 1u) { d1 = fma(q1[1], kv, d1); if (QPL > 2u) { d2 = fma(q2[1], kv, d2); if (QPL > 3u) { d3 = fma(q3[1], kv, d3); if (QPL > 4u) { d4 = fma(q4[1], kv, d4); if (QPL > 5u) { d5 = fma(q5[1], kv, d5); if (QPL > 6u) { d6 = fma(q6[1], kv, d6); if (QPL > 7u) { d7 = fma(q7[1], kv, d7); } } } } } } } }
@@ -554,9 +560,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         }
         {  // key j0 + 6
             let e = kb + min(j0 + 6u, last) * kst;
-            let k0 = unpack8(k8[e]);
+            let k0 = unpack8(kbuf[e]);
             var k1 = mat2x4<f32>();
-            if (HD128) { k1 = unpack8(k8[e + 8u]); }
+            if (HD128) { k1 = unpack8(kbuf[e + 8u]); }
             var d0 = vec4<f32>(); var d1 = vec4<f32>(); var d2 = vec4<f32>(); var d3 = vec4<f32>(); var d4 = vec4<f32>(); var d5 = vec4<f32>(); var d6 = vec4<f32>(); var d7 = vec4<f32>();
             { let kv = subgroupBroadcast(k0[0], 0u); d0 = fma(q0[0], kv, d0); if (QPL > 1u) { d1 = fma(q1[0], kv, d1); if (QPL > 2u) { d2 = fma(q2[0], kv, d2); if (QPL > 3u) { d3 = fma(q3[0], kv, d3); if (QPL > 4u) { d4 = fma(q4[0], kv, d4); if (QPL > 5u) { d5 = fma(q5[0], kv, d5); if (QPL > 6u) { d6 = fma(q6[0], kv, d6); if (QPL > 7u) { d7 = fma(q7[0], kv, d7); } } } } } } } }
             { let kv = subgroupBroadcast(k0[1], 0u); d0 = fma(q0[1], kv, d0); if (QPL > 1u) { d1 = fma(q1[1], kv, d1); if (QPL > 2u) { d2 = fma(q2[1], kv, d2); if (QPL > 3u) { d3 = fma(q3[1], kv, d3); if (QPL > 4u) { d4 = fma(q4[1], kv, d4); if (QPL > 5u) { d5 = fma(q5[1], kv, d5); if (QPL > 6u) { d6 = fma(q6[1], kv, d6); if (QPL > 7u) { d7 = fma(q7[1], kv, d7); } } } } } } } }
@@ -596,9 +602,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         }
         {  // key j0 + 7
             let e = kb + min(j0 + 7u, last) * kst;
-            let k0 = unpack8(k8[e]);
+            let k0 = unpack8(kbuf[e]);
             var k1 = mat2x4<f32>();
-            if (HD128) { k1 = unpack8(k8[e + 8u]); }
+            if (HD128) { k1 = unpack8(kbuf[e + 8u]); }
             var d0 = vec4<f32>(); var d1 = vec4<f32>(); var d2 = vec4<f32>(); var d3 = vec4<f32>(); var d4 = vec4<f32>(); var d5 = vec4<f32>(); var d6 = vec4<f32>(); var d7 = vec4<f32>();
             { let kv = subgroupBroadcast(k0[0], 0u); d0 = fma(q0[0], kv, d0); if (QPL > 1u) { d1 = fma(q1[0], kv, d1); if (QPL > 2u) { d2 = fma(q2[0], kv, d2); if (QPL > 3u) { d3 = fma(q3[0], kv, d3); if (QPL > 4u) { d4 = fma(q4[0], kv, d4); if (QPL > 5u) { d5 = fma(q5[0], kv, d5); if (QPL > 6u) { d6 = fma(q6[0], kv, d6); if (QPL > 7u) { d7 = fma(q7[0], kv, d7); } } } } } } } }
             { let kv = subgroupBroadcast(k0[1], 0u); d0 = fma(q0[1], kv, d0); if (QPL > 1u) { d1 = fma(q1[1], kv, d1); if (QPL > 2u) { d2 = fma(q2[1], kv, d2); if (QPL > 3u) { d3 = fma(q3[1], kv, d3); if (QPL > 4u) { d4 = fma(q4[1], kv, d4); if (QPL > 5u) { d5 = fma(q5[1], kv, d5); if (QPL > 6u) { d6 = fma(q6[1], kv, d6); if (QPL > 7u) { d7 = fma(q7[1], kv, d7); } } } } } } } }
@@ -656,16 +662,16 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         if (QPL > 5u) { let vl = okl & (jl < vec4(lim5)); let vh = okh & (jh < vec4(lim5)); let s_l = select(vec4(NEG), sl5 + bl, vl); let s_h = select(vec4(NEG), sh5 + bh, vh); let mx = max(m5, max(hmax(s_l), hmax(s_h))); c5 = exp2(m5 - mx); pl5 = select(vec4(0.0), exp2(s_l - vec4(mx)), vl); ph5 = select(vec4(0.0), exp2(s_h - vec4(mx)), vh); l5 = l5 * c5 + (hsum(pl5) + hsum(ph5)); m5 = mx; }
         if (QPL > 6u) { let vl = okl & (jl < vec4(lim6)); let vh = okh & (jh < vec4(lim6)); let s_l = select(vec4(NEG), sl6 + bl, vl); let s_h = select(vec4(NEG), sh6 + bh, vh); let mx = max(m6, max(hmax(s_l), hmax(s_h))); c6 = exp2(m6 - mx); pl6 = select(vec4(0.0), exp2(s_l - vec4(mx)), vl); ph6 = select(vec4(0.0), exp2(s_h - vec4(mx)), vh); l6 = l6 * c6 + (hsum(pl6) + hsum(ph6)); m6 = mx; }
         if (QPL > 7u) { let vl = okl & (jl < vec4(lim7)); let vh = okh & (jh < vec4(lim7)); let s_l = select(vec4(NEG), sl7 + bl, vl); let s_h = select(vec4(NEG), sh7 + bh, vh); let mx = max(m7, max(hmax(s_l), hmax(s_h))); c7 = exp2(m7 - mx); pl7 = select(vec4(0.0), exp2(s_l - vec4(mx)), vl); ph7 = select(vec4(0.0), exp2(s_h - vec4(mx)), vh); l7 = l7 * c7 + (hsum(pl7) + hsum(ph7)); m7 = mx; }
-        let v0 = unpack8(v8[vb + min(j0 + 0u, last) * vst]);
-        let v1 = unpack8(v8[vb + min(j0 + 1u, last) * vst]);
-        let v2 = unpack8(v8[vb + min(j0 + 2u, last) * vst]);
-        let v3 = unpack8(v8[vb + min(j0 + 3u, last) * vst]);
-        let v4 = unpack8(v8[vb + min(j0 + 4u, last) * vst]);
-        let v5 = unpack8(v8[vb + min(j0 + 5u, last) * vst]);
-        let v6 = unpack8(v8[vb + min(j0 + 6u, last) * vst]);
-        let v7 = unpack8(v8[vb + min(j0 + 7u, last) * vst]);
+        let v0 = unpack8(vbuf[vb + min(j0 + 0u, last) * vst]);
+        let v1 = unpack8(vbuf[vb + min(j0 + 1u, last) * vst]);
+        let v2 = unpack8(vbuf[vb + min(j0 + 2u, last) * vst]);
+        let v3 = unpack8(vbuf[vb + min(j0 + 3u, last) * vst]);
+        let v4 = unpack8(vbuf[vb + min(j0 + 4u, last) * vst]);
+        let v5 = unpack8(vbuf[vb + min(j0 + 5u, last) * vst]);
+        let v6 = unpack8(vbuf[vb + min(j0 + 6u, last) * vst]);
+        let v7 = unpack8(vbuf[vb + min(j0 + 7u, last) * vst]);
         var x0 = mat2x4<f32>(); var x1 = mat2x4<f32>(); var x2 = mat2x4<f32>(); var x3 = mat2x4<f32>(); var x4 = mat2x4<f32>(); var x5 = mat2x4<f32>(); var x6 = mat2x4<f32>(); var x7 = mat2x4<f32>();
-        if (HD128) { x0 = unpack8(v8[vb + min(j0 + 0u, last) * vst + 8u]); x1 = unpack8(v8[vb + min(j0 + 1u, last) * vst + 8u]); x2 = unpack8(v8[vb + min(j0 + 2u, last) * vst + 8u]); x3 = unpack8(v8[vb + min(j0 + 3u, last) * vst + 8u]); x4 = unpack8(v8[vb + min(j0 + 4u, last) * vst + 8u]); x5 = unpack8(v8[vb + min(j0 + 5u, last) * vst + 8u]); x6 = unpack8(v8[vb + min(j0 + 6u, last) * vst + 8u]); x7 = unpack8(v8[vb + min(j0 + 7u, last) * vst + 8u]); }
+        if (HD128) { x0 = unpack8(vbuf[vb + min(j0 + 0u, last) * vst + 8u]); x1 = unpack8(vbuf[vb + min(j0 + 1u, last) * vst + 8u]); x2 = unpack8(vbuf[vb + min(j0 + 2u, last) * vst + 8u]); x3 = unpack8(vbuf[vb + min(j0 + 3u, last) * vst + 8u]); x4 = unpack8(vbuf[vb + min(j0 + 4u, last) * vst + 8u]); x5 = unpack8(vbuf[vb + min(j0 + 5u, last) * vst + 8u]); x6 = unpack8(vbuf[vb + min(j0 + 6u, last) * vst + 8u]); x7 = unpack8(vbuf[vb + min(j0 + 7u, last) * vst + 8u]); }
         { let w0 = subgroupBroadcast(v0[0], 0u); let w1 = subgroupBroadcast(v1[0], 0u); let w2 = subgroupBroadcast(v2[0], 0u); let w3 = subgroupBroadcast(v3[0], 0u); let w4 = subgroupBroadcast(v4[0], 0u); let w5 = subgroupBroadcast(v5[0], 0u); let w6 = subgroupBroadcast(v6[0], 0u); let w7 = subgroupBroadcast(v7[0], 0u);
           a0[0] = fma(vec4(ph0.w), w7, fma(vec4(ph0.z), w6, fma(vec4(ph0.y), w5, fma(vec4(ph0.x), w4, fma(vec4(pl0.w), w3, fma(vec4(pl0.z), w2, fma(vec4(pl0.y), w1, fma(vec4(pl0.x), w0, a0[0] * c0)))))))); if (QPL > 1u) { a1[0] = fma(vec4(ph1.w), w7, fma(vec4(ph1.z), w6, fma(vec4(ph1.y), w5, fma(vec4(ph1.x), w4, fma(vec4(pl1.w), w3, fma(vec4(pl1.z), w2, fma(vec4(pl1.y), w1, fma(vec4(pl1.x), w0, a1[0] * c1)))))))); if (QPL > 2u) { a2[0] = fma(vec4(ph2.w), w7, fma(vec4(ph2.z), w6, fma(vec4(ph2.y), w5, fma(vec4(ph2.x), w4, fma(vec4(pl2.w), w3, fma(vec4(pl2.z), w2, fma(vec4(pl2.y), w1, fma(vec4(pl2.x), w0, a2[0] * c2)))))))); if (QPL > 3u) { a3[0] = fma(vec4(ph3.w), w7, fma(vec4(ph3.z), w6, fma(vec4(ph3.y), w5, fma(vec4(ph3.x), w4, fma(vec4(pl3.w), w3, fma(vec4(pl3.z), w2, fma(vec4(pl3.y), w1, fma(vec4(pl3.x), w0, a3[0] * c3)))))))); if (QPL > 4u) { a4[0] = fma(vec4(ph4.w), w7, fma(vec4(ph4.z), w6, fma(vec4(ph4.y), w5, fma(vec4(ph4.x), w4, fma(vec4(pl4.w), w3, fma(vec4(pl4.z), w2, fma(vec4(pl4.y), w1, fma(vec4(pl4.x), w0, a4[0] * c4)))))))); if (QPL > 5u) { a5[0] = fma(vec4(ph5.w), w7, fma(vec4(ph5.z), w6, fma(vec4(ph5.y), w5, fma(vec4(ph5.x), w4, fma(vec4(pl5.w), w3, fma(vec4(pl5.z), w2, fma(vec4(pl5.y), w1, fma(vec4(pl5.x), w0, a5[0] * c5)))))))); if (QPL > 6u) { a6[0] = fma(vec4(ph6.w), w7, fma(vec4(ph6.z), w6, fma(vec4(ph6.y), w5, fma(vec4(ph6.x), w4, fma(vec4(pl6.w), w3, fma(vec4(pl6.z), w2, fma(vec4(pl6.y), w1, fma(vec4(pl6.x), w0, a6[0] * c6)))))))); if (QPL > 7u) { a7[0] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4, fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[0] * c7)))))))); } } } } } } } }
         { let w0 = subgroupBroadcast(v0[1], 0u); let w1 = subgroupBroadcast(v1[1], 0u); let w2 = subgroupBroadcast(v2[1], 0u); let w3 = subgroupBroadcast(v3[1], 0u); let w4 = subgroupBroadcast(v4[1], 0u); let w5 = subgroupBroadcast(v5[1], 0u); let w6 = subgroupBroadcast(v6[1], 0u); let w7 = subgroupBroadcast(v7[1], 0u);
@@ -736,177 +742,177 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     if (first + lane + 0u < sq) {
         let inv = select(0.0, 1.0 / l0, l0 > 0.0);
         let e = ((b * sq + i0) * p.o_stride4 + h * p.head_dim4) / 2u;
-        o8[e + 0u] = pack8(a0[0] * inv, a0[1] * inv);
-        o8[e + 1u] = pack8(a0[2] * inv, a0[3] * inv);
-        o8[e + 2u] = pack8(a0[4] * inv, a0[5] * inv);
-        o8[e + 3u] = pack8(a0[6] * inv, a0[7] * inv);
-        o8[e + 4u] = pack8(a0[8] * inv, a0[9] * inv);
-        o8[e + 5u] = pack8(a0[10] * inv, a0[11] * inv);
-        o8[e + 6u] = pack8(a0[12] * inv, a0[13] * inv);
-        o8[e + 7u] = pack8(a0[14] * inv, a0[15] * inv);
+        obuf[e + 0u] = pack8(a0[0] * inv, a0[1] * inv);
+        obuf[e + 1u] = pack8(a0[2] * inv, a0[3] * inv);
+        obuf[e + 2u] = pack8(a0[4] * inv, a0[5] * inv);
+        obuf[e + 3u] = pack8(a0[6] * inv, a0[7] * inv);
+        obuf[e + 4u] = pack8(a0[8] * inv, a0[9] * inv);
+        obuf[e + 5u] = pack8(a0[10] * inv, a0[11] * inv);
+        obuf[e + 6u] = pack8(a0[12] * inv, a0[13] * inv);
+        obuf[e + 7u] = pack8(a0[14] * inv, a0[15] * inv);
         if (HD128) {
-            o8[e + 8u] = pack8(a0[16] * inv, a0[17] * inv);
-            o8[e + 9u] = pack8(a0[18] * inv, a0[19] * inv);
-            o8[e + 10u] = pack8(a0[20] * inv, a0[21] * inv);
-            o8[e + 11u] = pack8(a0[22] * inv, a0[23] * inv);
-            o8[e + 12u] = pack8(a0[24] * inv, a0[25] * inv);
-            o8[e + 13u] = pack8(a0[26] * inv, a0[27] * inv);
-            o8[e + 14u] = pack8(a0[28] * inv, a0[29] * inv);
-            o8[e + 15u] = pack8(a0[30] * inv, a0[31] * inv);
+            obuf[e + 8u] = pack8(a0[16] * inv, a0[17] * inv);
+            obuf[e + 9u] = pack8(a0[18] * inv, a0[19] * inv);
+            obuf[e + 10u] = pack8(a0[20] * inv, a0[21] * inv);
+            obuf[e + 11u] = pack8(a0[22] * inv, a0[23] * inv);
+            obuf[e + 12u] = pack8(a0[24] * inv, a0[25] * inv);
+            obuf[e + 13u] = pack8(a0[26] * inv, a0[27] * inv);
+            obuf[e + 14u] = pack8(a0[28] * inv, a0[29] * inv);
+            obuf[e + 15u] = pack8(a0[30] * inv, a0[31] * inv);
         }
     }
     if (QPL > 1u) { if (first + lane + 8u < sq) {
         let inv = select(0.0, 1.0 / l1, l1 > 0.0);
         let e = ((b * sq + i1) * p.o_stride4 + h * p.head_dim4) / 2u;
-        o8[e + 0u] = pack8(a1[0] * inv, a1[1] * inv);
-        o8[e + 1u] = pack8(a1[2] * inv, a1[3] * inv);
-        o8[e + 2u] = pack8(a1[4] * inv, a1[5] * inv);
-        o8[e + 3u] = pack8(a1[6] * inv, a1[7] * inv);
-        o8[e + 4u] = pack8(a1[8] * inv, a1[9] * inv);
-        o8[e + 5u] = pack8(a1[10] * inv, a1[11] * inv);
-        o8[e + 6u] = pack8(a1[12] * inv, a1[13] * inv);
-        o8[e + 7u] = pack8(a1[14] * inv, a1[15] * inv);
+        obuf[e + 0u] = pack8(a1[0] * inv, a1[1] * inv);
+        obuf[e + 1u] = pack8(a1[2] * inv, a1[3] * inv);
+        obuf[e + 2u] = pack8(a1[4] * inv, a1[5] * inv);
+        obuf[e + 3u] = pack8(a1[6] * inv, a1[7] * inv);
+        obuf[e + 4u] = pack8(a1[8] * inv, a1[9] * inv);
+        obuf[e + 5u] = pack8(a1[10] * inv, a1[11] * inv);
+        obuf[e + 6u] = pack8(a1[12] * inv, a1[13] * inv);
+        obuf[e + 7u] = pack8(a1[14] * inv, a1[15] * inv);
         if (HD128) {
-            o8[e + 8u] = pack8(a1[16] * inv, a1[17] * inv);
-            o8[e + 9u] = pack8(a1[18] * inv, a1[19] * inv);
-            o8[e + 10u] = pack8(a1[20] * inv, a1[21] * inv);
-            o8[e + 11u] = pack8(a1[22] * inv, a1[23] * inv);
-            o8[e + 12u] = pack8(a1[24] * inv, a1[25] * inv);
-            o8[e + 13u] = pack8(a1[26] * inv, a1[27] * inv);
-            o8[e + 14u] = pack8(a1[28] * inv, a1[29] * inv);
-            o8[e + 15u] = pack8(a1[30] * inv, a1[31] * inv);
+            obuf[e + 8u] = pack8(a1[16] * inv, a1[17] * inv);
+            obuf[e + 9u] = pack8(a1[18] * inv, a1[19] * inv);
+            obuf[e + 10u] = pack8(a1[20] * inv, a1[21] * inv);
+            obuf[e + 11u] = pack8(a1[22] * inv, a1[23] * inv);
+            obuf[e + 12u] = pack8(a1[24] * inv, a1[25] * inv);
+            obuf[e + 13u] = pack8(a1[26] * inv, a1[27] * inv);
+            obuf[e + 14u] = pack8(a1[28] * inv, a1[29] * inv);
+            obuf[e + 15u] = pack8(a1[30] * inv, a1[31] * inv);
         }
     } }
     if (QPL > 2u) { if (first + lane + 16u < sq) {
         let inv = select(0.0, 1.0 / l2, l2 > 0.0);
         let e = ((b * sq + i2) * p.o_stride4 + h * p.head_dim4) / 2u;
-        o8[e + 0u] = pack8(a2[0] * inv, a2[1] * inv);
-        o8[e + 1u] = pack8(a2[2] * inv, a2[3] * inv);
-        o8[e + 2u] = pack8(a2[4] * inv, a2[5] * inv);
-        o8[e + 3u] = pack8(a2[6] * inv, a2[7] * inv);
-        o8[e + 4u] = pack8(a2[8] * inv, a2[9] * inv);
-        o8[e + 5u] = pack8(a2[10] * inv, a2[11] * inv);
-        o8[e + 6u] = pack8(a2[12] * inv, a2[13] * inv);
-        o8[e + 7u] = pack8(a2[14] * inv, a2[15] * inv);
+        obuf[e + 0u] = pack8(a2[0] * inv, a2[1] * inv);
+        obuf[e + 1u] = pack8(a2[2] * inv, a2[3] * inv);
+        obuf[e + 2u] = pack8(a2[4] * inv, a2[5] * inv);
+        obuf[e + 3u] = pack8(a2[6] * inv, a2[7] * inv);
+        obuf[e + 4u] = pack8(a2[8] * inv, a2[9] * inv);
+        obuf[e + 5u] = pack8(a2[10] * inv, a2[11] * inv);
+        obuf[e + 6u] = pack8(a2[12] * inv, a2[13] * inv);
+        obuf[e + 7u] = pack8(a2[14] * inv, a2[15] * inv);
         if (HD128) {
-            o8[e + 8u] = pack8(a2[16] * inv, a2[17] * inv);
-            o8[e + 9u] = pack8(a2[18] * inv, a2[19] * inv);
-            o8[e + 10u] = pack8(a2[20] * inv, a2[21] * inv);
-            o8[e + 11u] = pack8(a2[22] * inv, a2[23] * inv);
-            o8[e + 12u] = pack8(a2[24] * inv, a2[25] * inv);
-            o8[e + 13u] = pack8(a2[26] * inv, a2[27] * inv);
-            o8[e + 14u] = pack8(a2[28] * inv, a2[29] * inv);
-            o8[e + 15u] = pack8(a2[30] * inv, a2[31] * inv);
+            obuf[e + 8u] = pack8(a2[16] * inv, a2[17] * inv);
+            obuf[e + 9u] = pack8(a2[18] * inv, a2[19] * inv);
+            obuf[e + 10u] = pack8(a2[20] * inv, a2[21] * inv);
+            obuf[e + 11u] = pack8(a2[22] * inv, a2[23] * inv);
+            obuf[e + 12u] = pack8(a2[24] * inv, a2[25] * inv);
+            obuf[e + 13u] = pack8(a2[26] * inv, a2[27] * inv);
+            obuf[e + 14u] = pack8(a2[28] * inv, a2[29] * inv);
+            obuf[e + 15u] = pack8(a2[30] * inv, a2[31] * inv);
         }
     } }
     if (QPL > 3u) { if (first + lane + 24u < sq) {
         let inv = select(0.0, 1.0 / l3, l3 > 0.0);
         let e = ((b * sq + i3) * p.o_stride4 + h * p.head_dim4) / 2u;
-        o8[e + 0u] = pack8(a3[0] * inv, a3[1] * inv);
-        o8[e + 1u] = pack8(a3[2] * inv, a3[3] * inv);
-        o8[e + 2u] = pack8(a3[4] * inv, a3[5] * inv);
-        o8[e + 3u] = pack8(a3[6] * inv, a3[7] * inv);
-        o8[e + 4u] = pack8(a3[8] * inv, a3[9] * inv);
-        o8[e + 5u] = pack8(a3[10] * inv, a3[11] * inv);
-        o8[e + 6u] = pack8(a3[12] * inv, a3[13] * inv);
-        o8[e + 7u] = pack8(a3[14] * inv, a3[15] * inv);
+        obuf[e + 0u] = pack8(a3[0] * inv, a3[1] * inv);
+        obuf[e + 1u] = pack8(a3[2] * inv, a3[3] * inv);
+        obuf[e + 2u] = pack8(a3[4] * inv, a3[5] * inv);
+        obuf[e + 3u] = pack8(a3[6] * inv, a3[7] * inv);
+        obuf[e + 4u] = pack8(a3[8] * inv, a3[9] * inv);
+        obuf[e + 5u] = pack8(a3[10] * inv, a3[11] * inv);
+        obuf[e + 6u] = pack8(a3[12] * inv, a3[13] * inv);
+        obuf[e + 7u] = pack8(a3[14] * inv, a3[15] * inv);
         if (HD128) {
-            o8[e + 8u] = pack8(a3[16] * inv, a3[17] * inv);
-            o8[e + 9u] = pack8(a3[18] * inv, a3[19] * inv);
-            o8[e + 10u] = pack8(a3[20] * inv, a3[21] * inv);
-            o8[e + 11u] = pack8(a3[22] * inv, a3[23] * inv);
-            o8[e + 12u] = pack8(a3[24] * inv, a3[25] * inv);
-            o8[e + 13u] = pack8(a3[26] * inv, a3[27] * inv);
-            o8[e + 14u] = pack8(a3[28] * inv, a3[29] * inv);
-            o8[e + 15u] = pack8(a3[30] * inv, a3[31] * inv);
+            obuf[e + 8u] = pack8(a3[16] * inv, a3[17] * inv);
+            obuf[e + 9u] = pack8(a3[18] * inv, a3[19] * inv);
+            obuf[e + 10u] = pack8(a3[20] * inv, a3[21] * inv);
+            obuf[e + 11u] = pack8(a3[22] * inv, a3[23] * inv);
+            obuf[e + 12u] = pack8(a3[24] * inv, a3[25] * inv);
+            obuf[e + 13u] = pack8(a3[26] * inv, a3[27] * inv);
+            obuf[e + 14u] = pack8(a3[28] * inv, a3[29] * inv);
+            obuf[e + 15u] = pack8(a3[30] * inv, a3[31] * inv);
         }
     } }
     if (QPL > 4u) { if (first + lane + 32u < sq) {
         let inv = select(0.0, 1.0 / l4, l4 > 0.0);
         let e = ((b * sq + i4) * p.o_stride4 + h * p.head_dim4) / 2u;
-        o8[e + 0u] = pack8(a4[0] * inv, a4[1] * inv);
-        o8[e + 1u] = pack8(a4[2] * inv, a4[3] * inv);
-        o8[e + 2u] = pack8(a4[4] * inv, a4[5] * inv);
-        o8[e + 3u] = pack8(a4[6] * inv, a4[7] * inv);
-        o8[e + 4u] = pack8(a4[8] * inv, a4[9] * inv);
-        o8[e + 5u] = pack8(a4[10] * inv, a4[11] * inv);
-        o8[e + 6u] = pack8(a4[12] * inv, a4[13] * inv);
-        o8[e + 7u] = pack8(a4[14] * inv, a4[15] * inv);
+        obuf[e + 0u] = pack8(a4[0] * inv, a4[1] * inv);
+        obuf[e + 1u] = pack8(a4[2] * inv, a4[3] * inv);
+        obuf[e + 2u] = pack8(a4[4] * inv, a4[5] * inv);
+        obuf[e + 3u] = pack8(a4[6] * inv, a4[7] * inv);
+        obuf[e + 4u] = pack8(a4[8] * inv, a4[9] * inv);
+        obuf[e + 5u] = pack8(a4[10] * inv, a4[11] * inv);
+        obuf[e + 6u] = pack8(a4[12] * inv, a4[13] * inv);
+        obuf[e + 7u] = pack8(a4[14] * inv, a4[15] * inv);
         if (HD128) {
-            o8[e + 8u] = pack8(a4[16] * inv, a4[17] * inv);
-            o8[e + 9u] = pack8(a4[18] * inv, a4[19] * inv);
-            o8[e + 10u] = pack8(a4[20] * inv, a4[21] * inv);
-            o8[e + 11u] = pack8(a4[22] * inv, a4[23] * inv);
-            o8[e + 12u] = pack8(a4[24] * inv, a4[25] * inv);
-            o8[e + 13u] = pack8(a4[26] * inv, a4[27] * inv);
-            o8[e + 14u] = pack8(a4[28] * inv, a4[29] * inv);
-            o8[e + 15u] = pack8(a4[30] * inv, a4[31] * inv);
+            obuf[e + 8u] = pack8(a4[16] * inv, a4[17] * inv);
+            obuf[e + 9u] = pack8(a4[18] * inv, a4[19] * inv);
+            obuf[e + 10u] = pack8(a4[20] * inv, a4[21] * inv);
+            obuf[e + 11u] = pack8(a4[22] * inv, a4[23] * inv);
+            obuf[e + 12u] = pack8(a4[24] * inv, a4[25] * inv);
+            obuf[e + 13u] = pack8(a4[26] * inv, a4[27] * inv);
+            obuf[e + 14u] = pack8(a4[28] * inv, a4[29] * inv);
+            obuf[e + 15u] = pack8(a4[30] * inv, a4[31] * inv);
         }
     } }
     if (QPL > 5u) { if (first + lane + 40u < sq) {
         let inv = select(0.0, 1.0 / l5, l5 > 0.0);
         let e = ((b * sq + i5) * p.o_stride4 + h * p.head_dim4) / 2u;
-        o8[e + 0u] = pack8(a5[0] * inv, a5[1] * inv);
-        o8[e + 1u] = pack8(a5[2] * inv, a5[3] * inv);
-        o8[e + 2u] = pack8(a5[4] * inv, a5[5] * inv);
-        o8[e + 3u] = pack8(a5[6] * inv, a5[7] * inv);
-        o8[e + 4u] = pack8(a5[8] * inv, a5[9] * inv);
-        o8[e + 5u] = pack8(a5[10] * inv, a5[11] * inv);
-        o8[e + 6u] = pack8(a5[12] * inv, a5[13] * inv);
-        o8[e + 7u] = pack8(a5[14] * inv, a5[15] * inv);
+        obuf[e + 0u] = pack8(a5[0] * inv, a5[1] * inv);
+        obuf[e + 1u] = pack8(a5[2] * inv, a5[3] * inv);
+        obuf[e + 2u] = pack8(a5[4] * inv, a5[5] * inv);
+        obuf[e + 3u] = pack8(a5[6] * inv, a5[7] * inv);
+        obuf[e + 4u] = pack8(a5[8] * inv, a5[9] * inv);
+        obuf[e + 5u] = pack8(a5[10] * inv, a5[11] * inv);
+        obuf[e + 6u] = pack8(a5[12] * inv, a5[13] * inv);
+        obuf[e + 7u] = pack8(a5[14] * inv, a5[15] * inv);
         if (HD128) {
-            o8[e + 8u] = pack8(a5[16] * inv, a5[17] * inv);
-            o8[e + 9u] = pack8(a5[18] * inv, a5[19] * inv);
-            o8[e + 10u] = pack8(a5[20] * inv, a5[21] * inv);
-            o8[e + 11u] = pack8(a5[22] * inv, a5[23] * inv);
-            o8[e + 12u] = pack8(a5[24] * inv, a5[25] * inv);
-            o8[e + 13u] = pack8(a5[26] * inv, a5[27] * inv);
-            o8[e + 14u] = pack8(a5[28] * inv, a5[29] * inv);
-            o8[e + 15u] = pack8(a5[30] * inv, a5[31] * inv);
+            obuf[e + 8u] = pack8(a5[16] * inv, a5[17] * inv);
+            obuf[e + 9u] = pack8(a5[18] * inv, a5[19] * inv);
+            obuf[e + 10u] = pack8(a5[20] * inv, a5[21] * inv);
+            obuf[e + 11u] = pack8(a5[22] * inv, a5[23] * inv);
+            obuf[e + 12u] = pack8(a5[24] * inv, a5[25] * inv);
+            obuf[e + 13u] = pack8(a5[26] * inv, a5[27] * inv);
+            obuf[e + 14u] = pack8(a5[28] * inv, a5[29] * inv);
+            obuf[e + 15u] = pack8(a5[30] * inv, a5[31] * inv);
         }
     } }
     if (QPL > 6u) { if (first + lane + 48u < sq) {
         let inv = select(0.0, 1.0 / l6, l6 > 0.0);
         let e = ((b * sq + i6) * p.o_stride4 + h * p.head_dim4) / 2u;
-        o8[e + 0u] = pack8(a6[0] * inv, a6[1] * inv);
-        o8[e + 1u] = pack8(a6[2] * inv, a6[3] * inv);
-        o8[e + 2u] = pack8(a6[4] * inv, a6[5] * inv);
-        o8[e + 3u] = pack8(a6[6] * inv, a6[7] * inv);
-        o8[e + 4u] = pack8(a6[8] * inv, a6[9] * inv);
-        o8[e + 5u] = pack8(a6[10] * inv, a6[11] * inv);
-        o8[e + 6u] = pack8(a6[12] * inv, a6[13] * inv);
-        o8[e + 7u] = pack8(a6[14] * inv, a6[15] * inv);
+        obuf[e + 0u] = pack8(a6[0] * inv, a6[1] * inv);
+        obuf[e + 1u] = pack8(a6[2] * inv, a6[3] * inv);
+        obuf[e + 2u] = pack8(a6[4] * inv, a6[5] * inv);
+        obuf[e + 3u] = pack8(a6[6] * inv, a6[7] * inv);
+        obuf[e + 4u] = pack8(a6[8] * inv, a6[9] * inv);
+        obuf[e + 5u] = pack8(a6[10] * inv, a6[11] * inv);
+        obuf[e + 6u] = pack8(a6[12] * inv, a6[13] * inv);
+        obuf[e + 7u] = pack8(a6[14] * inv, a6[15] * inv);
         if (HD128) {
-            o8[e + 8u] = pack8(a6[16] * inv, a6[17] * inv);
-            o8[e + 9u] = pack8(a6[18] * inv, a6[19] * inv);
-            o8[e + 10u] = pack8(a6[20] * inv, a6[21] * inv);
-            o8[e + 11u] = pack8(a6[22] * inv, a6[23] * inv);
-            o8[e + 12u] = pack8(a6[24] * inv, a6[25] * inv);
-            o8[e + 13u] = pack8(a6[26] * inv, a6[27] * inv);
-            o8[e + 14u] = pack8(a6[28] * inv, a6[29] * inv);
-            o8[e + 15u] = pack8(a6[30] * inv, a6[31] * inv);
+            obuf[e + 8u] = pack8(a6[16] * inv, a6[17] * inv);
+            obuf[e + 9u] = pack8(a6[18] * inv, a6[19] * inv);
+            obuf[e + 10u] = pack8(a6[20] * inv, a6[21] * inv);
+            obuf[e + 11u] = pack8(a6[22] * inv, a6[23] * inv);
+            obuf[e + 12u] = pack8(a6[24] * inv, a6[25] * inv);
+            obuf[e + 13u] = pack8(a6[26] * inv, a6[27] * inv);
+            obuf[e + 14u] = pack8(a6[28] * inv, a6[29] * inv);
+            obuf[e + 15u] = pack8(a6[30] * inv, a6[31] * inv);
         }
     } }
     if (QPL > 7u) { if (first + lane + 56u < sq) {
         let inv = select(0.0, 1.0 / l7, l7 > 0.0);
         let e = ((b * sq + i7) * p.o_stride4 + h * p.head_dim4) / 2u;
-        o8[e + 0u] = pack8(a7[0] * inv, a7[1] * inv);
-        o8[e + 1u] = pack8(a7[2] * inv, a7[3] * inv);
-        o8[e + 2u] = pack8(a7[4] * inv, a7[5] * inv);
-        o8[e + 3u] = pack8(a7[6] * inv, a7[7] * inv);
-        o8[e + 4u] = pack8(a7[8] * inv, a7[9] * inv);
-        o8[e + 5u] = pack8(a7[10] * inv, a7[11] * inv);
-        o8[e + 6u] = pack8(a7[12] * inv, a7[13] * inv);
-        o8[e + 7u] = pack8(a7[14] * inv, a7[15] * inv);
+        obuf[e + 0u] = pack8(a7[0] * inv, a7[1] * inv);
+        obuf[e + 1u] = pack8(a7[2] * inv, a7[3] * inv);
+        obuf[e + 2u] = pack8(a7[4] * inv, a7[5] * inv);
+        obuf[e + 3u] = pack8(a7[6] * inv, a7[7] * inv);
+        obuf[e + 4u] = pack8(a7[8] * inv, a7[9] * inv);
+        obuf[e + 5u] = pack8(a7[10] * inv, a7[11] * inv);
+        obuf[e + 6u] = pack8(a7[12] * inv, a7[13] * inv);
+        obuf[e + 7u] = pack8(a7[14] * inv, a7[15] * inv);
         if (HD128) {
-            o8[e + 8u] = pack8(a7[16] * inv, a7[17] * inv);
-            o8[e + 9u] = pack8(a7[18] * inv, a7[19] * inv);
-            o8[e + 10u] = pack8(a7[20] * inv, a7[21] * inv);
-            o8[e + 11u] = pack8(a7[22] * inv, a7[23] * inv);
-            o8[e + 12u] = pack8(a7[24] * inv, a7[25] * inv);
-            o8[e + 13u] = pack8(a7[26] * inv, a7[27] * inv);
-            o8[e + 14u] = pack8(a7[28] * inv, a7[29] * inv);
-            o8[e + 15u] = pack8(a7[30] * inv, a7[31] * inv);
+            obuf[e + 8u] = pack8(a7[16] * inv, a7[17] * inv);
+            obuf[e + 9u] = pack8(a7[18] * inv, a7[19] * inv);
+            obuf[e + 10u] = pack8(a7[20] * inv, a7[21] * inv);
+            obuf[e + 11u] = pack8(a7[22] * inv, a7[23] * inv);
+            obuf[e + 12u] = pack8(a7[24] * inv, a7[25] * inv);
+            obuf[e + 13u] = pack8(a7[26] * inv, a7[27] * inv);
+            obuf[e + 14u] = pack8(a7[28] * inv, a7[29] * inv);
+            obuf[e + 15u] = pack8(a7[30] * inv, a7[31] * inv);
         }
     } }
 }

@@ -185,11 +185,13 @@ fn layernorm_matches_reference() {
 }
 
 fn run_attention(ctx: &GpuContext, batch: usize, heads: usize, d: usize, sq: usize, sk: usize, causal: bool, alibi: f32, masked: bool, rng: &mut Rng) {
+    // Every fifth key hidden; with more than one batch, all keys of the last one (its rows are 0).
+    let mask: Vec<f32> =
+        (0..batch * sk).map(|i| if i % 5 == 3 || (batch > 1 && i >= (batch - 1) * sk) { 0.0 } else { 1.0 }).collect();
     let w = heads * d;
     let q = rng.vec(batch * sq * w, 1.0);
     let k = rng.vec(batch * sk * w, 1.0);
     let v = rng.vec(batch * sk * w, 1.0);
-    let mask: Vec<f32> = (0..batch * sk).map(|i| if i % 5 == 3 { 0.0 } else { 1.0 }).collect();
     // K and V packed in one buffer [batch*sk, 2w] as the cross-attention's to_kv produces them.
     let mut kvbuf = vec![0f32; batch * sk * 2 * w];
     for r in 0..batch * sk {
@@ -231,6 +233,35 @@ fn attention_cases(ctx: &GpuContext) {
     run_attention(ctx, 1, 2, 128, 40, 40, true, 8.0, true, &mut rng);
     run_attention(ctx, 2, 3, 128, 5, 33, false, 4.0, false, &mut rng);
     run_attention(ctx, 1, 1, 128, 70, 3, false, 0.0, true, &mut rng);
+    // Causal with more queries than keys: the first queries see no key at all (rows of 0).
+    run_attention(ctx, 1, 2, 64, 20, 9, true, 0.0, false, &mut rng);
+    run_attention(ctx, 1, 2, 16, 20, 9, true, 8.0, false, &mut rng);
+    // Large scores (q, k of size 6: logits ~ +-100): the running max must keep exp in range.
+    let mut big = Rng::new(9);
+    run_attention_scaled(ctx, 2, 2, 64, 33, 41, 6.0, &mut big);
+}
+
+/// Unmasked, non-causal attention with q and k of magnitude `size`.
+fn run_attention_scaled(ctx: &GpuContext, batch: usize, heads: usize, d: usize, sq: usize, sk: usize, size: f32, rng: &mut Rng) {
+    let w = heads * d;
+    let q = rng.vec(batch * sq * w, size);
+    let k = rng.vec(batch * sk * w, size);
+    let v = rng.vec(batch * sk * w, 1.0);
+    let qt = ctx.upload("q", &[batch * sq, w], &q).unwrap();
+    let kt = ctx.upload("k", &[batch * sk, w], &k).unwrap();
+    let vt = ctx.upload("v", &[batch * sk, w], &v).unwrap();
+    let ot = ctx.tensor("o", &[batch * sq, w]).unwrap();
+    let scale = 1.0 / (d as f32).sqrt();
+    let shape = AttentionShape {
+        batch, heads, head_dim: d, seq_q: sq, seq_k: sk, q_offset: 0, q_stride: w, k_offset: 0, v_offset: 0,
+        k_stride: w, v_stride: w, o_stride: w, scale, causal: false, alibi_max: 0.0,
+    };
+    let mut plan = PlanBuilder::new(ctx);
+    ops::attention_kv(&mut plan, &shape, &qt, &kt, &vt, None, &ot).unwrap();
+    plan.finish().unwrap().run(ctx).unwrap();
+    let want = attention_ref(&q, &k, &v, batch, heads, d, sq, sk, scale as f64, false, 0.0, None);
+    let (rel, _) = rel_err(&ctx.read(&ot).unwrap(), &want);
+    assert!(rel <= 1e-4, "attention with large scores: rel {rel:e}");
 }
 
 #[test]

@@ -146,7 +146,7 @@ pub fn attention_ref(
             for i in 0..sq {
                 let mut scores = vec![f64::NEG_INFINITY; sk];
                 for j in 0..sk {
-                    if causal && j > i + sk - sq {
+                    if causal && j as i64 > i as i64 + sk as i64 - sq as i64 {
                         continue;
                     }
                     if let Some(m) = mask {
