@@ -9,7 +9,7 @@
 mod common;
 
 use common::*;
-use robouniview::gpu::{GpuContext, PlanBuilder};
+use robouniview::gpu::{AdapterKind, GpuContext, PlanBuilder};
 use robouniview::ops::{self, matmul::matmul_with, matmul::MatView, Activation, AttentionShape, Linear, MatmulVariant};
 use robouniview::ops::layernorm::LayerNormW;
 
@@ -185,11 +185,13 @@ fn layernorm_matches_reference() {
 }
 
 fn run_attention(ctx: &GpuContext, batch: usize, heads: usize, d: usize, sq: usize, sk: usize, causal: bool, alibi: f32, masked: bool, rng: &mut Rng) {
+    // Every fifth key hidden; with more than one batch, all keys of the last one (its rows are 0).
+    let mask: Vec<f32> =
+        (0..batch * sk).map(|i| if i % 5 == 3 || (batch > 1 && i >= (batch - 1) * sk) { 0.0 } else { 1.0 }).collect();
     let w = heads * d;
     let q = rng.vec(batch * sq * w, 1.0);
     let k = rng.vec(batch * sk * w, 1.0);
     let v = rng.vec(batch * sk * w, 1.0);
-    let mask: Vec<f32> = (0..batch * sk).map(|i| if i % 5 == 3 { 0.0 } else { 1.0 }).collect();
     // K and V packed in one buffer [batch*sk, 2w] as the cross-attention's to_kv produces them.
     let mut kvbuf = vec![0f32; batch * sk * 2 * w];
     for r in 0..batch * sk {
@@ -214,16 +216,80 @@ fn run_attention(ctx: &GpuContext, batch: usize, heads: usize, d: usize, sq: usi
     assert!(rel <= TOL, "attention b{batch} h{heads} d{d} sq{sq} sk{sk} causal {causal} alibi {alibi} mask {masked}: rel {rel:e}");
 }
 
+fn attention_cases(ctx: &GpuContext) {
+    let mut rng = Rng::new(4);
+    run_attention(ctx, 2, 4, 16, 17, 17, false, 0.0, false, &mut rng); // ViT-like
+    run_attention(ctx, 1, 3, 64, 1, 1, false, 0.0, false, &mut rng);
+    run_attention(ctx, 2, 2, 128, 13, 13, true, 8.0, false, &mut rng); // MPT-like
+    run_attention(ctx, 2, 2, 32, 11, 11, true, 8.0, true, &mut rng); // padded batch
+    run_attention(ctx, 1, 8, 64, 9, 70, false, 0.0, false, &mut rng); // cross-attention
+    run_attention(ctx, 3, 1, 4, 5, 9, false, 0.0, true, &mut rng);
+    // Head dims the CPU kernel takes, over its tile edges: full 64-query tiles plus a rest
+    // (hd 64: 8 queries per lane; hd 128: 4), key counts not a multiple of 8, masks, causal
+    // with fewer queries than keys, ALiBi.
+    run_attention(ctx, 2, 3, 64, 77, 77, false, 0.0, false, &mut rng);
+    run_attention(ctx, 1, 2, 64, 130, 130, true, 8.0, true, &mut rng);
+    run_attention(ctx, 2, 2, 64, 12, 45, true, 0.0, true, &mut rng);
+    run_attention(ctx, 1, 2, 128, 40, 40, true, 8.0, true, &mut rng);
+    run_attention(ctx, 2, 3, 128, 5, 33, false, 4.0, false, &mut rng);
+    run_attention(ctx, 1, 1, 128, 70, 3, false, 0.0, true, &mut rng);
+    // Causal with more queries than keys: the first queries see no key at all (rows of 0).
+    run_attention(ctx, 1, 2, 64, 20, 9, true, 0.0, false, &mut rng);
+    run_attention(ctx, 1, 2, 16, 20, 9, true, 8.0, false, &mut rng);
+    // Large scores (q, k of size 6: logits ~ +-100): the running max must keep exp in range.
+    let mut big = Rng::new(9);
+    run_attention_scaled(ctx, 2, 2, 64, 33, 41, 6.0, &mut big);
+}
+
+/// Unmasked, non-causal attention with q and k of magnitude `size`.
+fn run_attention_scaled(ctx: &GpuContext, batch: usize, heads: usize, d: usize, sq: usize, sk: usize, size: f32, rng: &mut Rng) {
+    let w = heads * d;
+    let q = rng.vec(batch * sq * w, size);
+    let k = rng.vec(batch * sk * w, size);
+    let v = rng.vec(batch * sk * w, 1.0);
+    let qt = ctx.upload("q", &[batch * sq, w], &q).unwrap();
+    let kt = ctx.upload("k", &[batch * sk, w], &k).unwrap();
+    let vt = ctx.upload("v", &[batch * sk, w], &v).unwrap();
+    let ot = ctx.tensor("o", &[batch * sq, w]).unwrap();
+    let scale = 1.0 / (d as f32).sqrt();
+    let shape = AttentionShape {
+        batch, heads, head_dim: d, seq_q: sq, seq_k: sk, q_offset: 0, q_stride: w, k_offset: 0, v_offset: 0,
+        k_stride: w, v_stride: w, o_stride: w, scale, causal: false, alibi_max: 0.0,
+    };
+    let mut plan = PlanBuilder::new(ctx);
+    ops::attention_kv(&mut plan, &shape, &qt, &kt, &vt, None, &ot).unwrap();
+    plan.finish().unwrap().run(ctx).unwrap();
+    let want = attention_ref(&q, &k, &v, batch, heads, d, sq, sk, scale as f64, false, 0.0, None);
+    let (rel, _) = rel_err(&ctx.read(&ot).unwrap(), &want);
+    assert!(rel <= 1e-4, "attention with large scores: rel {rel:e}");
+}
+
 #[test]
 fn attention_matches_reference() {
-    let ctx = context();
-    let mut rng = Rng::new(4);
-    run_attention(&ctx, 2, 4, 16, 17, 17, false, 0.0, false, &mut rng); // ViT-like
-    run_attention(&ctx, 1, 3, 64, 1, 1, false, 0.0, false, &mut rng);
-    run_attention(&ctx, 2, 2, 128, 13, 13, true, 8.0, false, &mut rng); // MPT-like
-    run_attention(&ctx, 2, 2, 32, 11, 11, true, 8.0, true, &mut rng); // padded batch
-    run_attention(&ctx, 1, 8, 64, 9, 70, false, 0.0, false, &mut rng); // cross-attention
-    run_attention(&ctx, 3, 1, 4, 5, 9, false, 0.0, true, &mut rng);
+    attention_cases(&context());
+}
+
+/// Both kernel families on whatever adapter runs the tests: the generic kernel (the GPU path)
+/// and the CPU one (which falls back to the generic kernel for head dims other than 64 / 128).
+#[test]
+fn attention_both_families_match_reference() {
+    for kind in [AdapterKind::Gpu, AdapterKind::Cpu] {
+        attention_cases(&context_kind(kind));
+    }
+}
+
+#[test]
+fn attention_cpu_kernel_is_used_for_its_shapes() {
+    let ctx = context_kind(AdapterKind::Cpu);
+    if !ctx.features.contains(wgpu::Features::SUBGROUP | wgpu::Features::SHADER_INT64) || ctx.info.subgroup_min_size < 8 {
+        return;
+    }
+    let x = ctx.tensor("x", &[2 * 10, 3 * 4 * 64]).unwrap();
+    let y = ctx.tensor("y", &[2 * 10, 4 * 64]).unwrap();
+    let mut plan = PlanBuilder::profiling(&ctx);
+    ops::attention(&mut plan, &AttentionShape::fused_qkv(2, 10, 4, 64), &x, &x, None, &y).unwrap();
+    let plan = plan.finish().unwrap();
+    assert!(plan.stage_names().iter().any(|n| n.ends_with("/attention_cpu")), "{:?}", plan.stage_names());
 }
 
 #[test]
