@@ -28,18 +28,11 @@ fn tokenizer_file_and_embedded_tokenizer_agree() {
     assert!(reports.iter().all(|r| r.pass));
 }
 
-#[test]
-fn converted_checkpoint_verifies_end_to_end() {
-    // Written by reference/convert_checkpoint.py from synthetic checkpoints in the authors'
-    // layout (reference/make_checkpoint_fixtures.py): must behave exactly like the original.
-    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures");
-    let reports = verify_policy_episode(&format!("{dir}/converted/policy_tiny_converted.safetensors"), None, &format!("{dir}/episode_tiny.safetensors"), &PolicyOptions::default()).unwrap();
-    for r in &reports {
-        assert!(r.pass, "{}", r.line());
-    }
-}
-
-/// f16 weights: token ids and every gripper decision identical; floats within 5e-2 relative.
+/// The converter's f16 output (reference/convert_checkpoint.py on synthetic checkpoints in the
+/// authors' layout, reference/make_checkpoint_fixtures.py): token ids and every gripper decision
+/// identical; floats within 5e-2 relative. (Its f32 output is tensor-for-tensor identical to
+/// policy_tiny.safetensors, which the script asserts; it is not committed, to keep the fixtures
+/// under 20 MB.)
 /// Half precision keeps 11 significant bits (rounding 2^-11 = 4.9e-4 per weight); through the
 /// 4-layer LSTM and its 12-step re-run that grows to the 2e-2 measured on `lstm_out`, so 5e-2
 /// passes f16 rounding and still fails a wrong tensor (errors of order 1).
