@@ -5,7 +5,7 @@ use crate::camera::Camera;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, PlanBuilder};
 use crate::model::perceiver::Perceiver;
-use crate::model::reference_points::reference_points;
+use crate::model::reference_points::{reference_points, roundtrip, undistort_bounds};
 use crate::model::uvformer::{UvFormer, CAMERAS};
 use crate::model::vit::Vit;
 use crate::model::{petr, Loader};
@@ -49,6 +49,26 @@ pub fn verify_media(ctx: &GpuContext, f: &SafetensorsFile, vit: &Vit) -> Result<
     let mut reports = Vec::new();
     let stat = camera(f, "static", cams_cfg.r#static.width, cams_cfg.r#static.height, &mut reports)?;
     let grip = camera(f, "gripper", cams_cfg.gripper.width, cams_cfg.gripper.height, &mut reports)?;
+
+    // OpenCV round-trip cases (values the reference computed with cv2): exact.
+    for (role, cam) in [("static", &stat), ("gripper", &grip)] {
+        let key = format!("input.roundtrip.{role}.uv");
+        if !f.contains(&key) {
+            continue;
+        }
+        let (_, pts) = f.f64_any(&key)?;
+        let (_, want) = f.f64_any(&format!("expected.roundtrip.{role}.uv"))?;
+        let k = &cam.intrinsic;
+        let got: Vec<f64> = pts.chunks_exact(2).flat_map(|p| [roundtrip(p[0], k[0][2], k[0][0]), roundtrip(p[1], k[1][2], k[1][1])]).collect();
+        let mut diff = got.iter().zip(&want).filter(|(a, b)| a.to_bits() != b.to_bits()).count() + got.len().abs_diff(want.len());
+        let bkey = format!("expected.roundtrip.{role}.bounds");
+        if f.contains(&bkey) {
+            let (_, b) = f.f64_any(&bkey)?;
+            let (lo, hi) = undistort_bounds(cam);
+            diff += (b.first() != Some(&lo)) as usize + (b.get(1) != Some(&hi)) as usize;
+        }
+        reports.push(StageReport { stage: format!("roundtrip.{role}"), max_abs: 0.0, rel: 0.0, mismatches: Some(diff), tol: 0.0, pass: diff == 0 });
+    }
 
     // Reference points: exact.
     let rp = reference_points(&uc.grid_config(), &[&stat, &grip]);

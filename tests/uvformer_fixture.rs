@@ -11,7 +11,7 @@ fn check(name: &str) {
     let reports = verify_file(&ctx, &path).expect("fixture runs");
     let stages: Vec<&str> = reports.iter().map(|r| r.stage.as_str()).collect();
     for want in [
-        "calib.static", "calib.gripper", "ref_points", "ref_valid", "valid_weight", "uvformer.layer.0", "uvformer.layer.1",
+        "calib.static", "calib.gripper", "roundtrip.static", "roundtrip.gripper", "ref_points", "ref_valid", "valid_weight", "uvformer.layer.0", "uvformer.layer.1",
         "uvformer.out", "sine_pos", "uv_tokens", "petr_coords", "petr_pe", "gripper_tokens", "perceiver", "media",
     ] {
         assert!(stages.contains(&want), "{name}: stage {want} not checked; checked {stages:?}");

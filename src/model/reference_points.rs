@@ -65,6 +65,20 @@ pub struct ReferencePoints {
     pub seen_per_camera: Vec<usize>,
 }
 
+/// OpenCV's projectPoints round trip with zero distortion, as the authors apply it to a pixel
+/// coordinate: ((u - c) / f) * f + c. At integers it can land one ulp below.
+pub fn roundtrip(u: f64, c: f64, f: f64) -> f64 {
+    ((u - c) / f) * f + c
+}
+
+/// OpenCV's undistortPoints of the image columns 0 and W (zero distortion), which multiplies by
+/// the reciprocal: f * ((x - c) * (1 / f)) + c. The authors test the unrounded u against these.
+pub fn undistort_bounds(cam: &Camera) -> (f64, f64) {
+    let (fx, cx) = (cam.intrinsic[0][0], cam.intrinsic[0][2]);
+    let undistort = |x: f64| fx * ((x - cx) * (1.0 / fx)) + cx;
+    (undistort(0.0), undistort(cam.width as f64))
+}
+
 /// Project one world point; `None` when it is behind the camera or outside the image.
 /// Returns the truncated pixel divided by the image size.
 pub fn project(cam: &Camera, x: f64, y: f64, z: f64) -> Option<(f64, f64)> {
@@ -83,16 +97,12 @@ pub fn project(cam: &Camera, x: f64, y: f64, z: f64) -> Option<(f64, f64)> {
         return None;
     }
     let (u, v) = (p[0] / p[2], p[1] / p[2]);
-    // The authors pass the point through OpenCV's projectPoints round trip (zero distortion):
-    // ((u - cx) / fx) * fx + cx. At integers it can land one ulp below, which decides the pixel.
-    let (fx, fy, cx, cy) = (k[0][0], k[1][1], k[0][2], k[1][2]);
-    let u2 = ((u - cx) / fx) * fx + cx;
-    let v2 = ((v - cy) / fy) * fy + cy;
+    // The round trip decides the truncated pixel; the unrounded u (x only) is tested against
+    // the undistorted image bounds, as the authors' project_grid_image does.
+    let u2 = roundtrip(u, k[0][2], k[0][0]);
+    let v2 = roundtrip(v, k[1][2], k[1][1]);
     let (w, h) = (cam.width as f64, cam.height as f64);
-    // The unrounded u is tested (x only) against OpenCV's undistortPoints of the image columns
-    // 0 and W, which multiplies by the reciprocal: fx * ((x - cx) * (1 / fx)) + cx.
-    let undistort = |x: f64| fx * ((x - cx) * (1.0 / fx)) + cx;
-    let (umin, umax) = (undistort(0.0), undistort(w));
+    let (umin, umax) = undistort_bounds(cam);
     if !(umin < u && u < umax && u2 > 0.0 && u2 < w && v2 > 0.0 && v2 < h) {
         return None;
     }
