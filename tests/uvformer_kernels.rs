@@ -5,7 +5,7 @@ mod common;
 
 use common::*;
 use robouniview::gpu::PlanBuilder;
-use robouniview::ops::cosformer::{cosformer, kv_scratch, trig_table};
+use robouniview::ops::cosformer::Cosformer;
 use robouniview::ops::deform::{ms_deform_attn, DeformShape};
 
 fn cosformer_ref(q: &[f32], k: &[f32], v: &[f32], seq: usize, heads: usize, hd: usize) -> Vec<f32> {
@@ -47,7 +47,7 @@ fn cosformer_ref(q: &[f32], k: &[f32], v: &[f32], seq: usize, heads: usize, hd: 
 fn cosformer_matches_reference() {
     let ctx = context();
     let mut rng = Rng::new(11);
-    for &(seq, heads, hd) in &[(400, 4, 16), (7, 2, 8), (33, 1, 12)] {
+    for &(seq, heads, hd) in &[(400, 4, 16), (7, 2, 8), (33, 1, 12), (400, 2, 128)] {
         let w = heads * hd;
         let relu = |v: Vec<f32>| v.into_iter().map(|x| x.max(0.0)).collect::<Vec<f32>>();
         let q = relu(rng.vec(seq * w, 1.0));
@@ -57,10 +57,9 @@ fn cosformer_matches_reference() {
         let kt = ctx.upload("k", &[seq, w], &k).unwrap();
         let vt = ctx.upload("v", &[seq, w], &v).unwrap();
         let ot = ctx.tensor("o", &[seq, w]).unwrap();
-        let kv = kv_scratch(&ctx, heads, hd).unwrap();
-        let trig = trig_table(&ctx, seq).unwrap();
+        let cf = Cosformer::new(&ctx, seq, heads, hd).unwrap();
         let mut plan = PlanBuilder::new(&ctx);
-        cosformer(&mut plan, &qt, &kt, &vt, &trig, &kv, &ot, heads).unwrap();
+        cf.record(&mut plan, &qt, &kt, &vt, &ot).unwrap();
         plan.finish().unwrap().run(&ctx).unwrap();
         let (rel, _) = rel_err(&ctx.read(&ot).unwrap(), &cosformer_ref(&q, &k, &v, seq, heads, hd));
         assert!(rel <= 1e-5, "cosformer seq {seq} heads {heads} hd {hd}: rel {rel:e}");

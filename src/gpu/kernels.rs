@@ -33,8 +33,8 @@ kernel!(SCALE_ROWS, "scale_rows", false);
 kernel!(COPY, "copy", false);
 kernel!(LSTM_CELL, "lstm_cell", false);
 kernel!(MAX_ROWS, "max_rows", false);
-kernel!(COSFORMER_KV, "cosformer_kv", false);
-kernel!(COSFORMER_OUT, "cosformer_out", false);
+kernel!(COSFORMER_FEATS, "cosformer_feats", false);
+kernel!(COSFORMER_NORM, "cosformer_norm", false);
 kernel!(MS_DEFORM_ATTN, "ms_deform_attn", false);
 
 /// Every kernel, for tools that compile them all up front.
@@ -53,8 +53,8 @@ pub const ALL: &[&KernelSource] =
     &COPY,
     &LSTM_CELL,
     &MAX_ROWS,
-    &COSFORMER_KV,
-    &COSFORMER_OUT,
+    &COSFORMER_FEATS,
+    &COSFORMER_NORM,
     &MS_DEFORM_ATTN,
 ];
 

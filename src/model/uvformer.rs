@@ -150,8 +150,7 @@ pub struct UvFormer {
     q: GpuTensor,
     k: GpuTensor,
     v: GpuTensor,
-    kv: GpuTensor,
-    trig: GpuTensor,
+    cosformer: ops::cosformer::Cosformer,
     attn: GpuTensor,
     sum: GpuTensor,
     value: GpuTensor,
@@ -212,8 +211,7 @@ impl UvFormer {
             q: t("uvformer.q", &[qn, width])?,
             k: t("uvformer.k", &[qn, width])?,
             v: t("uvformer.v", &[qn, width])?,
-            kv: ops::cosformer::kv_scratch(ctx, c.heads, width / c.heads)?,
-            trig: ops::cosformer::trig_table(ctx, qn)?,
+            cosformer: ops::cosformer::Cosformer::new(ctx, qn, c.heads, width / c.heads)?,
             attn: t("uvformer.attn", &[qn, width])?,
             sum: t("uvformer.sum", &[qn, width])?,
             value: t("uvformer.value", &[CAMERAS * grid * grid, width])?,
@@ -243,7 +241,7 @@ impl UvFormer {
         ops::matmul(plan, self.qk_in.mat(), qn, &l.q_proj, self.q.mat(), Activation::Relu, false)?;
         ops::matmul(plan, self.qk_in.mat(), qn, &l.k_proj, self.k.mat(), Activation::Relu, false)?;
         ops::matmul(plan, tgt_in.mat(), qn, &l.v_proj, self.v.mat(), Activation::None, false)?;
-        ops::cosformer::cosformer(plan, &self.q, &self.k, &self.v, &self.trig, &self.kv, &self.attn, c.heads)?;
+        self.cosformer.record(plan, &self.q, &self.k, &self.v, &self.attn)?;
         ops::matmul(plan, self.attn.mat(), qn, &l.out_proj, self.sum.mat(), Activation::None, false)?;
         // q and k are computed, so qk_in is free to hold the residual sum.
         ops::add(plan, tgt_in, &self.sum, &self.qk_in)?;
