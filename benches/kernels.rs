@@ -1,17 +1,21 @@
-//! Matmul timing: `cargo bench --bench kernels [-- [MxKxN ...] [--naive] [--only=cpu|gpu|naive]]`.
+//! Matmul timing:
+//! `cargo bench --bench kernels [-- [MxKxN ...] [--naive] [--only=cpu|gpu|naive] [--storage=f32|f16]]`.
 //!
-//! For each shape (default: the ViT-L linear layers at batch 2, and one image) and each variant,
-//! records a plan with that one matmul (bias, no activation), runs it until the pipeline is
-//! compiled and caches are warm, then times submit + wait of each run. Prints median and p90 and
-//! one greppable line per result: `matmul MxKxN variant median_ms gflops`.
+//! For each shape (default: the ViT-L linear layers at batch 2, and one image; then two
+//! decoder-like M = 12 products, where weight traffic dominates), each variant and each weight
+//! storage (f32, f16), records a plan with that one matmul (bias, no activation), runs it until
+//! the pipeline is compiled and caches are warm, then times submit + wait of each run. Prints
+//! median and p90 and one greppable line per result: `matmul MxKxN variant median_ms gflops`,
+//! the variant suffixed `-f16` for f16 weights (`cpu-f16`).
 //! The naive kernel runs only for small shapes (under 0.5 GFLOP) unless `--naive` is given.
 use std::time::{Duration, Instant};
 
 use robouniview::gpu::{GpuContext, GpuOptions, PlanBuilder};
 use robouniview::ops::matmul::{matmul_with, MatmulVariant};
-use robouniview::ops::{Activation, Linear};
+use robouniview::ops::{Activation, Linear, WeightStorage};
 
-const DEFAULT_SHAPES: [(usize, usize, usize); 4] = [(257, 1024, 4096), (514, 1024, 3072), (514, 4096, 1024), (514, 1024, 4096)];
+const DEFAULT_SHAPES: [(usize, usize, usize); 6] =
+    [(257, 1024, 4096), (514, 1024, 3072), (514, 4096, 1024), (514, 1024, 4096), (12, 2048, 8192), (12, 8192, 2048)];
 /// Timed runs per result, fewer when a run is slow (the GPU-style kernel on a CPU adapter).
 const RUNS: usize = 15;
 const MIN_RUNS: usize = 3;
@@ -53,6 +57,12 @@ fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let force_naive = args.iter().any(|a| a == "--naive");
     let only = args.iter().find_map(|a| a.strip_prefix("--only="));
+    let storages: Vec<WeightStorage> = match args.iter().find_map(|a| a.strip_prefix("--storage=")) {
+        Some("f32") => vec![WeightStorage::F32],
+        Some("f16") => vec![WeightStorage::F16],
+        Some(other) => panic!("--storage={other}: use f32 or f16"),
+        None => vec![WeightStorage::F32, WeightStorage::F16],
+    };
     let mut shapes: Vec<_> = args.iter().filter_map(|a| parse_shape(a)).collect();
     if shapes.is_empty() {
         shapes = DEFAULT_SHAPES.to_vec();
@@ -62,19 +72,21 @@ fn main() {
     for &(m, k, n) in &shapes {
         let flop = 2.0 * (m * k * n) as f64;
         let x = ctx.upload("x", &[m, k], &fill(m * k, 1, 1.0)).unwrap();
-        let lin = Linear {
-            w_t: ctx.upload("w", &[k, n], &fill(k * n, 2, 1.0 / (k as f32).sqrt())).unwrap(),
-            bias: Some(ctx.upload("b", &[n], &fill(n, 3, 0.1)).unwrap()),
-        };
+        let w = fill(k * n, 2, 1.0 / (k as f32).sqrt());
+        let lins: Vec<Linear> = storages
+            .iter()
+            .map(|&s| Linear::upload(&ctx, "w", k, n, &w, Some(ctx.upload("b", &[n], &fill(n, 3, 0.1)).unwrap()), s).unwrap())
+            .collect();
+        drop(w);
         let y = ctx.tensor("y", &[m, n]).unwrap();
         let mut variants = vec![MatmulVariant::Cpu, MatmulVariant::Gpu];
         if force_naive || flop <= NAIVE_MAX_FLOP || only == Some("naive") {
             variants.push(MatmulVariant::Naive);
         }
         variants.retain(|v| only.is_none_or(|o| format!("{v:?}").eq_ignore_ascii_case(o)));
-        for variant in variants {
+        for (variant, lin) in variants.iter().flat_map(|&v| lins.iter().map(move |l| (v, l))) {
             let mut plan = PlanBuilder::new(&ctx);
-            matmul_with(&mut plan, variant, x.mat(), m, &lin, y.mat(), Activation::None, false).unwrap();
+            matmul_with(&mut plan, variant, x.mat(), m, lin, y.mat(), Activation::None, false).unwrap();
             let plan = plan.finish().unwrap();
             // Warm-up: the first run compiles the pipeline (lavapipe compiles at first dispatch);
             // a second one warms caches unless runs are slow anyway.
@@ -100,9 +112,10 @@ fn main() {
             };
             times.sort_by(|a, b| a.total_cmp(b));
             let (med, p90) = (percentile(&times, 0.5), percentile(&times, 0.9));
-            let name = format!("{variant:?}").to_lowercase();
+            let suffix = if lin.storage == WeightStorage::F16 { "-f16" } else { "" };
+            let name = format!("{variant:?}{suffix}").to_lowercase();
             println!(
-                "{m}x{k}x{n} {name:>5}: median {:8.2} ms  p90 {:8.2} ms  {:6.1} GFLOP/s  ({} runs, first run {:.2} s){}",
+                "{m}x{k}x{n} {name:>9}: median {:8.2} ms  p90 {:8.2} ms  {:6.1} GFLOP/s  ({} runs, first run {:.2} s){}",
                 med * 1e3,
                 p90 * 1e3,
                 flop / med / 1e9,

@@ -90,7 +90,7 @@ fn report_base(ctx: &GpuContext, model: &str) -> BenchReport {
 pub fn bench_matmul(ctx: &GpuContext, (m, k, n): (usize, usize, usize), steps: usize, warmup: usize) -> Result<BenchReport> {
     let fill = |len: usize, seed: u32| -> Vec<f32> { (0..len).map(|i| ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) >> 8) as f32 / (1u32 << 24) as f32 - 0.5).collect() };
     let x = ctx.upload("bench.x", &[m, k], &fill(m * k, 1))?;
-    let lin = Linear { w_t: ctx.upload("bench.w", &[k, n], &fill(k * n, 2))?, bias: Some(ctx.upload("bench.b", &[n], &fill(n, 3))?) };
+    let lin = Linear::upload(ctx, "bench.w", k, n, &fill(k * n, 2), Some(ctx.upload("bench.b", &[n], &fill(n, 3))?), crate::ops::WeightStorage::F32)?;
     let y = ctx.tensor("bench.y", &[m, n])?;
     let mut plan = PlanBuilder::new(ctx);
     plan.stage("matmul");

@@ -6,11 +6,15 @@
 //! in f64; the kernels in f32, whose rounding over K <= 1100 random terms of unit size stays
 //! near 1e-6 of the output's scale, so 1e-5 passes a correct kernel and fails any indexing bug
 //! (which gives errors of order 1).
+//!
+//! f16 weight storage (`WeightStorage::F16`, the `*_f16.wgsl` kernels) is held to the same 1e-5:
+//! the reference then uses the same f16-rounded weights (`w16` below), so the only difference
+//! left is f32 summation order; rounding the weights is tested on its own, exactly.
 mod common;
 
 use common::*;
 use robouniview::gpu::{GpuContext, PlanBuilder};
-use robouniview::ops::{self, matmul::matmul_with, matmul::MatView, Activation, AttentionShape, Linear, MatmulVariant};
+use robouniview::ops::{self, matmul::matmul_with, matmul::MatView, Activation, AttentionShape, Linear, MatmulVariant, WeightStorage};
 use robouniview::ops::layernorm::LayerNormW;
 
 const TOL: f64 = 1e-5;
@@ -26,39 +30,64 @@ fn acts() -> [(Activation, u32); 6] {
     ]
 }
 
-fn check_matmul(ctx: &GpuContext, variant: MatmulVariant, m: usize, k: usize, n: usize, act: (Activation, u32), bias: bool, acc: bool, rng: &mut Rng) {
+/// The weights an f16-stored Linear holds: `w` rounded to f16 (nearest even) and widened. Plain
+/// `half` here; `f16_storage_rounds_to_nearest_even` checks the uploaded bits by hand.
+fn w16(w: &[f32]) -> Vec<f32> {
+    w.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect()
+}
+
+/// The weights the reference multiplies by for a Linear in `storage`.
+fn stored(w: &[f32], storage: WeightStorage) -> Vec<f32> {
+    match storage {
+        WeightStorage::F32 => w.to_vec(),
+        WeightStorage::F16 => w16(w),
+    }
+}
+
+fn storages() -> [WeightStorage; 2] {
+    [WeightStorage::F32, WeightStorage::F16]
+}
+
+fn linear(ctx: &GpuContext, k: usize, n: usize, w: &[f32], bias: Option<&[f32]>, storage: WeightStorage) -> Linear {
+    let b = bias.map(|b| ctx.upload("b", &[n], b).unwrap());
+    Linear::upload(ctx, "w", k, n, w, b, storage).unwrap()
+}
+
+#[allow(clippy::too_many_arguments)]
+fn check_matmul(ctx: &GpuContext, variant: MatmulVariant, storage: WeightStorage, m: usize, k: usize, n: usize, act: (Activation, u32), bias: bool, acc: bool, rng: &mut Rng) {
     let x = rng.vec(m * k, 1.0);
     let w = rng.vec(k * n, 1.0 / (k as f32).sqrt());
     let b = rng.vec(n, 0.5);
     let y0 = rng.vec(m * n, 1.0);
     let xt = ctx.upload("x", &[m, k], &x).unwrap();
-    let lin = Linear {
-        w_t: ctx.upload("w", &[k, n], &w).unwrap(),
-        bias: if bias { Some(ctx.upload("b", &[n], &b).unwrap()) } else { None },
-    };
+    let lin = linear(ctx, k, n, &w, bias.then_some(&b[..]), storage);
     let yt = ctx.upload("y", &[m, n], &y0).unwrap();
     let mut plan = PlanBuilder::new(ctx);
     matmul_with(&mut plan, variant, xt.mat(), m, &lin, yt.mat(), act.0, acc).unwrap();
     plan.finish().unwrap().run(ctx).unwrap();
     let got = ctx.read(&yt).unwrap();
-    let want = matmul_ref(&x, &w, bias.then_some(&b[..]), m, k, n, act.1, acc.then_some(&y0[..]));
+    let want = matmul_ref(&x, &stored(&w, storage), bias.then_some(&b[..]), m, k, n, act.1, acc.then_some(&y0[..]));
     let (rel, abs) = rel_err(&got, &want);
-    assert!(rel <= TOL, "{variant:?} {m}x{k}x{n} act {:?} bias {bias} acc {acc}: rel {rel:e} abs {abs:e}", act.0);
+    assert!(rel <= TOL, "{variant:?} {storage:?} {m}x{k}x{n} act {:?} bias {bias} acc {acc}: rel {rel:e} abs {abs:e}", act.0);
 }
 
 fn matmul_family(variant: MatmulVariant) {
+    matmul_family_in(variant, WeightStorage::F32);
+}
+
+fn matmul_family_in(variant: MatmulVariant, storage: WeightStorage) {
     let ctx = context();
     let mut rng = Rng::new(1);
     // Ragged and tile-multiple shapes, tiny to moderately large.
     let shapes = [(1, 1, 1), (3, 5, 7), (17, 33, 65), (64, 64, 64), (257, 64, 96), (31, 100, 129), (130, 1024, 20), (5, 1100, 3)];
     for (i, &(m, k, n)) in shapes.iter().enumerate() {
         let act = acts()[i % 6];
-        check_matmul(&ctx, variant, m, k, n, act, i % 2 == 0, i % 3 == 0, &mut rng);
+        check_matmul(&ctx, variant, storage, m, k, n, act, i % 2 == 0, i % 3 == 0, &mut rng);
     }
     for _ in 0..6 {
         let (m, k, n) = (rng.range(1, 140), rng.range(1, 300), rng.range(1, 140));
         let act = acts()[rng.range(0, 5)];
-        check_matmul(&ctx, variant, m, k, n, act, rng.range(0, 1) == 1, rng.range(0, 1) == 1, &mut rng);
+        check_matmul(&ctx, variant, storage, m, k, n, act, rng.range(0, 1) == 1, rng.range(0, 1) == 1, &mut rng);
     }
 }
 
@@ -77,31 +106,107 @@ fn matmul_gpu_tiles_match_reference() {
     matmul_family(MatmulVariant::Gpu);
 }
 
+// f16 weights: the same shapes (odd and even N, the CPU variant's N % 8 != 0 fallback included).
+#[test]
+fn matmul_naive_f16_matches_reference() {
+    matmul_family_in(MatmulVariant::Naive, WeightStorage::F16);
+}
+
+#[test]
+fn matmul_cpu_tiles_f16_match_reference() {
+    matmul_family_in(MatmulVariant::Cpu, WeightStorage::F16);
+}
+
+#[test]
+fn matmul_gpu_tiles_f16_match_reference() {
+    matmul_family_in(MatmulVariant::Gpu, WeightStorage::F16);
+}
+
+/// The uploaded halves are f16 round-to-nearest-even of the weights, checked on values whose
+/// rounding is known by hand (ties to even, subnormals, underflow, the largest half, overflow
+/// to infinity), through every kernel: with x = 1 and K = 1, y is the stored weight exactly.
+#[test]
+fn f16_storage_rounds_to_nearest_even() {
+    let ctx = context();
+    let p = |e: i32| 2f32.powi(e);
+    // (weight, its f16 value)
+    let cases = [
+        (1.0 + p(-11), 1.0),                 // tie between 1 and 1 + 2^-10: to the even 1
+        (1.0 + 3.0 * p(-11), 1.0 + p(-9)),   // tie between 1 + 2^-10 and 1 + 2^-9: to the even one
+        (1.0 + p(-11) + p(-20), 1.0 + p(-10)), // just above the tie: up
+        (-2.5, -2.5),
+        (3.0 * p(-25), p(-23)),              // tie between subnormals 2^-24 and 2^-23: to the even 2^-23
+        (p(-26), 0.0),                       // below half the smallest subnormal: 0
+        (65504.0, 65504.0),                  // the largest half
+        (65520.0, f32::INFINITY),            // the tie above it rounds to infinity
+    ];
+    let w: Vec<f32> = cases.iter().map(|c| c.0).collect();
+    let want: Vec<f32> = cases.iter().map(|c| c.1).collect();
+    let n = w.len();
+    let lin = linear(&ctx, 1, n, &w, None, WeightStorage::F16);
+    assert_eq!(lin.w_t.buffer.size(), 16, "8 halves are 16 bytes");
+    let x = ctx.upload("x", &[1, 1], &[1.0]).unwrap();
+    for variant in [MatmulVariant::Naive, MatmulVariant::Cpu, MatmulVariant::Gpu] {
+        let y = ctx.tensor("y", &[1, n]).unwrap();
+        let mut plan = PlanBuilder::new(&ctx);
+        matmul_with(&mut plan, variant, x.mat(), 1, &lin, y.mat(), Activation::None, false).unwrap();
+        plan.finish().unwrap().run(&ctx).unwrap();
+        let got = ctx.read(&y).unwrap();
+        for i in 0..n {
+            assert_eq!(got[i].to_bits(), want[i].to_bits(), "{variant:?}: weight {:e} stored as {:e}, want {:e}", w[i], got[i], want[i]);
+        }
+    }
+}
+
+/// f16 storage is half the bytes (padded to 16), and the matmul refuses a weight buffer that is
+/// too small for its storage.
+#[test]
+fn f16_storage_halves_weight_memory() {
+    let ctx = context();
+    for (k, n) in [(1024, 4096), (3, 5), (7, 1)] {
+        let w = vec![0.5f32; k * n];
+        let l32 = linear(&ctx, k, n, &w, None, WeightStorage::F32);
+        let l16 = linear(&ctx, k, n, &w, None, WeightStorage::F16);
+        assert_eq!(l32.w_t.buffer.size(), (k * n * 4).next_multiple_of(4) as u64);
+        assert_eq!(l16.w_t.buffer.size(), (k * n * 2).next_multiple_of(16) as u64);
+    }
+    // 64 x 32 halves (4096 bytes) passed off as a 64 x 64 weight, in f16 (needs 8192) and f32.
+    let buffer = linear(&ctx, 64, 32, &vec![0.0; 64 * 32], None, WeightStorage::F16).w_t.buffer;
+    let (x, y) = (ctx.tensor("x", &[1, 64]).unwrap(), ctx.tensor("y", &[1, 64]).unwrap());
+    let mut plan = PlanBuilder::new(&ctx);
+    for (shape, storage, ok) in [([64, 32], WeightStorage::F16, true), ([64, 64], WeightStorage::F16, false), ([64, 32], WeightStorage::F32, false)] {
+        let lin = Linear { w_t: robouniview::gpu::GpuTensor { buffer: buffer.clone(), shape: shape.to_vec() }, bias: None, storage };
+        let y = MatView { t: &y, offset: 0, ld: shape[1] };
+        let r = matmul_with(&mut plan, MatmulVariant::Naive, x.mat(), 1, &lin, y, Activation::None, false);
+        assert_eq!(r.is_ok(), ok, "{shape:?} {storage:?}: {r:?}");
+    }
+}
+
 #[test]
 fn matmul_strided_views() {
     // Input and output as column slices of wider buffers (the fused-QKV layout).
     let ctx = context();
     let mut rng = Rng::new(2);
-    for variant in [MatmulVariant::Naive, MatmulVariant::Cpu, MatmulVariant::Gpu] {
+    for (storage, variant) in storages().into_iter().flat_map(|s| [MatmulVariant::Naive, MatmulVariant::Cpu, MatmulVariant::Gpu].map(|v| (s, v))) {
         let (m, k, n, ldx, ldy, xo, yo) = (19, 24, 12, 40, 36, 8, 4);
         let xbuf = rng.vec(xo + m * ldx, 1.0);
         let w = rng.vec(k * n, 0.3);
         let ybuf0 = rng.vec(yo + m * ldy, 1.0);
         let xt = ctx.upload("x", &[xbuf.len()], &xbuf).unwrap();
         let yt = ctx.upload("y", &[ybuf0.len()], &ybuf0).unwrap();
-        let lin = Linear { w_t: ctx.upload("w", &[k, n], &w).unwrap(), bias: None };
+        let lin = linear(&ctx, k, n, &w, None, storage);
         let mut plan = PlanBuilder::new(&ctx);
         matmul_with(&mut plan, variant, MatView { t: &xt, offset: xo, ld: ldx }, m, &lin, MatView { t: &yt, offset: yo, ld: ldy }, Activation::None, false).unwrap();
         plan.finish().unwrap().run(&ctx).unwrap();
         let got = ctx.read(&yt).unwrap();
         let xd: Vec<f32> = (0..m).flat_map(|r| xbuf[xo + r * ldx..xo + r * ldx + k].to_vec()).collect();
-        let want = matmul_ref(&xd, &w, None, m, k, n, 0, None);
+        let want = matmul_ref(&xd, &stored(&w, storage), None, m, k, n, 0, None);
         let mut expect = ybuf0.clone();
         for r in 0..m {
             expect[yo + r * ldy..yo + r * ldy + n].copy_from_slice(&want[r * n..(r + 1) * n]);
         }
         let (rel, _) = rel_err(&got, &expect);
-        assert!(rel <= TOL, "{variant:?} strided: rel {rel:e} (outside the view must be untouched)");
+        assert!(rel <= TOL, "{variant:?} {storage:?} strided: rel {rel:e} (outside the view must be untouched)");
     }
 }
 
@@ -116,23 +221,23 @@ fn matmul_tiled_ragged_shapes() {
         (1, 1, 8), (1, 9, 64), (7, 8, 8), (8, 17, 16), (9, 3, 72), (31, 64, 128), (32, 65, 64),
         (33, 100, 200), (47, 7, 8), (57, 33, 136), (64, 588, 64), (96, 31, 32), (257, 40, 64), (130, 1024, 24),
     ];
-    for variant in [MatmulVariant::Cpu, MatmulVariant::Gpu] {
+    for (storage, variant) in storages().into_iter().flat_map(|s| [MatmulVariant::Cpu, MatmulVariant::Gpu].map(|v| (s, v))) {
         for (i, &(m, k, n)) in shapes.iter().enumerate() {
             let act = acts()[i % 6];
-            check_matmul(&ctx, variant, m, k, n, act, i % 2 == 1, i % 3 == 1, &mut rng);
+            check_matmul(&ctx, variant, storage, m, k, n, act, i % 2 == 1, i % 3 == 1, &mut rng);
         }
     }
 }
 
 /// Views whose rows do not start on 8-float boundaries (the CPU kernel's shifted x loads), an
-/// aligned strided view, and outputs inside wider rows, with N % 8 == 0.
+/// aligned strided view, and outputs inside wider rows, with N % 8 == 0. Both weight storages.
 #[test]
 fn matmul_strided_views_wide() {
     let ctx = context();
     let mut rng = Rng::new(8);
     // (m, k, n, ldx, ldy, x offset, y offset)
     let cases = [(19, 24, 16, 40, 36, 8, 4), (45, 37, 24, 37, 30, 3, 5), (33, 20, 8, 21, 8, 1, 0), (40, 16, 32, 3072, 33, 1024, 1)];
-    for variant in [MatmulVariant::Cpu, MatmulVariant::Gpu] {
+    for (storage, variant) in storages().into_iter().flat_map(|s| [MatmulVariant::Cpu, MatmulVariant::Gpu].map(|v| (s, v))) {
         for &(m, k, n, ldx, ldy, xo, yo) in &cases {
             let xbuf = rng.vec(xo + m * ldx, 1.0);
             let w = rng.vec(k * n, 0.3);
@@ -140,7 +245,7 @@ fn matmul_strided_views_wide() {
             let ybuf0 = rng.vec(yo + m * ldy, 1.0);
             let xt = ctx.upload("x", &[xbuf.len()], &xbuf).unwrap();
             let yt = ctx.upload("y", &[ybuf0.len()], &ybuf0).unwrap();
-            let lin = Linear { w_t: ctx.upload("w", &[k, n], &w).unwrap(), bias: Some(ctx.upload("b", &[n], &b).unwrap()) };
+            let lin = linear(&ctx, k, n, &w, Some(&b), storage);
             let mut plan = PlanBuilder::new(&ctx);
             let (xv, yv) = (MatView { t: &xt, offset: xo, ld: ldx }, MatView { t: &yt, offset: yo, ld: ldy });
             matmul_with(&mut plan, variant, xv, m, &lin, yv, Activation::Gelu, true).unwrap();
@@ -148,13 +253,13 @@ fn matmul_strided_views_wide() {
             let got = ctx.read(&yt).unwrap();
             let xd: Vec<f32> = (0..m).flat_map(|r| xbuf[xo + r * ldx..xo + r * ldx + k].to_vec()).collect();
             let y0: Vec<f32> = (0..m).flat_map(|r| ybuf0[yo + r * ldy..yo + r * ldy + n].to_vec()).collect();
-            let want = matmul_ref(&xd, &w, Some(&b), m, k, n, 2, Some(&y0));
+            let want = matmul_ref(&xd, &stored(&w, storage), Some(&b), m, k, n, 2, Some(&y0));
             let mut expect = ybuf0.clone();
             for r in 0..m {
                 expect[yo + r * ldy..yo + r * ldy + n].copy_from_slice(&want[r * n..(r + 1) * n]);
             }
             let (rel, _) = rel_err(&got, &expect);
-            assert!(rel <= TOL, "{variant:?} strided {m}x{k}x{n} ldx {ldx} ldy {ldy} xo {xo} yo {yo}: rel {rel:e}");
+            assert!(rel <= TOL, "{variant:?} {storage:?} strided {m}x{k}x{n} ldx {ldx} ldy {ldy} xo {xo} yo {yo}: rel {rel:e}");
         }
     }
 }
@@ -318,7 +423,7 @@ fn bad_shapes_are_errors_not_panics() {
     let ctx = context();
     let x = ctx.tensor("x", &[4, 8]).unwrap();
     let y = ctx.tensor("y", &[4, 3]).unwrap();
-    let lin = Linear { w_t: ctx.tensor("w", &[8, 5]).unwrap(), bias: None };
+    let lin = Linear { w_t: ctx.tensor("w", &[8, 5]).unwrap(), bias: None, storage: WeightStorage::F32 };
     let mut plan = PlanBuilder::new(&ctx);
     assert!(ops::matmul(&mut plan, x.mat(), 4, &lin, y.mat(), Activation::None, false).is_err());
     let shape = AttentionShape::fused_qkv(2, 10, 4, 6); // head_dim 6 is not vec4-aligned

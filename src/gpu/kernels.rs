@@ -23,6 +23,9 @@ macro_rules! kernel {
 kernel!(MATMUL_NAIVE, "matmul_naive", true);
 kernel!(MATMUL_CPU, "matmul_cpu", true);
 kernel!(MATMUL_GPU, "matmul_gpu", true);
+kernel!(MATMUL_NAIVE_F16, "matmul_naive_f16", true);
+kernel!(MATMUL_CPU_F16, "matmul_cpu_f16", true);
+kernel!(MATMUL_GPU_F16, "matmul_gpu_f16", true);
 kernel!(LAYERNORM, "layernorm", false);
 kernel!(ATTENTION, "attention", false);
 kernel!(ADD, "add", false);
@@ -42,6 +45,9 @@ pub const ALL: &[&KernelSource] =
     &MATMUL_NAIVE,
     &MATMUL_CPU,
     &MATMUL_GPU,
+    &MATMUL_NAIVE_F16,
+    &MATMUL_CPU_F16,
+    &MATMUL_GPU_F16,
     &LAYERNORM,
     &ATTENTION,
     &ADD,

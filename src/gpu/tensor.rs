@@ -54,6 +54,7 @@ impl GpuContext {
                 &padded
             };
             self.queue.write_buffer(&buffer, 0, data);
+            self.note_upload(data.len() as u64)?;
         }
         Ok(buffer)
     }

@@ -12,6 +12,7 @@ pub mod vit;
 use crate::error::Result;
 use crate::gpu::{GpuContext, GpuTensor};
 use crate::ops::layernorm::LayerNormW;
+pub use crate::ops::WeightStorage;
 use crate::ops::Linear;
 use crate::weights::{TensorSpec, WeightSource};
 
@@ -30,6 +31,9 @@ pub fn transpose(v: &[f32], rows: usize, cols: usize) -> Vec<f32> {
 pub struct Loader<'a> {
     pub ctx: &'a GpuContext,
     pub src: &'a dyn WeightSource,
+    /// How matmul weights (Linear layers' weights only: not biases, norms, embeddings or other
+    /// tensors) are stored on the GPU. Default f32.
+    pub weight_storage: WeightStorage,
     progress: Option<Progress>,
 }
 
@@ -57,7 +61,7 @@ impl Progress {
 
 impl<'a> Loader<'a> {
     pub fn new(ctx: &'a GpuContext, src: &'a dyn WeightSource) -> Self {
-        Self { ctx, src, progress: None }
+        Self { ctx, src, weight_storage: WeightStorage::F32, progress: None }
     }
 
     /// Report progress on stderr when it is a terminal and the model is large (over 256 MB).
@@ -66,7 +70,13 @@ impl<'a> Loader<'a> {
         let total = src.bytes(specs);
         let progress = (std::io::stderr().is_terminal() && total > 256 << 20)
             .then(|| Progress { total, done: std::cell::Cell::new(0), shown: std::cell::Cell::new(u64::MAX) });
-        Self { ctx, src, progress }
+        Self { ctx, src, weight_storage: WeightStorage::F32, progress }
+    }
+
+    /// Store every Linear weight loaded from now on in `storage`.
+    pub fn with_weight_storage(mut self, storage: WeightStorage) -> Self {
+        self.weight_storage = storage;
+        self
     }
 
     fn uploaded(&self, spec: &TensorSpec) {
@@ -85,12 +95,14 @@ impl Loader<'_> {
         Ok(t)
     }
 
-    /// An nn.Linear (weight [N, K], or any [N, ...] flattened to K), stored transposed [K, N].
+    /// An nn.Linear (weight [N, K], or any [N, ...] flattened to K), stored transposed [K, N] in
+    /// the loader's [`WeightStorage`] (the bias stays f32).
     pub fn linear(&self, w: &TensorSpec, b: Option<&TensorSpec>) -> Result<Linear> {
         self.linear_scaled(w, b, 1.0)
     }
 
-    /// A linear layer whose weight (not bias) is multiplied by `scale` (folded constant gates).
+    /// A linear layer whose weight (not bias) is multiplied by `scale` (folded constant gates;
+    /// with f16 storage the scaled weight is what gets rounded).
     pub fn linear_scaled(&self, w: &TensorSpec, b: Option<&TensorSpec>, scale: f32) -> Result<Linear> {
         let n = w.shape[0];
         let k: usize = w.shape[1..].iter().product();
@@ -98,14 +110,14 @@ impl Loader<'_> {
         if scale != 1.0 {
             v.iter_mut().for_each(|x| *x *= scale);
         }
-        let w_t = self.ctx.upload(&w.name, &[k, n], &transpose(&v, n, k))?;
+        let mut lin = Linear::upload(self.ctx, &w.name, k, n, &transpose(&v, n, k), None, self.weight_storage)?;
         drop(v);
         self.uploaded(w);
-        let bias = match b {
+        lin.bias = match b {
             Some(b) => Some(self.tensor(b)?),
             None => None,
         };
-        Ok(Linear { w_t, bias })
+        Ok(lin)
     }
 
     pub fn layernorm(&self, g: &TensorSpec, b: Option<&TensorSpec>, eps: f64) -> Result<LayerNormW> {

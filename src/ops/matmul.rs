@@ -2,9 +2,15 @@
 //!
 //! Weights are stored transposed, `[K, N]` (nn.Linear keeps `[N, K]`), so that consecutive output
 //! columns are consecutive in memory and a thread can load them as vec4.
+//!
+//! Weights are stored as f32 or, optionally, f16 ([`WeightStorage`]): half the memory and half
+//! the weight traffic. f16 weights are `[K, N]` halves, dense, two per u32 (element (k, n) is half
+//! `k * N + n`, the low 16 bits of a u32 first; odd N needs no padding) and every kernel has an
+//! f16 twin (`shaders/matmul_*_f16.wgsl`) that widens them with `unpack2x16float` (core WGSL, so
+//! no adapter feature is needed): x, bias, y and the accumulation stay f32.
 
 use crate::error::{Error, Result};
-use crate::gpu::{groups_1d, kernels, AdapterKind, GpuTensor, PlanBuilder};
+use crate::gpu::{groups_1d, kernels, AdapterKind, GpuContext, GpuTensor, PlanBuilder};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Activation {
@@ -37,11 +43,36 @@ impl MatmulVariant {
     }
 }
 
-/// A linear layer on the GPU: `w_t` is `[K, N]`, `bias` `[N]`.
+/// How a Linear layer's weight is stored on the GPU.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum WeightStorage {
+    /// One f32 per weight.
+    #[default]
+    F32,
+    /// Rounded to f16 (round to nearest even), two per u32: half the memory and traffic. The
+    /// kernels widen each half to f32 and accumulate in f32.
+    F16,
+}
+
+impl WeightStorage {
+    /// Bytes of a `[K, N]` weight in this storage (the f16 buffer is padded to 16 bytes, the size
+    /// of one vec4<u32> load of the CPU kernel).
+    pub fn bytes(self, k: usize, n: usize) -> usize {
+        match self {
+            Self::F32 => k * n * 4,
+            Self::F16 => (k * n * 2).next_multiple_of(16),
+        }
+    }
+}
+
+/// A linear layer on the GPU: `w_t` is `[K, N]`, `bias` `[N]` (always f32). With
+/// [`WeightStorage::F16`] `w_t.shape` is still `[K, N]` but its buffer holds halves (see the module
+/// docs): it is read by the matmul kernels only, not by [`GpuContext::read`].
 #[derive(Clone, Debug)]
 pub struct Linear {
     pub w_t: GpuTensor,
     pub bias: Option<GpuTensor>,
+    pub storage: WeightStorage,
 }
 
 impl Linear {
@@ -51,6 +82,29 @@ impl Linear {
     pub fn n(&self) -> usize {
         self.w_t.shape[1]
     }
+
+    /// Upload a `[K, N]` (already transposed) f32 weight in `storage` (f16: rounded to nearest
+    /// even, see [`round_f16`]).
+    pub fn upload(ctx: &GpuContext, label: &str, k: usize, n: usize, w_t: &[f32], bias: Option<GpuTensor>, storage: WeightStorage) -> Result<Self> {
+        if w_t.len() != k * n {
+            return Err(Error::BadInput { what: format!("linear weight {label}"), message: format!("{} values for [{k}, {n}]", w_t.len()) });
+        }
+        let w_t = match storage {
+            WeightStorage::F32 => ctx.upload(label, &[k, n], w_t)?,
+            WeightStorage::F16 => {
+                let mut halves: Vec<u16> = w_t.iter().map(|&v| half::f16::from_f32(v).to_bits()).collect();
+                halves.resize(storage.bytes(k, n) / 2, 0);
+                let buffer = ctx.upload_bytes(label, bytemuck::cast_slice(&halves))?;
+                GpuTensor { buffer, shape: vec![k, n] }
+            }
+        };
+        Ok(Self { w_t, bias, storage })
+    }
+}
+
+/// `v` rounded to f16 (nearest even) and widened back: the values an f16-stored weight holds.
+pub fn round_f16(v: &[f32]) -> Vec<f32> {
+    v.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect()
 }
 
 /// Rows of a matrix inside a buffer: row r starts at `offset + r * ld` (in f32 elements).
@@ -140,11 +194,16 @@ pub fn matmul_with(
     if m == 0 || n == 0 {
         return Ok(());
     }
+    let need = lin.storage.bytes(k, n) as u64;
+    if lin.w_t.buffer.size() < need {
+        return Err(Error::Gpu(format!("matmul weight {:?} in {:?} needs {need} bytes, its buffer has {}", lin.w_t.shape, lin.storage, lin.w_t.buffer.size())));
+    }
     let bias = lin.bias.as_ref().map(|b| &b.buffer).unwrap_or(ctx.dummy());
     let buffers = [&x.t.buffer, &lin.w_t.buffer, bias, &y.t.buffer];
+    let f16 = lin.storage == WeightStorage::F16;
     match variant {
         MatmulVariant::Naive => {
-            let pipeline = ctx.kernel(&kernels::MATMUL_NAIVE, &[])?;
+            let pipeline = ctx.kernel(if f16 { &kernels::MATMUL_NAIVE_F16 } else { &kernels::MATMUL_NAIVE }, &[])?;
             plan.dispatch(&pipeline, &params, &buffers, groups_1d(ctx, (m * n).div_ceil(64) as u32));
         }
         MatmulVariant::Cpu if cpu_tiles_fit(ctx, &x, m, k, n) => {
@@ -161,14 +220,18 @@ pub fn matmul_with(
                     ("X_ALIGNED", if x_aligned { 1.0 } else { 0.0 }),
                     ("K_TAIL", if k % 8 != 0 { 1.0 } else { 0.0 }),
                 ];
-                let pipeline = ctx.kernel(&kernels::MATMUL_CPU, &consts)?;
+                let pipeline = ctx.kernel(if f16 { &kernels::MATMUL_CPU_F16 } else { &kernels::MATMUL_CPU }, &consts)?;
                 dispatch_rows(plan, &pipeline, &params, &buffers, start, rows, tile, n.div_ceil(CPU_COLS))?;
             }
         }
         // Shapes the CPU kernel does not take (N % 8 != 0, no 64-bit integers or 8-wide
         // subgroups) run the portable tiled kernel.
         MatmulVariant::Cpu | MatmulVariant::Gpu => {
-            let pipeline = ctx.kernel(&kernels::MATMUL_GPU, &[])?;
+            let pipeline = if f16 {
+                ctx.kernel(&kernels::MATMUL_GPU_F16, &[("N_EVEN", if n % 2 == 0 { 1.0 } else { 0.0 })])?
+            } else {
+                ctx.kernel(&kernels::MATMUL_GPU, &[])?
+            };
             dispatch_rows(plan, &pipeline, &params, &buffers, 0, m, GPU_TILE, n.div_ceil(GPU_TILE))?;
         }
     }
@@ -183,9 +246,10 @@ const GPU_TILE: usize = 64;
 
 /// Whether `matmul_cpu.wgsl` can run this product. It reads x and w as vec4<u64> (8 floats), so
 /// w rows must start on 8-float boundaries (N % 8 == 0) and every x value must lie in a whole
-/// 32-byte element of its buffer; it hands x values between the 8 lanes of a workgroup with
+/// 32-byte element of its buffer (`matmul_cpu_f16.wgsl` reads 8 halves of w as one vec4<u32>:
+/// the same N % 8 == 0 and x conditions); it hands x values between the 8 lanes of a workgroup with
 /// subgroup broadcasts, so the adapter must have subgroups of at least 8.
-fn cpu_tiles_fit(ctx: &crate::gpu::GpuContext, x: &MatView, m: usize, k: usize, n: usize) -> bool {
+fn cpu_tiles_fit(ctx: &GpuContext, x: &MatView, m: usize, k: usize, n: usize) -> bool {
     let features = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_INT64;
     let x_end = (x.offset + (m - 1) * x.ld + k) as u64 * 4;
     ctx.features.contains(features)

@@ -10,4 +10,4 @@ pub mod matmul;
 pub use attention::{attention, attention_kv, AttentionShape};
 pub use elementwise::{add, add_slices, copy, lstm_cell, max_rows, patchify, scale_rows, vit_embed};
 pub use layernorm::layernorm;
-pub use matmul::{matmul, Activation, Linear, MatmulVariant};
+pub use matmul::{matmul, Activation, Linear, MatmulVariant, WeightStorage};
