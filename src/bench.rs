@@ -10,7 +10,7 @@ use crate::model::config::ModelConfig;
 use crate::camera::Camera;
 use crate::model::media::MediaEncoder;
 use crate::model::vit::Vit;
-use crate::model::Loader;
+use crate::model::{Loader, WeightStorage};
 use crate::ops::{self, Activation, Linear};
 use crate::preprocess::{CameraPreprocessor, RgbImage};
 use crate::weights::{SafetensorsFile, Synthetic, WeightSource};
@@ -42,6 +42,10 @@ pub struct BenchReport {
     /// Bytes of the model's weights as f32, and the process's peak resident memory.
     pub weight_bytes: u64,
     pub peak_rss_bytes: u64,
+    /// How the matmul weights were stored on the GPU.
+    pub weight_storage: WeightStorage,
+    /// Bytes of all GPU buffers (weights and activations) when the timing started.
+    pub gpu_bytes: u64,
 }
 
 /// Median and 90th percentile (nearest rank).
@@ -83,14 +87,24 @@ fn report_base(ctx: &GpuContext, model: &str) -> BenchReport {
         profile: Vec::new(),
         weight_bytes: 0,
         peak_rss_bytes: 0,
+        weight_storage: WeightStorage::F32,
+        gpu_bytes: ctx.bytes_allocated(),
     }
 }
 
-/// Time one matmul `[M,K] x [K,N]` with bias, as every Linear layer runs it.
-pub fn bench_matmul(ctx: &GpuContext, (m, k, n): (usize, usize, usize), steps: usize, warmup: usize) -> Result<BenchReport> {
+fn storage_name(s: WeightStorage) -> &'static str {
+    match s {
+        WeightStorage::F32 => "f32",
+        WeightStorage::F16 => "f16",
+    }
+}
+
+/// Time one matmul `[M,K] x [K,N]` with bias, as every Linear layer runs it, with its weight in
+/// `storage`.
+pub fn bench_matmul(ctx: &GpuContext, (m, k, n): (usize, usize, usize), steps: usize, warmup: usize, storage: WeightStorage) -> Result<BenchReport> {
     let fill = |len: usize, seed: u32| -> Vec<f32> { (0..len).map(|i| ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) >> 8) as f32 / (1u32 << 24) as f32 - 0.5).collect() };
     let x = ctx.upload("bench.x", &[m, k], &fill(m * k, 1))?;
-    let lin = Linear::upload(ctx, "bench.w", k, n, &fill(k * n, 2), Some(ctx.upload("bench.b", &[n], &fill(n, 3))?), crate::ops::WeightStorage::F32)?;
+    let lin = Linear::upload(ctx, "bench.w", k, n, &fill(k * n, 2), Some(ctx.upload("bench.b", &[n], &fill(n, 3))?), storage)?;
     let y = ctx.tensor("bench.y", &[m, n])?;
     let mut plan = PlanBuilder::new(ctx);
     plan.stage("matmul");
@@ -111,6 +125,7 @@ pub fn bench_matmul(ctx: &GpuContext, (m, k, n): (usize, usize, usize), steps: u
     }
     let (median, p90) = percentiles(&times);
     let mut r = report_base(ctx, "matmul");
+    r.weight_storage = storage;
     r.steps = times.len();
     let shape = format!("{m}x{k}x{n}");
     r.stages.push(StageTiming {
@@ -154,7 +169,8 @@ impl ModelChoice {
 
 /// Per-stage latency of the model. `profile`: instead, GPU time per kernel (every dispatch timed
 /// on its own, summed by stage/kernel), which needs timestamp queries.
-pub fn bench_model(ctx: &GpuContext, model: &ModelChoice, stages: &[String], steps: usize, warmup: usize, seed: u64, profile: bool) -> Result<BenchReport> {
+#[allow(clippy::too_many_arguments)]
+pub fn bench_model(ctx: &GpuContext, model: &ModelChoice, stages: &[String], steps: usize, warmup: usize, seed: u64, profile: bool, storage: WeightStorage) -> Result<BenchReport> {
     if profile && !ctx.has_timestamps() {
         return Err(Error::BadInput { what: "--profile".into(), message: format!("adapter {} has no timestamp queries", ctx.info.name) });
     }
@@ -175,7 +191,7 @@ pub fn bench_model(ctx: &GpuContext, model: &ModelChoice, stages: &[String], ste
         }
     };
     let vc = cfg.vision.clone();
-    let loader = Loader::new(ctx, src);
+    let loader = Loader::new(ctx, src).with_weight_storage(storage);
     // With the UVFormer and gripper branch configured, the vision half is benchmarked whole.
     let mut media = None;
     let mut _vit_only = None;
@@ -199,6 +215,7 @@ pub fn bench_model(ctx: &GpuContext, model: &ModelChoice, stages: &[String], ste
     let plan = plan.finish()?;
     ctx.wait(None)?;
     let mut report = report_base(ctx, &name);
+    report.weight_storage = storage;
     report.load_ms = t_load.elapsed().as_secs_f64() * 1e3;
 
     let cams = (Camera::calvin_static(), Camera::example_gripper());
@@ -300,6 +317,8 @@ impl BenchReport {
             "backend": self.backend,
             "device_type": self.device_type,
             "kernels": self.kernels,
+            "weight_storage": storage_name(self.weight_storage),
+            "gpu_mb": self.gpu_bytes as f64 / 1e6,
             "model": self.model,
             "load_ms": self.load_ms,
             "steps": self.steps,
@@ -324,7 +343,18 @@ impl BenchReport {
     }
 
     pub fn to_text(&self) -> String {
-        let mut s = format!("adapter: {} ({}, {}), kernels: {}\nmodel: {}\n", self.adapter, self.backend, self.device_type, self.kernels, self.model);
+        let mut s = format!(
+            "adapter: {} ({}, {}), kernels: {}, weights stored as {}\nmodel: {}\n",
+            self.adapter,
+            self.backend,
+            self.device_type,
+            self.kernels,
+            storage_name(self.weight_storage),
+            self.model
+        );
+        if self.gpu_bytes > 0 {
+            s.push_str(&format!("GPU buffers: {:.1} MB\n", self.gpu_bytes as f64 / 1e6));
+        }
         if self.load_ms > 0.0 {
             s.push_str(&format!("load: {:.0} ms\n", self.load_ms));
         }
@@ -362,9 +392,9 @@ pub const TINY_TOKENIZER: &str = include_str!("../weights/tokenizer_tiny.json");
 
 /// Full control steps through [`Policy`]: every stage's GPU time (timestamps, when offered),
 /// the host parts, and the whole step's wall-clock latency.
-pub fn bench_policy(gpu: &crate::gpu::GpuOptions, model: &ModelChoice, steps: usize, warmup: usize, seed: u64) -> Result<BenchReport> {
+pub fn bench_policy(gpu: &crate::gpu::GpuOptions, model: &ModelChoice, steps: usize, warmup: usize, seed: u64, storage: WeightStorage) -> Result<BenchReport> {
     use crate::policy::{Observation, Policy, PolicyOptions};
-    let options = PolicyOptions { gpu: gpu.clone(), timestamps: true, ..Default::default() };
+    let options = PolicyOptions { gpu: gpu.clone(), timestamps: true, weight_storage: storage, ..Default::default() };
     let synthetic = Synthetic { seed };
     let (mut policy, name) = match model {
         ModelChoice::Paper | ModelChoice::Tiny => {
@@ -375,6 +405,7 @@ pub fn bench_policy(gpu: &crate::gpu::GpuOptions, model: &ModelChoice, steps: us
         ModelChoice::File(p) => (Policy::load(p, None, &options)?, p.clone()),
     };
     let mut report = report_base(&policy.ctx, &name);
+    report.weight_storage = storage;
     report.load_ms = policy.load_ms;
     let cams = (Camera::calvin_static(), Camera::example_gripper());
     let static_img = synthetic_image(cams.0.width, cams.0.height, 0);

@@ -5,6 +5,7 @@ use std::process::ExitCode;
 use clap::{Args, Parser, Subcommand};
 use robouniview::bench::{self, ModelChoice};
 use robouniview::gpu::{list_adapters, AdapterKind, BackendChoice, GpuContext, GpuOptions};
+use robouniview::ops::WeightStorage;
 use robouniview::policy::PolicyOptions;
 use robouniview::Result;
 
@@ -43,6 +44,24 @@ impl DeviceArgs {
     }
 }
 
+#[derive(Args, Clone, Copy)]
+struct StorageArgs {
+    /// Store the matmul weights on the GPU as f16 (half the weight memory and traffic; sums
+    /// stay f32). Any adapter: no shader-f16 feature needed.
+    #[arg(long)]
+    weights_f16: bool,
+}
+
+impl StorageArgs {
+    fn storage(self) -> WeightStorage {
+        if self.weights_f16 {
+            WeightStorage::F16
+        } else {
+            WeightStorage::F32
+        }
+    }
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// List adapters, the chosen one, its features and limits.
@@ -62,9 +81,12 @@ enum Cmd {
         /// tokenizer.json for episode files (default: the one in the weight file's metadata).
         #[arg(long)]
         tokenizer: Option<String>,
-        /// Relative tolerance of float stages instead of 1e-4 (f16 weights: 5e-2, see README).
+        /// Relative tolerance of float stages instead of 1e-4 (f16 weights: 5e-2, see README;
+        /// the default with --weights-f16).
         #[arg(long)]
         rel_tol: Option<f64>,
+        #[command(flatten)]
+        storage: StorageArgs,
         #[command(flatten)]
         device: DeviceArgs,
     },
@@ -90,6 +112,8 @@ enum Cmd {
         tokenizer: Option<String>,
         #[arg(long)]
         episode: String,
+        #[command(flatten)]
+        storage: StorageArgs,
         #[command(flatten)]
         device: DeviceArgs,
     },
@@ -122,6 +146,8 @@ enum Cmd {
         #[arg(long)]
         profile: bool,
         #[command(flatten)]
+        storage: StorageArgs,
+        #[command(flatten)]
         device: DeviceArgs,
     },
 }
@@ -150,27 +176,31 @@ fn info(device: &DeviceArgs) -> Result<()> {
     Ok(())
 }
 
-fn verify_one(ctx: &GpuContext, path: &str, weights: Option<&str>, tokenizer: Option<&str>, device: &DeviceArgs) -> Result<Vec<robouniview::verify::StageReport>> {
+fn verify_one(ctx: &GpuContext, path: &str, weights: Option<&str>, tokenizer: Option<&str>, storage: WeightStorage, device: &DeviceArgs) -> Result<Vec<robouniview::verify::StageReport>> {
     use robouniview::verify;
     let f = robouniview::weights::SafetensorsFile::open(path)?;
     match verify::file_format(&f).as_str() {
         "weights" => Ok(vec![verify::verify_weights(&f)?]),
         "episode" => {
             let w = weights.ok_or_else(|| robouniview::Error::BadInput { what: path.into(), message: "is an episode: pass the policy's weights with --weights".into() })?;
-            let options = PolicyOptions { gpu: device.options()?, ..Default::default() };
+            let options = PolicyOptions { gpu: device.options()?, weight_storage: storage, ..Default::default() };
             robouniview::verify_episode::verify_policy_episode(w, tokenizer, path, &options)
         }
-        _ => verify::verify_file(ctx, path),
+        _ => verify::verify_file_with(ctx, path, storage),
     }
 }
 
-fn verify(fixtures: &[String], weights: Option<&str>, tokenizer: Option<&str>, rel_tol: Option<f64>, device: &DeviceArgs) -> Result<bool> {
+fn verify(fixtures: &[String], weights: Option<&str>, tokenizer: Option<&str>, rel_tol: Option<f64>, storage: WeightStorage, device: &DeviceArgs) -> Result<bool> {
     let ctx = GpuContext::new(&device.options()?)?;
     println!("adapter: {}", ctx.describe());
+    let rel_tol = rel_tol.or((storage == WeightStorage::F16).then_some(robouniview::verify::F16_REL_TOL));
+    if storage == WeightStorage::F16 {
+        println!("matmul weights stored as f16");
+    }
     let mut all_pass = true;
     for f in fixtures {
         println!("{f}:");
-        match verify_one(&ctx, f, weights, tokenizer, device) {
+        match verify_one(&ctx, f, weights, tokenizer, storage, device) {
             Ok(reports) => {
                 let reports: Vec<_> = reports.into_iter().map(|r| match rel_tol { Some(t) => r.with_tolerance(t), None => r }).collect();
                 for r in &reports {
@@ -189,7 +219,7 @@ fn verify(fixtures: &[String], weights: Option<&str>, tokenizer: Option<&str>, r
 }
 
 #[allow(clippy::too_many_arguments)]
-fn run_bench(model: &str, stage: &str, steps: usize, warmup: usize, matmul: Option<&str>, seed: u64, json: bool, profile: bool, device: &DeviceArgs) -> Result<()> {
+fn run_bench(model: &str, stage: &str, steps: usize, warmup: usize, matmul: Option<&str>, seed: u64, json: bool, profile: bool, storage: WeightStorage, device: &DeviceArgs) -> Result<()> {
     let gpu = device.options()?;
     let model_choice = ModelChoice::parse(model);
     // The whole policy when the model has every stage and every stage is asked for.
@@ -198,7 +228,7 @@ fn run_bench(model: &str, stage: &str, steps: usize, warmup: usize, matmul: Opti
         _ => true,
     };
     if full {
-        let report = bench::bench_policy(&gpu, &model_choice, steps, warmup, seed)?;
+        let report = bench::bench_policy(&gpu, &model_choice, steps, warmup, seed, storage)?;
         if json {
             println!("{}", report.to_json());
         } else {
@@ -208,14 +238,14 @@ fn run_bench(model: &str, stage: &str, steps: usize, warmup: usize, matmul: Opti
     }
     let ctx = GpuContext::new(&gpu)?;
     let report = match matmul {
-        Some(m) => bench::bench_matmul(&ctx, bench::parse_matmul(m)?, steps, warmup)?,
+        Some(m) => bench::bench_matmul(&ctx, bench::parse_matmul(m)?, steps, warmup, storage)?,
         None => {
             let stages: Vec<String> = if stage == "all" {
                 bench::STAGES.iter().map(|s| s.to_string()).collect()
             } else {
                 stage.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect()
             };
-            bench::bench_model(&ctx, &model_choice, &stages, steps, warmup, seed, profile)?
+            bench::bench_model(&ctx, &model_choice, &stages, steps, warmup, seed, profile, storage)?
         }
     };
     if json {
@@ -226,10 +256,10 @@ fn run_bench(model: &str, stage: &str, steps: usize, warmup: usize, matmul: Opti
     Ok(())
 }
 
-fn run_episode(weights: &str, tokenizer: Option<&str>, episode: &str, device: &DeviceArgs) -> Result<()> {
+fn run_episode(weights: &str, tokenizer: Option<&str>, episode: &str, storage: WeightStorage, device: &DeviceArgs) -> Result<()> {
     use robouniview::policy::Policy;
     let ep = robouniview::episode::Episode::open(episode)?;
-    let mut policy = Policy::load(weights, tokenizer, &PolicyOptions { gpu: device.options()?, ..Default::default() })?;
+    let mut policy = Policy::load(weights, tokenizer, &PolicyOptions { gpu: device.options()?, weight_storage: storage, ..Default::default() })?;
     eprintln!("adapter: {}; loaded in {:.0} ms; {} steps", policy.ctx.describe(), policy.load_ms, ep.steps);
     for s in 0..ep.steps {
         let st = ep.step(s)?;
@@ -287,11 +317,11 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.cmd {
         Cmd::Info { device } => info(device).map(|_| true),
-        Cmd::Verify { fixtures, weights, tokenizer, rel_tol, device } => verify(fixtures, weights.as_deref(), tokenizer.as_deref(), *rel_tol, device),
+        Cmd::Verify { fixtures, weights, tokenizer, rel_tol, storage, device } => verify(fixtures, weights.as_deref(), tokenizer.as_deref(), *rel_tol, storage.storage(), device),
         Cmd::Soak { steps, every, weights, device } => soak(*steps, *every, weights.as_deref(), device),
-        Cmd::Run { weights, tokenizer, episode, device } => run_episode(weights, tokenizer.as_deref(), episode, device).map(|_| true),
-        Cmd::Bench { model, stage, steps, warmup, matmul, seed, json, profile, device } => {
-            run_bench(model, stage, *steps, *warmup, matmul.as_deref(), *seed, *json, *profile, device).map(|_| true)
+        Cmd::Run { weights, tokenizer, episode, storage, device } => run_episode(weights, tokenizer.as_deref(), episode, storage.storage(), device).map(|_| true),
+        Cmd::Bench { model, stage, steps, warmup, matmul, seed, json, profile, storage, device } => {
+            run_bench(model, stage, *steps, *warmup, matmul.as_deref(), *seed, *json, *profile, storage.storage(), device).map(|_| true)
         }
     };
     match result {

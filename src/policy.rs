@@ -16,7 +16,7 @@ use crate::model::config::ModelConfig;
 use crate::model::decoder::{Decoder, HiddenLayers, MAX_TOKENS};
 use crate::model::media::MediaEncoder;
 use crate::model::policy_head::{PolicyHead, ARM_DIMS};
-use crate::model::Loader;
+use crate::model::{Loader, WeightStorage};
 use crate::preprocess::{CameraPreprocessor, RgbImage};
 use crate::tokenizer::PromptTokenizer;
 use crate::weights::{SafetensorsFile, TensorSpec, WeightSource};
@@ -31,6 +31,10 @@ pub struct PolicyOptions {
     pub hidden_layers: Option<HiddenLayers>,
     /// Record GPU timestamps per stage (benchmarks; see [`Policy::stage_gpu_ms`]).
     pub timestamps: bool,
+    /// How the matmul weights are stored on the GPU: f32 (default) or f16 (half the weight
+    /// memory and traffic, f32 accumulation; floats then agree with the f32 reference to
+    /// [`crate::verify::F16_REL_TOL`], not 1e-4). Works on every adapter.
+    pub weight_storage: WeightStorage,
 }
 
 /// Host-side time of the last step's parts, in milliseconds.
@@ -257,7 +261,7 @@ impl Policy {
         src.validate(&specs)?;
         let ctx = GpuContext::new(&options.gpu)?;
         let load_warnings: Vec<String> = src.extra(&specs).into_iter().map(|n| format!("weight file has an unused tensor `{n}`")).collect();
-        let loader = Loader::with_progress(&ctx, src, &specs);
+        let loader = Loader::with_progress(&ctx, src, &specs).with_weight_storage(options.weight_storage);
         let media = MediaEncoder::load(&ctx, &loader, &cfg)?;
         let core = PolicyCore::load_with(&ctx, &loader, &cfg, &media.media, options.timestamps)?;
         let mut plan = if options.timestamps { PlanBuilder::new(&ctx) } else { PlanBuilder::new(&ctx).without_timestamps() };

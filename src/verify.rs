@@ -8,11 +8,18 @@
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, PlanBuilder};
 use crate::model::vit::Vit;
-use crate::model::Loader;
+use crate::model::{Loader, WeightStorage};
 use crate::preprocess::{CameraPreprocessor, RgbImage};
 use crate::weights::{SafetensorsFile, WeightSource};
 
 pub const FLOAT_REL_TOL: f64 = 1e-4;
+
+/// Relative tolerance of float stages with f16 weights (a weight file in f16, or any weights
+/// stored as f16 on the GPU, `--weights-f16`): half precision keeps 11 significant bits
+/// (rounding 2^-11 = 4.9e-4 per weight); through the 4-layer LSTM and its 12-step re-run that
+/// grows to the 2e-2 measured on `lstm_out` of the tiny episode, so 5e-2 passes f16 rounding and
+/// still fails a wrong tensor (errors of order 1). Token ids and gripper decisions stay exact.
+pub const F16_REL_TOL: f64 = 5e-2;
 
 #[derive(Debug, Clone)]
 pub struct StageReport {
@@ -108,7 +115,7 @@ pub fn verify_resize(f: &SafetensorsFile) -> Result<Vec<StageReport>> {
 }
 
 /// Every vision stage present in the fixture; returns the loaded encoder (after its full run).
-pub fn verify_vision(ctx: &GpuContext, f: &SafetensorsFile) -> Result<(Vec<StageReport>, Vit)> {
+pub fn verify_vision(ctx: &GpuContext, f: &SafetensorsFile, storage: WeightStorage) -> Result<(Vec<StageReport>, Vit)> {
     let cfg = f.config()?;
     let vc = &cfg.vision;
     let mut reports = Vec::new();
@@ -131,7 +138,7 @@ pub fn verify_vision(ctx: &GpuContext, f: &SafetensorsFile) -> Result<(Vec<Stage
 
     let specs = crate::model::vit::tensor_specs(vc);
     f.validate(&specs)?;
-    let loader = Loader::new(ctx, f);
+    let loader = Loader::new(ctx, f).with_weight_storage(storage);
     let vit = Vit::load(ctx, &loader, vc, 2)?;
     ctx.write(&vit.images, &normalized)?;
 
@@ -163,17 +170,23 @@ pub fn verify_vision(ctx: &GpuContext, f: &SafetensorsFile) -> Result<(Vec<Stage
 
 /// All checks a fixture supports.
 pub fn verify_file(ctx: &GpuContext, path: &str) -> Result<Vec<StageReport>> {
+    verify_file_with(ctx, path, WeightStorage::F32)
+}
+
+/// [`verify_file`] with the matmul weights stored as `storage` on the GPU (judge f16 against
+/// [`F16_REL_TOL`]).
+pub fn verify_file_with(ctx: &GpuContext, path: &str, storage: WeightStorage) -> Result<Vec<StageReport>> {
     let f = SafetensorsFile::open(path)?;
     let mut reports = verify_resize(&f)?;
     if f.contains("input.rgb_static") {
-        let (r, vit) = verify_vision(ctx, &f)?;
+        let (r, vit) = verify_vision(ctx, &f, storage)?;
         reports.extend(r);
         if f.config()?.has_media() {
-            reports.extend(crate::verify_media::verify_media(ctx, &f, &vit)?);
+            reports.extend(crate::verify_media::verify_media(ctx, &f, &vit, storage)?);
         }
     }
     if f.contains("input.step.0.media") {
-        reports.extend(crate::verify_episode::verify_decoder(ctx, &f)?);
+        reports.extend(crate::verify_episode::verify_decoder(ctx, &f, storage)?);
     }
     if reports.is_empty() {
         return Err(Error::Format { path: path.into(), message: "no stage to verify (see docs/fixtures.md)".into() });

@@ -5,7 +5,7 @@
 use crate::error::{Error, Result};
 use crate::gpu::GpuContext;
 use crate::model::decoder::HiddenLayers;
-use crate::model::Loader;
+use crate::model::{Loader, WeightStorage};
 use crate::policy::{core_specs, PolicyCore};
 use crate::tokenizer::PromptTokenizer;
 use crate::verify::{expect_f32, StageReport};
@@ -101,7 +101,7 @@ pub fn check_step(ctx: &GpuContext, f: &SafetensorsFile, core: &PolicyCore, s: u
 }
 
 /// The decoder fixture: media are inputs (`input.step.{s}.media`, carried over when absent).
-pub fn verify_decoder(ctx: &GpuContext, f: &SafetensorsFile) -> Result<Vec<StageReport>> {
+pub fn verify_decoder(ctx: &GpuContext, f: &SafetensorsFile, storage: WeightStorage) -> Result<Vec<StageReport>> {
     let mut cfg = f.config()?;
     let media_rows = {
         let (shape, _) = f.f32_any("input.step.0.media")?;
@@ -111,7 +111,7 @@ pub fn verify_decoder(ctx: &GpuContext, f: &SafetensorsFile) -> Result<Vec<Stage
     let mut worst = Worst::default();
     let n = steps(f)?;
     let mut tok = tokenizer_of(f)?;
-    let loader = Loader::new(ctx, f);
+    let loader = Loader::new(ctx, f).with_weight_storage(storage);
     let media = ctx.tensor("media", &[media_rows, cfg.vision.width])?;
     let mut core = PolicyCore::load(ctx, &loader, &cfg, &media)?;
     for s in 0..n {

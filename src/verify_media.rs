@@ -8,7 +8,7 @@ use crate::model::perceiver::Perceiver;
 use crate::model::reference_points::reference_points;
 use crate::model::uvformer::{UvFormer, CAMERAS};
 use crate::model::vit::Vit;
-use crate::model::{petr, Loader};
+use crate::model::{petr, Loader, WeightStorage};
 use crate::ops::{self, matmul::MatView};
 use crate::verify::{expect_f32, StageReport};
 use crate::weights::{SafetensorsFile, WeightSource};
@@ -42,7 +42,7 @@ fn camera(f: &SafetensorsFile, role: &str, width: usize, height: usize, reports:
     Ok(cam)
 }
 
-pub fn verify_media(ctx: &GpuContext, f: &SafetensorsFile, vit: &Vit) -> Result<Vec<StageReport>> {
+pub fn verify_media(ctx: &GpuContext, f: &SafetensorsFile, vit: &Vit, storage: WeightStorage) -> Result<Vec<StageReport>> {
     let cfg = f.config()?;
     let (Some(uc), Some(pc), Some(rc)) = (&cfg.uvformer, &cfg.petr, &cfg.perceiver) else { return Ok(Vec::new()) };
     let cams_cfg = cfg.cameras.clone().unwrap_or_default();
@@ -81,7 +81,7 @@ pub fn verify_media(ctx: &GpuContext, f: &SafetensorsFile, vit: &Vit) -> Result<
     specs.extend(petr::tensor_specs(pc, vit.cfg.width));
     specs.extend(crate::model::perceiver::tensor_specs(rc, vit.cfg.width));
     f.validate(&specs)?;
-    let loader = Loader::new(ctx, f);
+    let loader = Loader::new(ctx, f).with_weight_storage(storage);
     let (d, g) = (vit.cfg.width, vit.cfg.grid());
     let t = vit.cfg.tokens();
     let uv = UvFormer::load(ctx, &loader, uc, d, g)?;
