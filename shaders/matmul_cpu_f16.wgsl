@@ -3,23 +3,29 @@
 // stay f32; each half is widened exactly to f32 before its fma.
 // flags: bits 0-7 activation code, bit 8 has bias, bit 9 accumulate into y (fused residual).
 //
-// w layout: [K, N] halves, dense, two per u32 (element (k, n) is half k * N + n; low 16 bits
-// first). A lane's 8 columns of one w row are one vec4<u32> (16 bytes), so a w row costs one load
-// instruction exactly as the f32 kernel's vec4<u64> does, for half the bytes; unpack2x16float
-// (core WGSL, no shader-f16 feature) widens them.
+// w layout: 64-column panels of halves, two per u32 (low 16 bits = the lower column). Panel
+// p = columns 64p .. 64p + 63, stored K rows x 64 halves (128 bytes per row), panel after panel:
+// element (k, n) is half ((n / 64) * K + k) * 64 + n % 64, N padded with zero columns to a
+// multiple of 64. A workgroup's 64 columns are its panel, so its w reads are one sequential
+// stream (1 KB per k block); a lane's 8 columns of one w row are one vec4<u32>, one load
+// instruction exactly as the f32 kernel's vec4<u64>, widened by unpack2x16float (core WGSL, no
+// shader-f16 feature). Why panels and not [K, N] rows: with rows, each k row of a workgroup's
+// strip is 128 bytes 2 N bytes after the previous one, and on lavapipe (Zen 4, 1 thread) that
+// ran at 0.55-0.7x the f32 kernel's speed for weights of 4 MB and more, though it moves half
+// the bytes; panels run at 1.1-1.5x (measured with the same kernel otherwise).
 // x is still read as vec4<u64> (SHADER_INT64). See matmul_cpu.wgsl for why the kernel looks like
 // this; everything but load_w and unpack8h is the same code.
 //
 // Tile: ROWS rows x 64 columns per workgroup (8 per lane). The host picks ROWS (8, 16, 24 or 32),
 // X_ALIGNED and K_TAIL as for matmul_cpu.wgsl, and uses this kernel only when N % 8 == 0 (w rows
-// then start on 16-byte boundaries) and the adapter has 8-lane subgroups.
+// then stores whole 8-column groups) and the adapter has 8-lane subgroups.
 struct Params {
     m: u32, n: u32, k: u32, flags: u32,
     x_offset: u32, ldx: u32, y_offset: u32, ldy: u32,
 }
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x8: array<vec4<u64>>;   // x, 8 floats per element
-@group(0) @binding(2) var<storage, read> w8: array<vec4<u32>>;   // w [K, N], 8 halves per element
+@group(0) @binding(2) var<storage, read> w8: array<vec4<u32>>;   // w in 64-column panels, 8 halves per element
 @group(0) @binding(3) var<storage, read> bias: array<f32>;       // [N], or a dummy
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
 
@@ -82,8 +88,9 @@ fn load_x(xi: u32, kb: u32, valid: u32) -> mat2x4<f32> {
     return v;
 }
 
-// One w row (this lane's 8 columns), zero past the end of K (rows past K lie outside w: the
-// robust-access rules make such reads return zero or some in-bounds value, never a fault).
+// One w row (this lane's 8 columns), zero past the end of K (rows past K are the next panel's
+// or lie outside w: the robust-access rules make such reads return zero or some in-bounds
+// value, never a fault).
 fn load_w(e: u32, live: bool) -> mat2x4<f32> {
     let v = unpack8h(w8[e]);
     if (!K_TAIL) {
@@ -114,9 +121,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     let n8 = p.n / 8u;
     let col8 = wg.x * 8u + lane;        // this lane's columns: 8 * col8 ..
     let row0 = wg.y * ROWS;
-    // Lanes past N read the last real columns (stores are skipped), rows past M the last row:
+    // Lanes past N read the panel's zero padding (stores are skipped), rows past M the last row:
     // every lane must stay active for the broadcasts.
-    let wcol = min(col8, n8 - 1u);
     let last = p.m - 1u;
     // Lane j loads row j of each block of 8 rows.
     let xi0 = p.x_offset + min(row0 + lane, last) * p.ldx;
@@ -136,12 +142,13 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     let blocks = (p.k + 7u) / 8u;
     for (var kb = 0u; kb < blocks; kb++) {
         let valid = p.k - 8u * kb;      // k values left; only the last block has fewer than 8
-        let wi = (8u * kb) * n8 + wcol;
+        // Row 8 kb of panel wg.x, this lane's 8 columns; panel rows are 8 elements apart.
+        let wi = (wg.x * p.k + 8u * kb) * 8u + lane;
         let w = array<mat2x4<f32>, 8>(
-            load_w(wi, true), load_w(wi + n8, valid > 1u),
-            load_w(wi + 2u * n8, valid > 2u), load_w(wi + 3u * n8, valid > 3u),
-            load_w(wi + 4u * n8, valid > 4u), load_w(wi + 5u * n8, valid > 5u),
-            load_w(wi + 6u * n8, valid > 6u), load_w(wi + 7u * n8, valid > 7u));
+            load_w(wi, true), load_w(wi + 8u, valid > 1u),
+            load_w(wi + 16u, valid > 2u), load_w(wi + 24u, valid > 3u),
+            load_w(wi + 32u, valid > 4u), load_w(wi + 40u, valid > 5u),
+            load_w(wi + 48u, valid > 6u), load_w(wi + 56u, valid > 7u));
         // Rows 0-7: lane j holds row j's 8 x values; broadcast them one row at a time.
         {
             let xv = load_x(xi0, kb, valid);

@@ -3,17 +3,18 @@
 // with w read as halves and widened to f32 when staged; x, bias, y and every sum stay f32.
 // flags: bits 0-7 activation code, bit 8 has bias, bit 9 accumulate into y (fused residual).
 //
-// w layout: [K, N] halves, dense, two per u32 (element (k, n) is half k * N + n; low 16 bits
-// first). When N is even (N_EVEN) every pair of columns 2j, 2j + 1 of a row is one u32, so each
-// invocation stages 2 u32 (4 values) per stage instead of 4 scalar loads; odd N takes one u32 per
-// value and picks its half. unpack2x16float is core WGSL: no shader-f16 feature needed.
+// w layout: 64-column panels of halves, two per u32 (low 16 bits = the lower column). Panel
+// p = columns 64p .. 64p + 63, stored K rows x 64 halves (128 bytes per row), panel after panel:
+// element (k, n) is half ((n / 64) * K + k) * 64 + n % 64. N is padded with zero columns to a
+// multiple of 64, the tile width, so a tile's 64 columns of a k row are 32 consecutive u32 (128
+// bytes) and each invocation stages 2 u32 (4 values) per stage. unpack2x16float is core WGSL: no shader-f16 feature needed.
 struct Params {
     m: u32, n: u32, k: u32, flags: u32,
     x_offset: u32, ldx: u32, y_offset: u32, ldy: u32,
 }
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> w: array<u32>;      // [K, N] halves, two per u32
+@group(0) @binding(2) var<storage, read> w: array<u32>;      // [K, N] halves in 64-column panels
 @group(0) @binding(3) var<storage, read> bias: array<f32>;   // [N], or a dummy
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
 
@@ -24,8 +25,6 @@ const TK = 16u;   // k per stage
 var<workgroup> xs: array<array<f32, TK>, TM>;          // x block [row][k]
 var<workgroup> ws: array<array<vec4<f32>, 16>, TK>;    // w block [k][column / 4]
 
-// N % 2 == 0: stage w a column pair (one u32) at a time.
-override N_EVEN: bool = true;
 
 @compute @workgroup_size(16, 16)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
@@ -47,36 +46,17 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
             if (gr < p.m && gk < p.k) { v = x[p.x_offset + gr * p.ldx + gk]; }
             xs[r][t % 16u] = v;
         }
-        // Stage w, 16 k x 64 columns.
-        if (N_EVEN) {
-            // Invocation t loads columns 2 (t % 32), + 1 of k rows t / 32 + 8 i: one u32 each (32
-            // consecutive invocations read 32 consecutive u32). With N even a pair starting
-            // inside N ends inside it.
-            for (var i = 0u; i < 2u; i++) {
-                let kk = t / 32u + 8u * i;
-                let c = 2u * (t % 32u);
-                let gk = k0 + kk;
-                let gc = col0 + c;
-                var v = vec2<f32>();
-                if (gk < p.k && gc < p.n) { v = unpack2x16float(w[(gk * p.n + gc) / 2u]); }
-                ws[kk][c / 4u][c % 4u] = v.x;
-                ws[kk][c / 4u][c % 4u + 1u] = v.y;
-            }
-        } else {
-            // As matmul_gpu.wgsl: invocation t loads column t % 64 of k rows t / 64 + 4 i.
-            for (var i = 0u; i < 4u; i++) {
-                let kk = t / 64u + 4u * i;
-                let c = t % 64u;
-                let gk = k0 + kk;
-                let gc = col0 + c;
-                var v = 0.0;
-                if (gk < p.k && gc < p.n) {
-                    let e = gk * p.n + gc;
-                    let h = unpack2x16float(w[e / 2u]);
-                    v = select(h.x, h.y, (e & 1u) != 0u);
-                }
-                ws[kk][c / 4u][c % 4u] = v;
-            }
+        // Stage w, 16 k x 64 columns (panel wg.x): invocation t loads columns 2 (t % 32), + 1 of k
+        // rows t / 32 + 8 i, one u32 each (32 consecutive invocations read 32 consecutive u32).
+        // Columns past N are the panel's zero padding.
+        for (var i = 0u; i < 2u; i++) {
+            let kk = t / 32u + 8u * i;
+            let c = 2u * (t % 32u);
+            let gk = k0 + kk;
+            var v = vec2<f32>();
+            if (gk < p.k) { v = unpack2x16float(w[(wg.x * p.k + gk) * 32u + t % 32u]); }
+            ws[kk][c / 4u][c % 4u] = v.x;
+            ws[kk][c / 4u][c % 4u + 1u] = v.y;
         }
         workgroupBarrier();
         for (var kk = 0u; kk < TK; kk++) {

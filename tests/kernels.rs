@@ -144,7 +144,7 @@ fn f16_storage_rounds_to_nearest_even() {
     let want: Vec<f32> = cases.iter().map(|c| c.1).collect();
     let n = w.len();
     let lin = linear(&ctx, 1, n, &w, None, WeightStorage::F16);
-    assert_eq!(lin.w_t.buffer.size(), 16, "8 halves are 16 bytes");
+    assert_eq!(lin.w_t.buffer.size(), 128, "8 halves padded to one 64-column panel: 128 bytes");
     let x = ctx.upload("x", &[1, 1], &[1.0]).unwrap();
     for variant in [MatmulVariant::Naive, MatmulVariant::Cpu, MatmulVariant::Gpu] {
         let y = ctx.tensor("y", &[1, n]).unwrap();
@@ -158,8 +158,24 @@ fn f16_storage_rounds_to_nearest_even() {
     }
 }
 
-/// f16 storage is half the bytes (padded to 16), and the matmul refuses a weight buffer that is
-/// too small for its storage.
+/// The f16 layout as documented: element (k, n) at half ((n / 64) * K + k) * 64 + n % 64, the
+/// padding columns zero.
+#[test]
+fn f16_panel_layout() {
+    let (k, n) = (3, 70);
+    let w: Vec<f32> = (0..k * n).map(|i| i as f32 + 0.25).collect();
+    let p = robouniview::ops::matmul::f16_panels(&w, k, n);
+    assert_eq!(p.len(), k * 128);
+    for r in 0..k {
+        for c in 0..128 {
+            let want = if c < n { half::f16::from_f32(w[r * n + c]).to_bits() } else { 0 };
+            assert_eq!(p[((c / 64) * k + r) * 64 + c % 64], want, "({r}, {c})");
+        }
+    }
+}
+
+/// f16 storage is half the bytes (N padded to 64-column panels), and the matmul refuses a weight
+/// buffer that is too small for its storage.
 #[test]
 fn f16_storage_halves_weight_memory() {
     let ctx = context();
@@ -168,13 +184,14 @@ fn f16_storage_halves_weight_memory() {
         let l32 = linear(&ctx, k, n, &w, None, WeightStorage::F32);
         let l16 = linear(&ctx, k, n, &w, None, WeightStorage::F16);
         assert_eq!(l32.w_t.buffer.size(), (k * n * 4).next_multiple_of(4) as u64);
-        assert_eq!(l16.w_t.buffer.size(), (k * n * 2).next_multiple_of(16) as u64);
+        assert_eq!(l16.w_t.buffer.size(), (k * n.next_multiple_of(64) * 2) as u64);
     }
-    // 64 x 32 halves (4096 bytes) passed off as a 64 x 64 weight, in f16 (needs 8192) and f32.
-    let buffer = linear(&ctx, 64, 32, &vec![0.0; 64 * 32], None, WeightStorage::F16).w_t.buffer;
-    let (x, y) = (ctx.tensor("x", &[1, 64]).unwrap(), ctx.tensor("y", &[1, 64]).unwrap());
+    // A 64 x 64 f16 weight (8192 bytes) passed off as 64 x 128 in f16 (needs 16384) and as 64 x 64
+    // in f32 (needs 16384).
+    let buffer = linear(&ctx, 64, 64, &vec![0.0; 64 * 64], None, WeightStorage::F16).w_t.buffer;
+    let (x, y) = (ctx.tensor("x", &[1, 64]).unwrap(), ctx.tensor("y", &[1, 128]).unwrap());
     let mut plan = PlanBuilder::new(&ctx);
-    for (shape, storage, ok) in [([64, 32], WeightStorage::F16, true), ([64, 64], WeightStorage::F16, false), ([64, 32], WeightStorage::F32, false)] {
+    for (shape, storage, ok) in [([64, 64], WeightStorage::F16, true), ([64, 128], WeightStorage::F16, false), ([64, 64], WeightStorage::F32, false)] {
         let lin = Linear { w_t: robouniview::gpu::GpuTensor { buffer: buffer.clone(), shape: shape.to_vec() }, bias: None, storage };
         let y = MatView { t: &y, offset: 0, ld: shape[1] };
         let r = matmul_with(&mut plan, MatmulVariant::Naive, x.mat(), 1, &lin, y, Activation::None, false);

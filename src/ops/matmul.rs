@@ -4,10 +4,10 @@
 //! columns are consecutive in memory and a thread can load them as vec4.
 //!
 //! Weights are stored as f32 or, optionally, f16 ([`WeightStorage`]): half the memory and half
-//! the weight traffic. f16 weights are `[K, N]` halves, dense, two per u32 (element (k, n) is half
-//! `k * N + n`, the low 16 bits of a u32 first; odd N needs no padding) and every kernel has an
-//! f16 twin (`shaders/matmul_*_f16.wgsl`) that widens them with `unpack2x16float` (core WGSL, so
-//! no adapter feature is needed): x, bias, y and the accumulation stay f32.
+//! the weight traffic. Every kernel has an f16 twin (`shaders/matmul_*_f16.wgsl`) that widens the
+//! halves with `unpack2x16float` (core WGSL, so no adapter feature is needed): x, bias, y and the
+//! accumulation stay f32. f16 weights are laid out in 64-column panels (see [`f16_panels`]): the
+//! 64 columns a tile of either tiled kernel computes are then one contiguous stream.
 
 use crate::error::{Error, Result};
 use crate::gpu::{groups_1d, kernels, AdapterKind, GpuContext, GpuTensor, PlanBuilder};
@@ -55,12 +55,12 @@ pub enum WeightStorage {
 }
 
 impl WeightStorage {
-    /// Bytes of a `[K, N]` weight in this storage (the f16 buffer is padded to 16 bytes, the size
-    /// of one vec4<u32> load of the CPU kernel).
+    /// Bytes of a `[K, N]` weight in this storage (f16: N padded to a multiple of 64, see
+    /// [`f16_panels`]).
     pub fn bytes(self, k: usize, n: usize) -> usize {
         match self {
             Self::F32 => k * n * 4,
-            Self::F16 => (k * n * 2).next_multiple_of(16),
+            Self::F16 => k * n.next_multiple_of(F16_PANEL) * 2,
         }
     }
 }
@@ -92,14 +92,38 @@ impl Linear {
         let w_t = match storage {
             WeightStorage::F32 => ctx.upload(label, &[k, n], w_t)?,
             WeightStorage::F16 => {
-                let mut halves: Vec<u16> = w_t.iter().map(|&v| half::f16::from_f32(v).to_bits()).collect();
-                halves.resize(storage.bytes(k, n) / 2, 0);
+                let halves = f16_panels(w_t, k, n);
                 let buffer = ctx.upload_bytes(label, bytemuck::cast_slice(&halves))?;
                 GpuTensor { buffer, shape: vec![k, n] }
             }
         };
         Ok(Self { w_t, bias, storage })
     }
+}
+
+/// Width of the column panels of f16 weights: the tile width of `matmul_cpu_f16.wgsl` and
+/// `matmul_gpu_f16.wgsl`.
+pub const F16_PANEL: usize = 64;
+
+/// A `[K, N]` f32 matrix as the f16 weight layout: each half the f32 rounded to nearest even
+/// (IEEE binary16, overflow to infinity), in panels of 64 columns, panel after panel, each K rows
+/// of 64 halves: element (k, n) is half `((n / 64) * K + k) * 64 + n % 64`. N is padded with zero
+/// columns to a multiple of 64. Two halves per u32 on the GPU (little-endian: the lower column in
+/// the low 16 bits).
+///
+/// Why panels: a workgroup of either tiled kernel computes 64 columns, and with panels it reads
+/// its weights as one sequential stream. On lavapipe the `[K, N]` row layout (128 bytes per k row
+/// of a tile, 2N bytes apart) made the f16 CPU kernel 0.55-0.7x as fast as the f32 one for weights
+/// of 4 MB and more although it moves half the bytes; panels make it 1.1-1.5x as fast.
+pub fn f16_panels(w_t: &[f32], k: usize, n: usize) -> Vec<u16> {
+    let np = n.next_multiple_of(F16_PANEL);
+    let mut out = vec![0u16; k * np];
+    for (r, row) in w_t.chunks_exact(n.max(1)).take(k).enumerate() {
+        for (c, &v) in row.iter().enumerate() {
+            out[((c / F16_PANEL) * k + r) * F16_PANEL + c % F16_PANEL] = half::f16::from_f32(v).to_bits();
+        }
+    }
+    out
 }
 
 /// `v` rounded to f16 (nearest even) and widened back: the values an f16-stored weight holds.
@@ -227,11 +251,7 @@ pub fn matmul_with(
         // Shapes the CPU kernel does not take (N % 8 != 0, no 64-bit integers or 8-wide
         // subgroups) run the portable tiled kernel.
         MatmulVariant::Cpu | MatmulVariant::Gpu => {
-            let pipeline = if f16 {
-                ctx.kernel(&kernels::MATMUL_GPU_F16, &[("N_EVEN", if n % 2 == 0 { 1.0 } else { 0.0 })])?
-            } else {
-                ctx.kernel(&kernels::MATMUL_GPU, &[])?
-            };
+            let pipeline = ctx.kernel(if f16 { &kernels::MATMUL_GPU_F16 } else { &kernels::MATMUL_GPU }, &[])?;
             dispatch_rows(plan, &pipeline, &params, &buffers, 0, m, GPU_TILE, n.div_ceil(GPU_TILE))?;
         }
     }
@@ -243,11 +263,13 @@ const CPU_ROWS: usize = 32;
 const CPU_COLS: usize = 64;
 /// Output tile of `matmul_gpu.wgsl`: 64 x 64.
 const GPU_TILE: usize = 64;
+// The f16 kernels find a tile's weights as one panel.
+const _: () = assert!(F16_PANEL == CPU_COLS && F16_PANEL == GPU_TILE);
 
 /// Whether `matmul_cpu.wgsl` can run this product. It reads x and w as vec4<u64> (8 floats), so
 /// w rows must start on 8-float boundaries (N % 8 == 0) and every x value must lie in a whole
-/// 32-byte element of its buffer (`matmul_cpu_f16.wgsl` reads 8 halves of w as one vec4<u32>:
-/// the same N % 8 == 0 and x conditions); it hands x values between the 8 lanes of a workgroup with
+/// 32-byte element of its buffer (`matmul_cpu_f16.wgsl` reads 8 halves of w as one vec4<u32>
+/// and needs the same N % 8 == 0, for its stores of 8 columns, and the same x conditions); it hands x values between the 8 lanes of a workgroup with
 /// subgroup broadcasts, so the adapter must have subgroups of at least 8.
 fn cpu_tiles_fit(ctx: &GpuContext, x: &MatView, m: usize, k: usize, n: usize) -> bool {
     let features = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_INT64;
