@@ -4,7 +4,7 @@
 //! kv = k~^T [v | 1] (the 1-column gives sum_j k~_j) and num = q~ kv, then a division by the
 //! clamped denominator. The re-weighted features come from `cosformer_feats.wgsl`.
 
-use super::matmul::{matmul, Activation, Linear, MatView};
+use super::matmul::{matmul, Activation, Linear, MatView, WeightStorage};
 use crate::error::{Error, Result};
 use crate::gpu::{groups_1d, kernels, GpuContext, GpuTensor, PlanBuilder};
 
@@ -65,8 +65,8 @@ impl Cosformer {
         let mut vaug = Vec::new();
         let mut kv = Vec::new();
         for h in 0..heads {
-            vaug.push(Linear { w_t: ctx.tensor(&format!("cosformer.vaug.{h}"), &[seq, pad])?, bias: None });
-            kv.push(Linear { w_t: ctx.tensor(&format!("cosformer.kv.{h}"), &[f, pad])?, bias: None });
+            vaug.push(Linear { w_t: ctx.tensor(&format!("cosformer.vaug.{h}"), &[seq, pad])?, bias: None, storage: WeightStorage::F32 });
+            kv.push(Linear { w_t: ctx.tensor(&format!("cosformer.kv.{h}"), &[f, pad])?, bias: None, storage: WeightStorage::F32 });
         }
         Ok(Self {
             seq,
