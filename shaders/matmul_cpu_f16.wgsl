@@ -12,7 +12,9 @@
 // shader-f16 feature). Why panels and not [K, N] rows: with rows, each k row of a workgroup's
 // strip is 128 bytes 2 N bytes after the previous one, and on lavapipe (Zen 4, 1 thread) that
 // ran at 0.55-0.7x the f32 kernel's speed for weights of 4 MB and more, though it moves half
-// the bytes; panels run at 1.1-1.5x (measured with the same kernel otherwise).
+// the bytes; panels run at 1.15-1.6x on the ViT shapes and 1.9-4.5x at M = 12 (alternating
+// runs, one thread; the kernel otherwise the same). f32 weights in the same panels (tried, not
+// committed) ran about as fast as these: the gain is the access pattern more than the halving.
 // x is still read as vec4<u64> (SHADER_INT64). See matmul_cpu.wgsl for why the kernel looks like
 // this; everything but load_w and unpack8h is the same code.
 //

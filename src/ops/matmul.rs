@@ -114,7 +114,8 @@ pub const F16_PANEL: usize = 64;
 /// Why panels: a workgroup of either tiled kernel computes 64 columns, and with panels it reads
 /// its weights as one sequential stream. On lavapipe the `[K, N]` row layout (128 bytes per k row
 /// of a tile, 2N bytes apart) made the f16 CPU kernel 0.55-0.7x as fast as the f32 one for weights
-/// of 4 MB and more although it moves half the bytes; panels make it 1.1-1.5x as fast.
+/// of 4 MB and more although it moves half the bytes; panels make it 1.15-1.6x as fast on the ViT
+/// shapes and 1.9-4.5x at M = 12 (see `shaders/matmul_cpu_f16.wgsl`).
 pub fn f16_panels(w_t: &[f32], k: usize, n: usize) -> Vec<u16> {
     let np = n.next_multiple_of(F16_PANEL);
     let mut out = vec![0u16; k * np];
