@@ -3,7 +3,7 @@
 //! by `robouniview run` (replay) and `verify` (with expected actions).
 
 use crate::camera::Camera;
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::verify_episode::{instruction, reset_flag, steps};
 use crate::weights::SafetensorsFile;
 
@@ -21,18 +21,6 @@ pub struct RecordedStep {
     pub robot_obs: Vec<f32>,
     pub instruction: String,
     pub reset: bool,
-}
-
-fn matrix<const R: usize, const C: usize>(f: &SafetensorsFile, key: &str) -> Result<[[f64; C]; R]> {
-    let (shape, v) = f.f64_any(key)?;
-    if shape != [R, C] {
-        return Err(Error::TensorShape { name: key.into(), expected: vec![R, C], found: shape });
-    }
-    let mut m = [[0f64; C]; R];
-    for (r, row) in m.iter_mut().enumerate() {
-        row.copy_from_slice(&v[r * C..(r + 1) * C]);
-    }
-    Ok(m)
 }
 
 impl RecordedStep {
@@ -61,18 +49,15 @@ impl Episode {
         let f = &self.file;
         let k = |x: &str| format!("input.step.{s}.{x}");
         let image = |x: &str| -> Result<(usize, usize, Vec<u8>)> {
-            let (shape, data) = f.u8_any(&k(x))?;
-            if shape.len() != 3 || shape[2] != 3 {
-                return Err(Error::TensorShape { name: k(x), expected: vec![0, 0, 3], found: shape });
-            }
-            Ok((shape[1], shape[0], data.to_vec()))
+            let (w, h, data) = f.rgb(&k(x))?;
+            Ok((w, h, data.to_vec()))
         };
         let rgb_static = image("rgb_static")?;
         let rgb_gripper = image("rgb_gripper")?;
         let cam = |role: &str, (w, h): (usize, usize)| -> Result<Camera> {
             Ok(Camera {
-                extrinsic: matrix::<4, 4>(f, &k(&format!("calib.{role}.extrinsic")))?,
-                intrinsic: matrix::<3, 3>(f, &k(&format!("calib.{role}.intrinsic")))?,
+                extrinsic: f.f64_matrix::<4, 4>(&k(&format!("calib.{role}.extrinsic")))?,
+                intrinsic: f.f64_matrix::<3, 3>(&k(&format!("calib.{role}.intrinsic")))?,
                 width: w,
                 height: h,
             })

@@ -90,11 +90,8 @@ pub(crate) fn expect_f32(f: &SafetensorsFile, key: &str, shape: &[usize]) -> Res
 }
 
 fn image<'a>(f: &'a SafetensorsFile, key: &str) -> Result<RgbImage<'a>> {
-    let (shape, data) = f.u8_any(key)?;
-    if shape.len() != 3 || shape[2] != 3 {
-        return Err(Error::TensorShape { name: key.into(), expected: vec![0, 0, 3], found: shape });
-    }
-    Ok(RgbImage::new(key, shape[1], shape[0], data)?)
+    let (w, h, data) = f.rgb(key)?;
+    Ok(RgbImage::new(key, w, h, data)?)
 }
 
 /// Resize cases (`resize.<name>.input/output`) in a fixture, byte-exact.

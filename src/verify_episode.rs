@@ -113,20 +113,25 @@ pub fn verify_decoder(ctx: &GpuContext, f: &SafetensorsFile, storage: WeightStor
     let mut tok = tokenizer_of(f)?;
     let loader = Loader::new(ctx, f).with_weight_storage(storage);
     let media = ctx.tensor("media", &[media_rows, cfg.vision.width])?;
+    // Both hidden-state variants replay the same inputs; `check` sees each step's result.
+    let mut replay = |core: &mut PolicyCore, check: &mut dyn FnMut(&PolicyCore, usize, &[u32], &crate::policy::Action) -> Result<()>| -> Result<()> {
+        for s in 0..n {
+            let key = format!("input.step.{s}.media");
+            if f.contains(&key) {
+                ctx.write(&media, &f.f32_any(&key)?.1)?;
+            }
+            if reset_flag(f, s)? {
+                core.reset();
+            }
+            let ids = tok.encode(&instruction(f, s)?)?.ids;
+            let (_, obs) = f.f32_any(&format!("input.step.{s}.robot_obs"))?;
+            let action = core.step_with_media(ctx, &ids, &obs)?;
+            check(core, s, &ids, &action)?;
+        }
+        Ok(())
+    };
     let mut core = PolicyCore::load(ctx, &loader, &cfg, &media)?;
-    for s in 0..n {
-        let key = format!("input.step.{s}.media");
-        if f.contains(&key) {
-            ctx.write(&media, &f.f32_any(&key)?.1)?;
-        }
-        if reset_flag(f, s)? {
-            core.reset();
-        }
-        let ids = tok.encode(&instruction(f, s)?)?.ids;
-        let (_, obs) = f.f32_any(&format!("input.step.{s}.robot_obs"))?;
-        let action = core.step_with_media(ctx, &ids, &obs)?;
-        check_step(ctx, f, &core, s, &ids, &action, &mut worst)?;
-    }
+    replay(&mut core, &mut |core, s, ids, action| check_step(ctx, f, core, s, ids, action, &mut worst))?;
     // The llm-foundry variant of the hidden state, where the fixture has it.
     if f.contains("expected.step.0.hidden_final_norm") {
         if let Some(d) = cfg.decoder.as_mut() {
@@ -135,20 +140,12 @@ pub fn verify_decoder(ctx: &GpuContext, f: &SafetensorsFile, storage: WeightStor
         f.validate(&core_specs(&cfg)?)?;
         let mut core = PolicyCore::load(ctx, &loader, &cfg, &media)?;
         let d = cfg.decoder.as_ref().map(|d| d.d_model).unwrap_or(0);
-        for s in 0..n {
-            let key = format!("input.step.{s}.media");
-            if f.contains(&key) {
-                ctx.write(&media, &f.f32_any(&key)?.1)?;
-            }
-            let ids = tok.encode(&instruction(f, s)?)?.ids;
-            let (_, obs) = f.f32_any(&format!("input.step.{s}.robot_obs"))?;
-            core.step_with_media(ctx, &ids, &obs)?;
+        replay(&mut core, &mut |core, s, ids, _| {
             if let Some(want) = expect_f32(f, &format!("expected.step.{s}.hidden_final_norm"), &[ids.len(), d])? {
-                let mut r = StageReport::float("hidden_final_norm", &ctx.read(core.decoder.hidden())?[..ids.len() * d], &want);
-                r.stage = "hidden_final_norm".into();
-                worst.add(r);
+                worst.add(StageReport::float("hidden_final_norm", &ctx.read(core.decoder.hidden())?[..ids.len() * d], &want));
             }
-        }
+            Ok(())
+        })?;
     }
     let mut out = worst.0;
     for r in &mut out {

@@ -13,22 +13,10 @@ use crate::ops::{self, matmul::MatView};
 use crate::verify::{expect_f32, StageReport};
 use crate::weights::{SafetensorsFile, WeightSource};
 
-fn mat<const R: usize, const C: usize>(f: &SafetensorsFile, key: &str) -> Result<[[f64; C]; R]> {
-    let (shape, v) = f.f64_any(key)?;
-    if shape != [R, C] {
-        return Err(Error::TensorShape { name: key.into(), expected: vec![R, C], found: shape });
-    }
-    let mut m = [[0f64; C]; R];
-    for r in 0..R {
-        m[r].copy_from_slice(&v[r * C..(r + 1) * C]);
-    }
-    Ok(m)
-}
-
 /// The camera `role` (static, gripper) of a fixture, and the report on its CALVIN helper.
 fn camera(f: &SafetensorsFile, role: &str, width: usize, height: usize, reports: &mut Vec<StageReport>) -> Result<Camera> {
     let key = |s: &str| format!("input.calib.{role}.{s}");
-    let cam = Camera { extrinsic: mat::<4, 4>(f, &key("extrinsic"))?, intrinsic: mat::<3, 3>(f, &key("intrinsic"))?, width, height };
+    let cam = Camera { extrinsic: f.f64_matrix::<4, 4>(&key("extrinsic"))?, intrinsic: f.f64_matrix::<3, 3>(&key("intrinsic"))?, width, height };
     cam.validate(role)?;
     if f.contains(&key("view_matrix")) {
         let (_, vm) = f.f64_any(&key("view_matrix"))?;

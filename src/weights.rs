@@ -161,6 +161,28 @@ impl SafetensorsFile {
         Ok((shape, bytes.chunks_exact(8).map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]])).collect()))
     }
 
+    /// An f64 `[R, C]` tensor as a row-major matrix (calibrations).
+    pub fn f64_matrix<const R: usize, const C: usize>(&self, name: &str) -> Result<[[f64; C]; R]> {
+        let (shape, v) = self.f64_any(name)?;
+        if shape != [R, C] {
+            return Err(Error::TensorShape { name: name.into(), expected: vec![R, C], found: shape });
+        }
+        let mut m = [[0f64; C]; R];
+        for (r, row) in m.iter_mut().enumerate() {
+            row.copy_from_slice(&v[r * C..(r + 1) * C]);
+        }
+        Ok(m)
+    }
+
+    /// A u8 `[H, W, 3]` RGB image: (width, height, bytes).
+    pub fn rgb(&self, name: &str) -> Result<(usize, usize, &[u8])> {
+        let (shape, data) = self.u8_any(name)?;
+        if shape.len() != 3 || shape[2] != 3 {
+            return Err(Error::TensorShape { name: name.into(), expected: vec![0, 0, 3], found: shape });
+        }
+        Ok((shape[1], shape[0], data))
+    }
+
     /// A u8 tensor (images in fixtures).
     pub fn u8_any(&self, name: &str) -> Result<(Vec<usize>, &[u8])> {
         let (dtype, shape, bytes) = self.raw(name)?;
