@@ -27,7 +27,9 @@ if [ -z "${XDG_RUNTIME_DIR:-}" ] || [ ! -d "${XDG_RUNTIME_DIR}" ]; then
     mkdir -p -m 700 "$XDG_RUNTIME_DIR"
 fi
 
+cargo fmt --all --check
+cargo clippy --workspace --all-targets --release --locked -- -D warnings
 cargo build --release --locked
 ./target/release/robouniview info
 ./target/release/robouniview verify --weights tests/fixtures/policy_tiny.safetensors tests/fixtures/*.safetensors
-cargo test --release --locked
+cargo test --workspace --release --locked

@@ -1,0 +1,500 @@
+//! `robouniview bench`: per-stage latency (median, p90) of the forward pass, and matmul GFLOP/s.
+//! Wall-clock per stage is measured around submit + wait of that stage alone; GPU timestamps
+//! are added where the adapter offers them.
+
+use std::time::Instant;
+
+use robouniview::camera::Camera;
+use robouniview::error::{Error, Result};
+use robouniview::gpu::{GpuContext, PlanBuilder};
+use robouniview::model::config::ModelConfig;
+use robouniview::model::media::MediaEncoder;
+use robouniview::model::vit::Vit;
+use robouniview::model::{Loader, WeightStorage};
+use robouniview::ops::{self, Activation, Linear};
+use robouniview::preprocess::{CameraPreprocessor, RgbImage};
+use robouniview::weights::{SafetensorsFile, Synthetic, WeightSource};
+
+/// Stages `bench` knows, in pipeline order.
+pub const STAGES: &[&str] = &["preprocess", "cameras", "vit", "uvformer", "gripper"];
+
+#[derive(Debug, Clone)]
+pub struct StageTiming {
+    pub name: String,
+    pub median_ms: f64,
+    pub p90_ms: f64,
+    pub gpu_median_ms: Option<f64>,
+}
+
+#[derive(Debug, Clone)]
+pub struct BenchReport {
+    pub adapter: String,
+    pub backend: String,
+    pub device_type: String,
+    pub kernels: String,
+    pub model: String,
+    pub load_ms: f64,
+    pub steps: usize,
+    pub stages: Vec<StageTiming>,
+    pub matmul: Option<(String, f64, f64)>, // (shape, median ms, GFLOP/s)
+    /// `--profile`: GPU ms per stage/kernel, one value per timed step.
+    pub profile: Vec<(String, Vec<f64>)>,
+    /// Bytes of the model's weights as f32, and the process's peak resident memory.
+    pub weight_bytes: u64,
+    pub peak_rss_bytes: u64,
+    /// How the matmul weights were stored on the GPU.
+    pub weight_storage: WeightStorage,
+    /// Bytes of all GPU buffers (weights and activations) when the timing started.
+    pub gpu_bytes: u64,
+}
+
+/// Median and 90th percentile (nearest rank).
+pub fn percentiles(v: &[f64]) -> (f64, f64) {
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let mut s = v.to_vec();
+    s.sort_by(|a, b| a.total_cmp(b));
+    let median = if s.len() % 2 == 1 { s[s.len() / 2] } else { (s[s.len() / 2 - 1] + s[s.len() / 2]) / 2.0 };
+    let p90 = s[((s.len() as f64 * 0.9).ceil() as usize).clamp(1, s.len()) - 1];
+    (median, p90)
+}
+
+pub fn parse_matmul(s: &str) -> Result<(usize, usize, usize)> {
+    let parts: Vec<&str> = s.split(['x', 'X']).collect();
+    let bad = || Error::BadInput { what: "--matmul".into(), message: format!("`{s}` is not MxKxN (e.g. 257x1024x4096)") };
+    if parts.len() != 3 {
+        return Err(bad());
+    }
+    let v: Vec<usize> = parts.iter().map(|p| p.trim().parse::<usize>().map_err(|_| bad())).collect::<Result<_>>()?;
+    if v.contains(&0) {
+        return Err(bad());
+    }
+    Ok((v[0], v[1], v[2]))
+}
+
+fn report_base(ctx: &GpuContext, model: &str) -> BenchReport {
+    BenchReport {
+        adapter: ctx.info.name.clone(),
+        backend: format!("{:?}", ctx.info.backend),
+        device_type: format!("{:?}", ctx.info.device_type),
+        kernels: format!("{:?}", ctx.kind).to_lowercase(),
+        model: model.into(),
+        load_ms: 0.0,
+        steps: 0,
+        stages: Vec::new(),
+        matmul: None,
+        profile: Vec::new(),
+        weight_bytes: 0,
+        peak_rss_bytes: 0,
+        weight_storage: WeightStorage::F32,
+        gpu_bytes: ctx.bytes_allocated(),
+    }
+}
+
+fn storage_name(s: WeightStorage) -> &'static str {
+    match s {
+        WeightStorage::F32 => "f32",
+        WeightStorage::F16 => "f16",
+    }
+}
+
+/// Time one matmul `[M,K] x [K,N]` with bias, as every Linear layer runs it, with its weight in
+/// `storage`.
+pub fn bench_matmul(
+    ctx: &GpuContext,
+    (m, k, n): (usize, usize, usize),
+    steps: usize,
+    warmup: usize,
+    storage: WeightStorage,
+) -> Result<BenchReport> {
+    let fill = |len: usize, seed: u32| -> Vec<f32> {
+        (0..len).map(|i| ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) >> 8) as f32 / (1u32 << 24) as f32 - 0.5).collect()
+    };
+    let x = ctx.upload("bench.x", &[m, k], &fill(m * k, 1))?;
+    let lin = Linear::upload(ctx, "bench.w", k, n, &fill(k * n, 2), Some(ctx.upload("bench.b", &[n], &fill(n, 3))?), storage)?;
+    let y = ctx.tensor("bench.y", &[m, n])?;
+    let mut plan = PlanBuilder::new(ctx);
+    plan.stage("matmul");
+    ops::matmul(&mut plan, x.mat(), m, &lin, y.mat(), Activation::None, false)?;
+    let plan = plan.finish()?;
+    for _ in 0..warmup {
+        plan.run(ctx)?;
+    }
+    let mut times = Vec::new();
+    let mut gpu = Vec::new();
+    for _ in 0..steps.max(1) {
+        let t = Instant::now();
+        plan.run(ctx)?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+        if let Some(g) = plan.stage_gpu_ms(ctx)? {
+            gpu.push(g[0].1);
+        }
+    }
+    let (median, p90) = percentiles(&times);
+    let mut r = report_base(ctx, "matmul");
+    r.weight_storage = storage;
+    r.steps = times.len();
+    let shape = format!("{m}x{k}x{n}");
+    r.stages.push(StageTiming {
+        name: "matmul".into(),
+        median_ms: median,
+        p90_ms: p90,
+        gpu_median_ms: if gpu.is_empty() { None } else { Some(percentiles(&gpu).0) },
+    });
+    r.matmul = Some((shape, median, 2.0 * (m * n * k) as f64 / (median * 1e-3) / 1e9));
+    Ok(r)
+}
+
+/// Deterministic test images of the camera sizes (smooth colour ramps with a pattern).
+pub fn synthetic_image(w: usize, h: usize, seed: usize) -> Vec<u8> {
+    let mut v = Vec::with_capacity(w * h * 3);
+    for y in 0..h {
+        for x in 0..w {
+            v.push(((x * 255) / w.max(1)) as u8);
+            v.push(((y * 255) / h.max(1)) as u8);
+            v.push((((x / 7 + y / 5 + seed) % 2) * 200 + 20) as u8);
+        }
+    }
+    v
+}
+
+pub enum ModelChoice {
+    Paper,
+    Tiny,
+    File(String),
+}
+
+impl ModelChoice {
+    pub fn parse(s: &str) -> Self {
+        match s {
+            "paper" => Self::Paper,
+            "tiny" => Self::Tiny,
+            f => Self::File(f.to_string()),
+        }
+    }
+}
+
+/// Per-stage latency of the model. `profile`: instead, GPU time per kernel (every dispatch timed
+/// on its own, summed by stage/kernel), which needs timestamp queries.
+#[allow(clippy::too_many_arguments)]
+pub fn bench_model(
+    ctx: &GpuContext,
+    model: &ModelChoice,
+    stages: &[String],
+    steps: usize,
+    warmup: usize,
+    seed: u64,
+    profile: bool,
+    storage: WeightStorage,
+) -> Result<BenchReport> {
+    if profile && !ctx.has_timestamps() {
+        return Err(Error::BadInput { what: "--profile".into(), message: format!("adapter {} has no timestamp queries", ctx.info.name) });
+    }
+    for s in stages {
+        if !STAGES.contains(&s.as_str()) {
+            return Err(Error::BadInput {
+                what: "--stage".into(),
+                message: format!("unknown stage `{s}` (known: {}, all)", STAGES.join(", ")),
+            });
+        }
+    }
+    let t_load = Instant::now();
+    let file;
+    let synthetic = Synthetic { seed };
+    let (cfg, src, name): (ModelConfig, &dyn WeightSource, String) = match model {
+        ModelChoice::Paper => (ModelConfig::paper(), &synthetic, "paper (synthetic weights)".into()),
+        ModelChoice::Tiny => (ModelConfig::tiny(), &synthetic, "tiny (synthetic weights)".into()),
+        ModelChoice::File(p) => {
+            file = SafetensorsFile::open(p)?;
+            (file.config()?, &file, p.clone())
+        }
+    };
+    let vc = cfg.vision.clone();
+    let loader = Loader::new(ctx, src).with_weight_storage(storage);
+    // With the UVFormer and gripper branch configured, the vision half is benchmarked whole.
+    let mut media = None;
+    let mut _vit_only = None;
+    let mut plan = if profile { PlanBuilder::profiling(ctx) } else { PlanBuilder::new(ctx) };
+    let images = if cfg.has_media() {
+        src.validate(&robouniview::model::media::tensor_specs(&cfg)?)?;
+        let m = MediaEncoder::load(ctx, &loader, &cfg)?;
+        m.record(&mut plan)?;
+        let imgs = m.vit.images.clone();
+        media = Some(m);
+        imgs
+    } else {
+        src.validate(&robouniview::model::vit::tensor_specs(&vc))?;
+        let v = Vit::load(ctx, &loader, &vc, 2)?;
+        plan.stage("vit");
+        v.record(&mut plan)?;
+        let imgs = v.images.clone();
+        _vit_only = Some(v);
+        imgs
+    };
+    let plan = plan.finish()?;
+    ctx.wait(None)?;
+    let mut report = report_base(ctx, &name);
+    report.weight_storage = storage;
+    report.load_ms = t_load.elapsed().as_secs_f64() * 1e3;
+
+    let cams = (Camera::calvin_static(), Camera::example_gripper());
+    let static_img = synthetic_image(cams.0.width, cams.0.height, 0);
+    let gripper_img = synthetic_image(cams.1.width, cams.1.height, 1);
+    let mut pre = CameraPreprocessor::new(2, vc.image_size, vc.mean, vc.std);
+    let plane = 3 * vc.image_size * vc.image_size;
+    let mut normalized = vec![0f32; 2 * plane];
+    let names = plan.stage_names().iter().map(|s| s.to_string()).collect::<Vec<_>>();
+    let wanted: Vec<bool> = names.iter().map(|n| stages.iter().any(|s| s == n)).collect();
+    let mut host: Vec<(&str, Vec<f64>)> = vec![("preprocess", Vec::new()), ("cameras", Vec::new())];
+    let mut wall: Vec<Vec<f64>> = vec![Vec::new(); names.len()];
+    let mut gpu: Vec<Vec<f64>> = vec![Vec::new(); names.len()];
+    for step in 0..warmup.max(1) + steps.max(1) {
+        let timed = step >= warmup.max(1);
+        let t = Instant::now();
+        let (a, b) = normalized.split_at_mut(plane);
+        pre.process(0, "static camera", &RgbImage::new("static camera", cams.0.width, cams.0.height, &static_img)?, a)?;
+        pre.process(1, "gripper camera", &RgbImage::new("gripper camera", cams.1.width, cams.1.height, &gripper_img)?, b)?;
+        ctx.write(&images, &normalized)?;
+        let pre_ms = t.elapsed().as_secs_f64() * 1e3;
+        let t = Instant::now();
+        if let Some(m) = media.as_mut() {
+            m.set_cameras(ctx, [&cams.0, &cams.1])?;
+        }
+        let cam_ms = t.elapsed().as_secs_f64() * 1e3;
+        if timed {
+            host[0].1.push(pre_ms);
+            host[1].1.push(cam_ms);
+        }
+        if profile {
+            plan.run(ctx)?;
+            if timed {
+                if let Some(g) = plan.stage_gpu_ms(ctx)? {
+                    let mut sums: Vec<(String, f64)> = Vec::new();
+                    for (n, ms) in g {
+                        match sums.iter_mut().find(|(k, _)| *k == n) {
+                            Some(e) => e.1 += ms,
+                            None => sums.push((n, ms)),
+                        }
+                    }
+                    for (n, ms) in sums {
+                        match report.profile.iter_mut().find(|(k, _)| *k == n) {
+                            Some(e) => e.1.push(ms),
+                            None => report.profile.push((n, vec![ms])),
+                        }
+                    }
+                }
+            }
+            continue;
+        }
+        // The first (warm-up) step runs every stage so later stages read real inputs.
+        for (i, w) in wanted.iter().enumerate() {
+            if !w && timed {
+                continue;
+            }
+            let t = Instant::now();
+            plan.run_stages(ctx, i..i + 1)?;
+            if timed {
+                wall[i].push(t.elapsed().as_secs_f64() * 1e3);
+                if let Some(g) = plan.stage_gpu_ms(ctx)? {
+                    gpu[i].push(g[i].1);
+                }
+            }
+        }
+    }
+    report.steps = steps.max(1);
+    let timing = |name: &str, t: &[f64], g: &[f64]| {
+        let (median, p90) = percentiles(t);
+        StageTiming {
+            name: name.into(),
+            median_ms: median,
+            p90_ms: p90,
+            gpu_median_ms: if g.is_empty() { None } else { Some(percentiles(g).0) },
+        }
+    };
+    for (name, t) in &host {
+        // "cameras" (reference points) exists only with the UVFormer.
+        let exists = *name != "cameras" || media.is_some();
+        if exists && stages.iter().any(|s| s == name) {
+            report.stages.push(timing(name, t, &[]));
+        }
+    }
+    for (i, n) in names.iter().enumerate() {
+        if wanted[i] {
+            report.stages.push(timing(n, &wall[i], &gpu[i]));
+        }
+    }
+    Ok(report)
+}
+
+impl BenchReport {
+    pub fn to_json(&self) -> String {
+        let mut stages = serde_json::Map::new();
+        for s in &self.stages {
+            let mut o = serde_json::json!({"median_ms": s.median_ms, "p90_ms": s.p90_ms});
+            if let Some(g) = s.gpu_median_ms {
+                o["gpu_median_ms"] = serde_json::json!(g);
+            }
+            stages.insert(s.name.clone(), o);
+        }
+        let mut j = serde_json::json!({
+            "adapter": self.adapter,
+            "backend": self.backend,
+            "device_type": self.device_type,
+            "kernels": self.kernels,
+            "weight_storage": storage_name(self.weight_storage),
+            "gpu_mb": self.gpu_bytes as f64 / 1e6,
+            "model": self.model,
+            "load_ms": self.load_ms,
+            "steps": self.steps,
+            "stages": stages,
+            "gflops": self.matmul.as_ref().map(|m| m.2),
+        });
+        if let Some((shape, _, _)) = &self.matmul {
+            j["matmul"] = serde_json::json!(shape);
+        }
+        if self.weight_bytes > 0 {
+            j["weight_mb"] = serde_json::json!(self.weight_bytes as f64 / 1e6);
+            j["peak_rss_mb"] = serde_json::json!(self.peak_rss_bytes as f64 / 1e6);
+        }
+        if !self.profile.is_empty() {
+            let mut p = serde_json::Map::new();
+            for (n, v) in &self.profile {
+                p.insert(n.clone(), serde_json::json!(percentiles(v).0));
+            }
+            j["profile_gpu_median_ms"] = serde_json::Value::Object(p);
+        }
+        j.to_string()
+    }
+
+    pub fn to_text(&self) -> String {
+        let mut s = format!(
+            "adapter: {} ({}, {}), kernels: {}, weights stored as {}\nmodel: {}\n",
+            self.adapter,
+            self.backend,
+            self.device_type,
+            self.kernels,
+            storage_name(self.weight_storage),
+            self.model
+        );
+        if self.gpu_bytes > 0 {
+            s.push_str(&format!("GPU buffers: {:.1} MB\n", self.gpu_bytes as f64 / 1e6));
+        }
+        if self.load_ms > 0.0 {
+            s.push_str(&format!("load: {:.0} ms\n", self.load_ms));
+        }
+        if self.weight_bytes > 0 {
+            s.push_str(&format!(
+                "weights {:.1} MB as f32, peak resident memory {:.1} MB ({:.2}x that)\n",
+                self.weight_bytes as f64 / 1e6,
+                self.peak_rss_bytes as f64 / 1e6,
+                self.peak_rss_bytes as f64 / self.weight_bytes.max(1) as f64
+            ));
+        }
+        s.push_str(&format!("{} timed steps\n{:<12} {:>12} {:>12} {:>14}\n", self.steps, "stage", "median ms", "p90 ms", "gpu median ms"));
+        for t in &self.stages {
+            let g = t.gpu_median_ms.map(|g| format!("{g:.3}")).unwrap_or_else(|| "-".into());
+            s.push_str(&format!("{:<12} {:>12.3} {:>12.3} {:>14}\n", t.name, t.median_ms, t.p90_ms, g));
+        }
+        if let Some((shape, ms, gf)) = &self.matmul {
+            s.push_str(&format!("matmul {shape}: {ms:.3} ms, {gf:.2} GFLOP/s\n"));
+        }
+        if !self.profile.is_empty() {
+            let mut rows: Vec<(String, f64)> = self.profile.iter().map(|(n, v)| (n.clone(), percentiles(v).0)).collect();
+            let total: f64 = rows.iter().map(|r| r.1).sum();
+            rows.sort_by(|a, b| b.1.total_cmp(&a.1));
+            s.push_str(&format!("GPU time per stage/kernel (median of {} steps), total {total:.3} ms\n", self.steps));
+            for (n, ms) in rows {
+                s.push_str(&format!("  {n:<32} {ms:>12.3} ms {:>6.1}%\n", 100.0 * ms / total.max(1e-12)));
+            }
+        }
+        s
+    }
+}
+
+/// The tokenizer used with synthetic weights (the committed tiny BPE; any prompt tokenises).
+pub const TINY_TOKENIZER: &str = include_str!("../../../weights/tokenizer_tiny.json");
+
+/// Full control steps through [`Policy`]: every stage's GPU time (timestamps, when offered),
+/// the host parts, and the whole step's wall-clock latency.
+pub fn bench_policy(
+    gpu: &robouniview::gpu::GpuOptions,
+    model: &ModelChoice,
+    steps: usize,
+    warmup: usize,
+    seed: u64,
+    storage: WeightStorage,
+) -> Result<BenchReport> {
+    use robouniview::policy::{Observation, Policy, PolicyOptions};
+    let options = PolicyOptions { gpu: gpu.clone(), timestamps: true, weight_storage: storage, ..Default::default() };
+    let synthetic = Synthetic { seed };
+    let (mut policy, name) = match model {
+        ModelChoice::Paper | ModelChoice::Tiny => {
+            let (cfg, name) =
+                if matches!(model, ModelChoice::Paper) { (ModelConfig::paper(), "paper") } else { (ModelConfig::tiny(), "tiny") };
+            let tok = robouniview::tokenizer::PromptTokenizer::from_json(TINY_TOKENIZER)?;
+            (Policy::from_source(&synthetic, cfg, tok, &options)?, format!("{name} (synthetic weights)"))
+        }
+        ModelChoice::File(p) => (Policy::load(p, None, &options)?, p.clone()),
+    };
+    let mut report = report_base(&policy.ctx, &name);
+    report.weight_storage = storage;
+    report.load_ms = policy.load_ms;
+    let cams = (Camera::calvin_static(), Camera::example_gripper());
+    let static_img = synthetic_image(cams.0.width, cams.0.height, 0);
+    let gripper_img = synthetic_image(cams.1.width, cams.1.height, 1);
+    let mut robot_obs = [0f32; 15];
+    robot_obs[14] = 1.0;
+    let mut wall = Vec::new();
+    let mut host: Vec<(&str, Vec<f64>)> = ["text", "preprocess", "cameras"].iter().map(|n| (*n, Vec::new())).collect();
+    let mut gpu_stages: Vec<(String, Vec<f64>)> = Vec::new();
+    for step in 0..warmup + steps.max(1) {
+        let obs = Observation {
+            rgb_static: RgbImage::new("static camera image", cams.0.width, cams.0.height, &static_img)?,
+            rgb_gripper: RgbImage::new("gripper camera image", cams.1.width, cams.1.height, &gripper_img)?,
+            calib_static: &cams.0,
+            calib_gripper: &cams.1,
+            robot_obs: &robot_obs,
+            instruction: "push the pink block to the left",
+        };
+        if step + 1 == warmup.max(1) {
+            // Time the steady state: the LSTM re-run over a full 12-step history, as every step
+            // past the 12th of a subtask does (the PyTorch benchmark does the same).
+            policy.assume_full_history();
+        }
+        let action = policy.step(&obs)?;
+        if step < warmup {
+            continue;
+        }
+        wall.push(action.latency_ms);
+        let t = &policy.timings;
+        for (name, v) in host.iter_mut() {
+            v.push(match *name {
+                "text" => t.text_ms,
+                "preprocess" => t.preprocess_ms,
+                _ => t.cameras_ms,
+            });
+        }
+        for (n, ms) in policy.stage_gpu_ms()? {
+            match gpu_stages.iter_mut().find(|(k, _)| *k == n) {
+                Some(e) => e.1.push(ms),
+                None => gpu_stages.push((n, vec![ms])),
+            }
+        }
+    }
+    report.steps = steps.max(1);
+    for (n, v) in &host {
+        let (median, p90) = percentiles(v);
+        report.stages.push(StageTiming { name: n.to_string(), median_ms: median, p90_ms: p90, gpu_median_ms: None });
+    }
+    for (n, v) in &gpu_stages {
+        let (median, p90) = percentiles(v);
+        report.stages.push(StageTiming { name: n.clone(), median_ms: median, p90_ms: p90, gpu_median_ms: Some(median) });
+    }
+    let (median, p90) = percentiles(&wall);
+    report.stages.push(StageTiming { name: "step".into(), median_ms: median, p90_ms: p90, gpu_median_ms: None });
+    report.weight_bytes = crate::verify::all_specs(&policy.cfg)?.iter().map(|s| s.shape.iter().product::<usize>() as u64 * 4).sum();
+    report.peak_rss_bytes = crate::soak::peak_rss_bytes().unwrap_or(0);
+    report.gpu_bytes = policy.ctx.bytes_allocated();
+    Ok(report)
+}

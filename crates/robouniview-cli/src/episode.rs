@@ -1,0 +1,75 @@
+//! Recorded episodes (`docs/fixtures.md`, "Policy weights and episode fixtures"): per step both
+//! camera images, both calibrations, the robot state, the instruction and a reset flag. Read
+//! by `robouniview run` (replay) and `verify` (with expected actions).
+
+use crate::verify_episode::{instruction, reset_flag, steps};
+use robouniview::camera::Camera;
+use robouniview::error::Result;
+use robouniview::weights::SafetensorsFile;
+
+pub struct Episode {
+    pub file: SafetensorsFile,
+    pub steps: usize,
+}
+
+/// One recorded step, owned.
+pub struct RecordedStep {
+    pub rgb_static: (usize, usize, Vec<u8>),
+    pub rgb_gripper: (usize, usize, Vec<u8>),
+    pub calib_static: Camera,
+    pub calib_gripper: Camera,
+    pub robot_obs: Vec<f32>,
+    pub instruction: String,
+    pub reset: bool,
+}
+
+impl RecordedStep {
+    /// The step as the policy's input (borrows this step's buffers).
+    pub fn observation(&self) -> Result<robouniview::policy::Observation<'_>> {
+        use robouniview::preprocess::RgbImage;
+        Ok(robouniview::policy::Observation {
+            rgb_static: RgbImage::new("static camera image", self.rgb_static.0, self.rgb_static.1, &self.rgb_static.2)?,
+            rgb_gripper: RgbImage::new("gripper camera image", self.rgb_gripper.0, self.rgb_gripper.1, &self.rgb_gripper.2)?,
+            calib_static: &self.calib_static,
+            calib_gripper: &self.calib_gripper,
+            robot_obs: &self.robot_obs,
+            instruction: &self.instruction,
+        })
+    }
+}
+
+impl Episode {
+    pub fn open(path: &str) -> Result<Self> {
+        let file = SafetensorsFile::open(path)?;
+        let steps = steps(&file)?;
+        Ok(Self { file, steps })
+    }
+
+    pub fn step(&self, s: usize) -> Result<RecordedStep> {
+        let f = &self.file;
+        let k = |x: &str| format!("input.step.{s}.{x}");
+        let image = |x: &str| -> Result<(usize, usize, Vec<u8>)> {
+            let (w, h, data) = f.rgb(&k(x))?;
+            Ok((w, h, data.to_vec()))
+        };
+        let rgb_static = image("rgb_static")?;
+        let rgb_gripper = image("rgb_gripper")?;
+        let cam = |role: &str, (w, h): (usize, usize)| -> Result<Camera> {
+            Ok(Camera {
+                extrinsic: f.f64_matrix::<4, 4>(&k(&format!("calib.{role}.extrinsic")))?,
+                intrinsic: f.f64_matrix::<3, 3>(&k(&format!("calib.{role}.intrinsic")))?,
+                width: w,
+                height: h,
+            })
+        };
+        Ok(RecordedStep {
+            calib_static: cam("static", (rgb_static.0, rgb_static.1))?,
+            calib_gripper: cam("gripper", (rgb_gripper.0, rgb_gripper.1))?,
+            rgb_static,
+            rgb_gripper,
+            robot_obs: f.f32_any(&k("robot_obs"))?.1,
+            instruction: instruction(f, s)?,
+            reset: reset_flag(f, s)?,
+        })
+    }
+}

@@ -1,0 +1,10 @@
+//! What only the `robouniview` command needs: fixture verification against the PyTorch
+//! reference outputs, recorded-episode readers, benchmarks, synthetic inputs and the soak test.
+//! The runtime itself is the `robouniview` library crate; nothing here is on a robot's hot path.
+
+pub mod bench;
+pub mod episode;
+pub mod soak;
+pub mod verify;
+pub mod verify_episode;
+pub mod verify_media;

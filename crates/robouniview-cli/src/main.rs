@@ -1,0 +1,407 @@
+//! The `robouniview` command: adapter info, fixture verification, benchmarks.
+
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand};
+use robouniview::gpu::{list_adapters, AdapterKind, BackendChoice, GpuContext, GpuOptions};
+use robouniview::ops::WeightStorage;
+use robouniview::policy::PolicyOptions;
+use robouniview::Result;
+use robouniview_cli::bench::{self, ModelChoice};
+
+#[derive(Parser)]
+#[command(name = "robouniview", version, about = "RoboUniView policy runtime on wgpu (WGSL kernels)")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Args, Clone)]
+struct DeviceArgs {
+    /// wgpu backend: auto, vulkan, gl, metal or dx12. `auto` prefers a discrete GPU, then an
+    /// integrated one, then the software adapter (lavapipe).
+    #[arg(long, default_value = "auto")]
+    backend: String,
+    /// Use the first adapter whose name contains this (case-insensitive).
+    #[arg(long)]
+    adapter: Option<String>,
+    /// Force a kernel family (cpu or gpu) instead of choosing by adapter type.
+    #[arg(long)]
+    kernels: Option<String>,
+}
+
+impl DeviceArgs {
+    fn options(&self) -> Result<GpuOptions> {
+        let kernel_kind = match self.kernels.as_deref() {
+            None => None,
+            Some("cpu") => Some(AdapterKind::Cpu),
+            Some("gpu") => Some(AdapterKind::Gpu),
+            Some(other) => {
+                return Err(robouniview::Error::BadInput { what: "--kernels".into(), message: format!("`{other}` (use cpu or gpu)") })
+            }
+        };
+        Ok(GpuOptions { backend: self.backend.parse::<BackendChoice>()?, adapter_filter: self.adapter.clone(), kernel_kind })
+    }
+}
+
+#[derive(Args, Clone, Copy)]
+struct StorageArgs {
+    /// Store the matmul weights on the GPU as f16 (half the weight memory and traffic; sums
+    /// stay f32). Any adapter: no shader-f16 feature needed.
+    #[arg(long)]
+    weights_f16: bool,
+}
+
+impl StorageArgs {
+    fn storage(self) -> WeightStorage {
+        if self.weights_f16 {
+            WeightStorage::F16
+        } else {
+            WeightStorage::F32
+        }
+    }
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// List adapters, the chosen one, its features and limits.
+    Info {
+        #[command(flatten)]
+        device: DeviceArgs,
+    },
+    /// Run every stage present in each fixture and compare with the PyTorch outputs.
+    /// Weight files are validated; episodes are replayed through the policy from `--weights`.
+    Verify {
+        /// Fixture, weight or episode files (.safetensors, formats in docs/fixtures.md).
+        #[arg(required = true)]
+        fixtures: Vec<String>,
+        /// Weights for episode files.
+        #[arg(long)]
+        weights: Option<String>,
+        /// tokenizer.json for episode files (default: the one in the weight file's metadata).
+        #[arg(long)]
+        tokenizer: Option<String>,
+        /// Relative tolerance of float stages instead of 1e-4 (f16 weights: 5e-2, see README;
+        /// the default with --weights-f16).
+        #[arg(long)]
+        rel_tol: Option<f64>,
+        #[command(flatten)]
+        storage: StorageArgs,
+        #[command(flatten)]
+        device: DeviceArgs,
+    },
+    /// Many control steps on the tiny model (or a weight file), reporting resident memory and
+    /// GPU buffers every `--every` steps; fails if either grows after the first sample.
+    Soak {
+        #[arg(long, default_value_t = 10000)]
+        steps: usize,
+        #[arg(long, default_value_t = 1000)]
+        every: usize,
+        /// A weight file instead of the tiny synthetic model.
+        #[arg(long)]
+        weights: Option<String>,
+        #[command(flatten)]
+        device: DeviceArgs,
+    },
+    /// Replay a recorded episode through the policy: one JSON line per step.
+    Run {
+        #[arg(long)]
+        weights: String,
+        /// tokenizer.json (default: the one in the weight file's metadata).
+        #[arg(long)]
+        tokenizer: Option<String>,
+        #[arg(long)]
+        episode: String,
+        #[command(flatten)]
+        storage: StorageArgs,
+        #[command(flatten)]
+        device: DeviceArgs,
+    },
+    /// Per-stage latency on synthetic paper-size weights (default), or matmul GFLOP/s.
+    Bench {
+        /// paper, tiny, or a weight file.
+        #[arg(long, default_value = "paper")]
+        model: String,
+        /// `all` (default): full control steps through the policy, every stage and the whole
+        /// step. Or a comma-separated subset of the vision half: preprocess, cameras, vit,
+        /// uvformer, gripper.
+        #[arg(long, default_value = "all")]
+        stage: String,
+        /// Timed steps (the default keeps the paper model on a 2-core CPU adapter near 5 minutes,
+        /// its load included).
+        #[arg(long, default_value_t = 5)]
+        steps: usize,
+        /// Untimed steps first (the software adapter compiles kernels on first use).
+        #[arg(long, default_value_t = 1)]
+        warmup: usize,
+        /// Time one matmul MxKxN instead of the model.
+        #[arg(long)]
+        matmul: Option<String>,
+        /// Seed of the synthetic weights.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// One JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+        /// GPU time per kernel instead of per stage (needs timestamp queries).
+        #[arg(long)]
+        profile: bool,
+        #[command(flatten)]
+        storage: StorageArgs,
+        #[command(flatten)]
+        device: DeviceArgs,
+    },
+}
+
+fn info(device: &DeviceArgs) -> Result<()> {
+    let opts = device.options()?;
+    println!("adapters ({:?}):", opts.backend);
+    for a in list_adapters(opts.backend) {
+        println!("  {}", robouniview::gpu::describe_adapter(&a.get_info()));
+    }
+    let ctx = GpuContext::new(&opts)?;
+    println!("chosen: {}", ctx.describe());
+    println!("kernel family: {:?}", ctx.kind);
+    println!("features: {:?}", ctx.features);
+    let l = &ctx.limits;
+    println!("limits:");
+    println!("  max_buffer_size                      {}", l.max_buffer_size);
+    println!("  max_storage_buffer_binding_size      {}", l.max_storage_buffer_binding_size);
+    println!("  max_storage_buffers_per_shader_stage {}", l.max_storage_buffers_per_shader_stage);
+    println!("  max_compute_workgroup_storage_size   {}", l.max_compute_workgroup_storage_size);
+    println!("  max_compute_invocations_per_workgroup {}", l.max_compute_invocations_per_workgroup);
+    println!("  max_compute_workgroups_per_dimension {}", l.max_compute_workgroups_per_dimension);
+    println!("  min_uniform_buffer_offset_alignment  {}", l.min_uniform_buffer_offset_alignment);
+    let ai = ctx.adapter.get_info();
+    println!("subgroup size: {}..{}", ai.subgroup_min_size, ai.subgroup_max_size);
+    Ok(())
+}
+
+fn verify_one(
+    ctx: &GpuContext,
+    path: &str,
+    weights: Option<&str>,
+    tokenizer: Option<&str>,
+    storage: WeightStorage,
+    device: &DeviceArgs,
+) -> Result<Vec<robouniview_cli::verify::StageReport>> {
+    use robouniview_cli::verify;
+    let f = robouniview::weights::SafetensorsFile::open(path)?;
+    match verify::file_format(&f).as_str() {
+        "weights" => Ok(vec![verify::verify_weights(&f)?]),
+        "episode" => {
+            let w = weights.ok_or_else(|| robouniview::Error::BadInput {
+                what: path.into(),
+                message: "is an episode: pass the policy's weights with --weights".into(),
+            })?;
+            let options = PolicyOptions { gpu: device.options()?, weight_storage: storage, ..Default::default() };
+            robouniview_cli::verify_episode::verify_policy_episode(w, tokenizer, path, &options)
+        }
+        _ => verify::verify_file_with(ctx, path, storage),
+    }
+}
+
+fn verify(
+    fixtures: &[String],
+    weights: Option<&str>,
+    tokenizer: Option<&str>,
+    rel_tol: Option<f64>,
+    storage: WeightStorage,
+    device: &DeviceArgs,
+) -> Result<bool> {
+    let ctx = GpuContext::new(&device.options()?)?;
+    println!("adapter: {}", ctx.describe());
+    let rel_tol = rel_tol.or((storage == WeightStorage::F16).then_some(robouniview_cli::verify::F16_REL_TOL));
+    if storage == WeightStorage::F16 {
+        println!("matmul weights stored as f16");
+    }
+    let mut all_pass = true;
+    for f in fixtures {
+        println!("{f}:");
+        match verify_one(&ctx, f, weights, tokenizer, storage, device) {
+            Ok(reports) => {
+                let reports: Vec<_> = reports
+                    .into_iter()
+                    .map(|r| match rel_tol {
+                        Some(t) => r.with_tolerance(t),
+                        None => r,
+                    })
+                    .collect();
+                for r in &reports {
+                    println!("  {}", r.line());
+                    all_pass &= r.pass;
+                }
+            }
+            Err(e) => {
+                println!("  FAIL {e}");
+                all_pass = false;
+            }
+        }
+    }
+    println!("{}", if all_pass { "all stages within tolerance" } else { "SOME STAGES FAILED" });
+    Ok(all_pass)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_bench(
+    model: &str,
+    stage: &str,
+    steps: usize,
+    warmup: usize,
+    matmul: Option<&str>,
+    seed: u64,
+    json: bool,
+    profile: bool,
+    storage: WeightStorage,
+    device: &DeviceArgs,
+) -> Result<()> {
+    let gpu = device.options()?;
+    let model_choice = ModelChoice::parse(model);
+    // The whole policy when the model has every stage and every stage is asked for.
+    let full = matmul.is_none()
+        && !profile
+        && stage == "all"
+        && match &model_choice {
+            ModelChoice::File(p) => robouniview::weights::SafetensorsFile::open(p)?.config()?.has_policy(),
+            _ => true,
+        };
+    if full {
+        let report = bench::bench_policy(&gpu, &model_choice, steps, warmup, seed, storage)?;
+        if json {
+            println!("{}", report.to_json());
+        } else {
+            print!("{}", report.to_text());
+        }
+        return Ok(());
+    }
+    let ctx = GpuContext::new(&gpu)?;
+    let report = match matmul {
+        Some(m) => bench::bench_matmul(&ctx, bench::parse_matmul(m)?, steps, warmup, storage)?,
+        None => {
+            let stages: Vec<String> = if stage == "all" {
+                bench::STAGES.iter().map(|s| s.to_string()).collect()
+            } else {
+                stage.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect()
+            };
+            bench::bench_model(&ctx, &model_choice, &stages, steps, warmup, seed, profile, storage)?
+        }
+    };
+    if json {
+        println!("{}", report.to_json());
+    } else {
+        print!("{}", report.to_text());
+    }
+    Ok(())
+}
+
+fn run_episode(weights: &str, tokenizer: Option<&str>, episode: &str, storage: WeightStorage, device: &DeviceArgs) -> Result<()> {
+    use robouniview::policy::Policy;
+    let ep = robouniview_cli::episode::Episode::open(episode)?;
+    let mut policy =
+        Policy::load(weights, tokenizer, &PolicyOptions { gpu: device.options()?, weight_storage: storage, ..Default::default() })?;
+    eprintln!("adapter: {}; loaded in {:.0} ms; {} steps", policy.ctx.describe(), policy.load_ms, ep.steps);
+    for s in 0..ep.steps {
+        let st = ep.step(s)?;
+        if st.reset {
+            policy.reset();
+        }
+        let a = policy.step(&st.observation()?)?;
+        let line = serde_json::json!({
+            "step": s,
+            "reset": st.reset,
+            "action": a.as_array(),
+            "gripper_prob": a.gripper_prob,
+            "latency_ms": a.latency_ms,
+            "warnings": a.warnings,
+        });
+        // A closed pipe (`| head`) ends the replay quietly instead of panicking.
+        use std::io::Write;
+        if writeln!(std::io::stdout(), "{line}").is_err() {
+            break;
+        }
+    }
+    Ok(())
+}
+
+fn soak(steps: usize, every: usize, weights: Option<&str>, device: &DeviceArgs) -> Result<bool> {
+    use robouniview_cli::soak;
+    let gpu = device.options()?;
+    let mut policy = match weights {
+        Some(w) => robouniview::policy::Policy::load(w, None, &PolicyOptions { gpu, ..Default::default() })?,
+        None => soak::tiny_policy(&gpu)?,
+    };
+    println!("adapter: {}; {steps} steps, a reset every 50", policy.ctx.describe());
+    let t = std::time::Instant::now();
+    let samples = soak::soak(&mut policy, steps, every, 50, |s| {
+        println!("step {:>7}  rss {:>8.1} MB  gpu buffers {}", s.step, s.rss_bytes as f64 / 1e6, s.gpu_buffers);
+    })?;
+    let (Some(first), Some(last)) = (samples.first(), samples.last()) else { return Ok(true) };
+    let growth = last.rss_bytes as f64 - first.rss_bytes as f64;
+    // Allocator noise of a few MB is not growth; a leak of even 1 KB per step over 10,000 steps is.
+    let ok = last.gpu_buffers == first.gpu_buffers && growth < 8e6;
+    println!(
+        "{:.1} ms per step; rss {:+.1} MB from step {} to {}, gpu buffers {} -> {}: {}",
+        t.elapsed().as_secs_f64() * 1e3 / steps.max(1) as f64,
+        growth / 1e6,
+        first.step,
+        last.step,
+        first.gpu_buffers,
+        last.gpu_buffers,
+        if ok { "no growth" } else { "GROWTH" }
+    );
+    Ok(ok)
+}
+
+/// The Vulkan loader and Mesa print `error: XDG_RUNTIME_DIR ...` at instance creation when the
+/// variable is unset (headless machines, CI). A private mode-700 folder of our own silences them.
+fn ensure_runtime_dir() {
+    let ok = std::env::var_os("XDG_RUNTIME_DIR").is_some_and(|d| std::path::Path::new(&d).is_dir());
+    if ok {
+        return;
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::DirBuilderExt;
+        // SAFETY of the environment write: called first thing in main, before any thread exists.
+        let uid = std::fs::metadata("/proc/self").map(|m| std::os::unix::fs::MetadataExt::uid(&m)).unwrap_or(0);
+        let dir = std::env::temp_dir().join(format!("robouniview-xdg-{uid}"));
+        if std::fs::DirBuilder::new().mode(0o700).recursive(true).create(&dir).is_ok() {
+            std::env::set_var("XDG_RUNTIME_DIR", &dir);
+        }
+    }
+}
+
+/// Logs go to stderr through `env_logger`: `RUST_LOG` chooses (for example
+/// `RUST_LOG=wgpu_hal=warn` shows the driver's messages); by default only this program's
+/// warnings and every crate's errors.
+fn init_logger() {
+    let env = env_logger::Env::default().default_filter_or("error,robouniview=warn,robouniview_cli=warn");
+    env_logger::Builder::from_env(env).format_timestamp(None).init();
+}
+
+fn main() -> ExitCode {
+    ensure_runtime_dir();
+    init_logger();
+    let cli = Cli::parse();
+    let result = match &cli.cmd {
+        Cmd::Info { device } => info(device).map(|_| true),
+        Cmd::Verify { fixtures, weights, tokenizer, rel_tol, storage, device } => {
+            verify(fixtures, weights.as_deref(), tokenizer.as_deref(), *rel_tol, storage.storage(), device)
+        }
+        Cmd::Soak { steps, every, weights, device } => soak(*steps, *every, weights.as_deref(), device),
+        Cmd::Run { weights, tokenizer, episode, storage, device } => {
+            run_episode(weights, tokenizer.as_deref(), episode, storage.storage(), device).map(|_| true)
+        }
+        Cmd::Bench { model, stage, steps, warmup, matmul, seed, json, profile, storage, device } => {
+            run_bench(model, stage, *steps, *warmup, matmul.as_deref(), *seed, *json, *profile, storage.storage(), device).map(|_| true)
+        }
+    };
+    match result {
+        Ok(true) => ExitCode::SUCCESS,
+        Ok(false) => ExitCode::from(1),
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(2)
+        }
+    }
+}

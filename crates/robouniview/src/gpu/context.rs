@@ -1,0 +1,325 @@
+//! The one place that owns the wgpu instance, adapter, device, queue and the pipeline cache.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+use crate::error::{Error, Result};
+
+/// Which wgpu backend to use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BackendChoice {
+    Auto,
+    Vulkan,
+    Gl,
+    Metal,
+    Dx12,
+}
+
+impl std::str::FromStr for BackendChoice {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "auto" => Ok(Self::Auto),
+            "vulkan" => Ok(Self::Vulkan),
+            "gl" | "gles" | "opengl" => Ok(Self::Gl),
+            "metal" => Ok(Self::Metal),
+            "dx12" => Ok(Self::Dx12),
+            other => Err(Error::BadInput {
+                what: "backend".into(),
+                message: format!("unknown backend `{other}` (use auto, vulkan, gl, metal or dx12)"),
+            }),
+        }
+    }
+}
+
+impl BackendChoice {
+    fn backends(self) -> wgpu::Backends {
+        match self {
+            Self::Auto => wgpu::Backends::all(),
+            Self::Vulkan => wgpu::Backends::VULKAN,
+            Self::Gl => wgpu::Backends::GL,
+            Self::Metal => wgpu::Backends::METAL,
+            Self::Dx12 => wgpu::Backends::DX12,
+        }
+    }
+}
+
+/// How the adapter runs: kernels are chosen per kind (a CPU wants register tiles and no
+/// barriers, a GPU wants workgroup tiling).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AdapterKind {
+    Cpu,
+    Gpu,
+}
+
+/// Options for [`GpuContext::new`].
+#[derive(Debug, Clone)]
+pub struct GpuOptions {
+    pub backend: BackendChoice,
+    /// Case-insensitive substring of the adapter name; `None` takes the best adapter.
+    pub adapter_filter: Option<String>,
+    /// Force a kernel family instead of choosing by adapter type (testing both on one machine).
+    pub kernel_kind: Option<AdapterKind>,
+}
+
+impl Default for GpuOptions {
+    fn default() -> Self {
+        Self { backend: BackendChoice::Auto, adapter_filter: None, kernel_kind: None }
+    }
+}
+
+/// Device, queue and everything built once per model.
+pub struct GpuContext {
+    pub instance: wgpu::Instance,
+    pub adapter: wgpu::Adapter,
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    pub kind: AdapterKind,
+    pub features: wgpu::Features,
+    pub limits: wgpu::Limits,
+    pipelines: Mutex<HashMap<String, wgpu::ComputePipeline>>,
+    buffers_created: AtomicU64,
+    bytes_allocated: AtomicU64,
+    lost: Arc<Mutex<Option<String>>>,
+    dummy: wgpu::Buffer,
+    staged: AtomicU64,
+}
+
+/// Queued uploads are flushed past this many bytes, so loading a multi-GB model does not hold
+/// a second copy of it in wgpu's staging memory.
+const FLUSH_BYTES: u64 = 256 << 20;
+
+/// Rank adapters for `auto`: discrete GPU, integrated GPU, others, then the CPU adapter.
+fn rank(t: wgpu::DeviceType) -> u32 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Other => 3,
+        wgpu::DeviceType::Cpu => 4,
+    }
+}
+
+pub fn describe_adapter(info: &wgpu::AdapterInfo) -> String {
+    format!("{} ({:?}, {:?}, driver {} {})", info.name, info.backend, info.device_type, info.driver, info.driver_info)
+}
+
+/// A new instance with the chosen backends, no display.
+pub fn make_instance(backend: BackendChoice) -> wgpu::Instance {
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+    desc.backends = backend.backends();
+    wgpu::Instance::new(desc)
+}
+
+/// All adapters the backend choice sees, best first.
+pub fn list_adapters(backend: BackendChoice) -> Vec<wgpu::Adapter> {
+    sorted_adapters(&make_instance(backend), backend)
+}
+
+fn sorted_adapters(instance: &wgpu::Instance, backend: BackendChoice) -> Vec<wgpu::Adapter> {
+    let mut adapters = pollster::block_on(instance.enumerate_adapters(backend.backends()));
+    adapters.sort_by_key(|a| {
+        let i = a.get_info();
+        // Vulkan first among equal device types: it is the backend the kernels are tuned on.
+        (rank(i.device_type), if i.backend == wgpu::Backend::Vulkan { 0 } else { 1 })
+    });
+    adapters
+}
+
+impl GpuContext {
+    pub fn new(opts: &GpuOptions) -> Result<Self> {
+        let instance = make_instance(opts.backend);
+        let adapters = sorted_adapters(&instance, opts.backend);
+        let found: Vec<String> = adapters.iter().map(|a| describe_adapter(&a.get_info())).collect();
+        let chosen = adapters.into_iter().find(|a| match &opts.adapter_filter {
+            Some(f) => a.get_info().name.to_lowercase().contains(&f.to_lowercase()),
+            None => true,
+        });
+        let adapter = chosen.ok_or_else(|| Error::NoAdapter {
+            request: format!(
+                "backend {:?}{}",
+                opts.backend,
+                opts.adapter_filter.as_ref().map(|f| format!(", name containing `{f}`")).unwrap_or_default()
+            ),
+            found,
+        })?;
+        let info = adapter.get_info();
+        let kind = opts.kernel_kind.unwrap_or(if info.device_type == wgpu::DeviceType::Cpu { AdapterKind::Cpu } else { AdapterKind::Gpu });
+
+        // Ask for what the model wants; everything optional is taken only when offered.
+        let offered = adapter.features();
+        let wanted = wgpu::Features::TIMESTAMP_QUERY
+            | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES
+            | wgpu::Features::SHADER_F16
+            | wgpu::Features::SUBGROUP
+            | wgpu::Features::SHADER_INT64
+            | wgpu::Features::PIPELINE_CACHE;
+        let features = offered & wanted;
+        let adapter_limits = adapter.limits();
+        // The model binds single weights up to 128 MiB and needs 8 storage buffers per kernel.
+        let mut desired = wgpu::Limits::downlevel_defaults();
+        desired.max_storage_buffer_binding_size = adapter_limits.max_storage_buffer_binding_size;
+        desired.max_buffer_size = adapter_limits.max_buffer_size;
+        desired.max_storage_buffers_per_shader_stage =
+            adapter_limits.max_storage_buffers_per_shader_stage.min(16).max(desired.max_storage_buffers_per_shader_stage);
+        desired.max_compute_workgroup_storage_size = adapter_limits.max_compute_workgroup_storage_size;
+        desired.max_compute_invocations_per_workgroup = adapter_limits.max_compute_invocations_per_workgroup;
+        desired.max_compute_workgroup_size_x = adapter_limits.max_compute_workgroup_size_x;
+        desired.max_compute_workgroup_size_y = adapter_limits.max_compute_workgroup_size_y;
+        desired.max_compute_workgroups_per_dimension = adapter_limits.max_compute_workgroups_per_dimension;
+        let request = |limits: wgpu::Limits| {
+            pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+                label: Some("robouniview"),
+                required_features: features,
+                required_limits: limits,
+                experimental_features: wgpu::ExperimentalFeatures::disabled(),
+                memory_hints: wgpu::MemoryHints::Performance,
+                trace: wgpu::Trace::Off,
+            }))
+        };
+        // Fall back to the adapter's own limits when the raised request is refused.
+        let (device, queue, limits) = match request(desired.clone()) {
+            Ok((d, q)) => (d, q, desired),
+            Err(_) => {
+                let (d, q) = request(adapter_limits.clone()).map_err(|e| Error::Device(e.to_string()))?;
+                (d, q, adapter_limits)
+            }
+        };
+        let lost = Arc::new(Mutex::new(None));
+        let lost2 = lost.clone();
+        device.set_device_lost_callback(move |reason, msg| {
+            if let Ok(mut l) = lost2.lock() {
+                *l = Some(format!("{reason:?}: {msg}"));
+            }
+        });
+        device.on_uncaptured_error(Arc::new(|e: wgpu::Error| {
+            log::error!("uncaptured GPU error: {e}");
+        }));
+        // Bound where a kernel's optional input (bias, mask) is absent.
+        let dummy = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("dummy"),
+            size: 16,
+            usage: wgpu::BufferUsages::STORAGE,
+            mapped_at_creation: false,
+        });
+        Ok(Self {
+            staged: AtomicU64::new(0),
+            dummy,
+            instance,
+            adapter,
+            device,
+            queue,
+            info,
+            kind,
+            features,
+            limits,
+            pipelines: Mutex::new(HashMap::new()),
+            buffers_created: AtomicU64::new(0),
+            bytes_allocated: AtomicU64::new(0),
+            lost,
+        })
+    }
+
+    /// A 16-byte storage buffer to bind where an optional input is absent.
+    pub fn dummy(&self) -> &wgpu::Buffer {
+        &self.dummy
+    }
+
+    pub fn describe(&self) -> String {
+        describe_adapter(&self.info)
+    }
+
+    pub fn has_timestamps(&self) -> bool {
+        self.features.contains(wgpu::Features::TIMESTAMP_QUERY)
+    }
+
+    /// Error out if the device was lost since the last check.
+    pub fn check_lost(&self) -> Result<()> {
+        match self.lost.lock().ok().and_then(|l| l.clone()) {
+            Some(m) => Err(Error::DeviceLost(m)),
+            None => Ok(()),
+        }
+    }
+
+    /// Account for `bytes` queued by `write_buffer`; flush the queue past [`FLUSH_BYTES`].
+    pub(crate) fn note_upload(&self, bytes: u64) -> Result<()> {
+        if self.staged.fetch_add(bytes, Ordering::Relaxed) + bytes >= FLUSH_BYTES {
+            self.staged.store(0, Ordering::Relaxed);
+            let idx = self.queue.submit(std::iter::empty());
+            self.wait(Some(idx))?;
+        }
+        Ok(())
+    }
+
+    /// Number of GPU buffers this context has created (for leak checks).
+    pub fn buffers_created(&self) -> u64 {
+        self.buffers_created.load(Ordering::Relaxed)
+    }
+
+    pub fn bytes_allocated(&self) -> u64 {
+        self.bytes_allocated.load(Ordering::Relaxed)
+    }
+
+    /// Every buffer goes through here: counted, size-checked, allocation errors captured.
+    pub fn create_buffer(&self, label: &str, size: u64, usage: wgpu::BufferUsages) -> Result<wgpu::Buffer> {
+        let size = size.max(4).next_multiple_of(4);
+        if size > self.limits.max_buffer_size {
+            return Err(Error::OutOfMemory(format!(
+                "buffer `{label}` needs {size} bytes, the adapter allows {} per buffer",
+                self.limits.max_buffer_size
+            )));
+        }
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let buffer = self.device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage, mapped_at_creation: false });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::OutOfMemory(format!("buffer `{label}` ({size} bytes): {e}")));
+        }
+        self.buffers_created.fetch_add(1, Ordering::Relaxed);
+        self.bytes_allocated.fetch_add(size, Ordering::Relaxed);
+        Ok(buffer)
+    }
+
+    /// A compute pipeline for `source` (a WGSL file's text) with override constants, built once and
+    /// cached by (name, constants).
+    pub fn pipeline(&self, name: &str, source: &str, constants: &[(&str, f64)]) -> Result<wgpu::ComputePipeline> {
+        let mut key = name.to_string();
+        for (k, v) in constants {
+            key.push_str(&format!(";{k}={v}"));
+        }
+        if let Some(p) = self.pipelines.lock().map_err(|_| Error::Gpu("pipeline cache poisoned".into()))?.get(&key) {
+            return Ok(p.clone());
+        }
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let module = self
+            .device
+            .create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(name), source: wgpu::ShaderSource::Wgsl(source.into()) });
+        let pipeline = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(&key),
+            layout: None,
+            module: &module,
+            entry_point: Some("main"),
+            compilation_options: wgpu::PipelineCompilationOptions { constants, zero_initialize_workgroup_memory: false },
+            cache: None,
+        });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::Gpu(format!("kernel `{key}` failed to compile: {e}")));
+        }
+        self.pipelines.lock().map_err(|_| Error::Gpu("pipeline cache poisoned".into()))?.insert(key, pipeline.clone());
+        Ok(pipeline)
+    }
+
+    /// Number of distinct pipelines built so far.
+    pub fn pipeline_count(&self) -> usize {
+        self.pipelines.lock().map(|p| p.len()).unwrap_or(0)
+    }
+
+    /// Block until all submitted work is done.
+    pub fn wait(&self, submission: Option<wgpu::SubmissionIndex>) -> Result<()> {
+        let polled = self.device.poll(wgpu::PollType::Wait { submission_index: submission, timeout: None });
+        // A lost device also fails the poll: report it as lost, which the caller can act on.
+        self.check_lost()?;
+        polled.map(|_| ()).map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))
+    }
+}

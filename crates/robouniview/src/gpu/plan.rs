@@ -1,0 +1,279 @@
+//! A forward pass, recorded once at model load and replayed every step.
+//!
+//! Every dispatch's small parameters live in one uniform buffer at aligned offsets, bind groups
+//! are built once, and a run records all dispatches into one command encoder and submits once.
+//! Dispatches are grouped into named stages (one compute pass each), which get GPU timestamps
+//! when the adapter offers them.
+
+use super::kernels::Kernel;
+use super::GpuContext;
+use crate::error::{Error, Result};
+
+struct Pending {
+    pipeline: wgpu::ComputePipeline,
+    buffers: Vec<wgpu::Buffer>,
+    uniform_offset: u64,
+    uniform_size: u64,
+    groups: [u32; 3],
+}
+
+struct Dispatch {
+    pipeline: wgpu::ComputePipeline,
+    bind_group: wgpu::BindGroup,
+    groups: [u32; 3],
+}
+
+#[derive(Debug, Clone)]
+pub struct Stage {
+    pub name: String,
+    start: usize,
+    end: usize,
+}
+
+pub struct PlanBuilder<'a> {
+    ctx: &'a GpuContext,
+    uniforms: Vec<u8>,
+    pending: Vec<Pending>,
+    stages: Vec<Stage>,
+    /// Profile mode: every dispatch becomes a stage of its own, named `stage/kernel`.
+    profile: bool,
+    /// Record GPU timestamps per stage (when the adapter has them).
+    timestamps: bool,
+    current: String,
+}
+
+/// Split a 1-D workgroup count over x and y so no dimension exceeds the adapter limit. Kernels
+/// that use this compute their linear workgroup id as `wg.y * num_workgroups.x + wg.x` and return
+/// when it is past the end.
+pub fn groups_1d(ctx: &GpuContext, n: u32) -> [u32; 3] {
+    let max = ctx.limits.max_compute_workgroups_per_dimension.max(1);
+    if n <= max {
+        [n.max(1), 1, 1]
+    } else {
+        [max, n.div_ceil(max), 1]
+    }
+}
+
+impl<'a> PlanBuilder<'a> {
+    pub fn new(ctx: &'a GpuContext) -> Self {
+        Self {
+            ctx,
+            uniforms: Vec::new(),
+            pending: Vec::new(),
+            stages: Vec::new(),
+            profile: false,
+            timestamps: true,
+            current: "main".into(),
+        }
+    }
+
+    /// A builder whose every dispatch is timed as a stage of its own (see `bench --profile`).
+    pub fn profiling(ctx: &'a GpuContext) -> Self {
+        Self { profile: true, ..Self::new(ctx) }
+    }
+
+    /// No timestamp queries: for plans replayed every step by the runtime.
+    pub fn without_timestamps(mut self) -> Self {
+        self.timestamps = false;
+        self
+    }
+
+    pub fn ctx(&self) -> &'a GpuContext {
+        self.ctx
+    }
+
+    /// Start a named stage; following dispatches belong to it.
+    pub fn stage(&mut self, name: &str) {
+        self.current = name.to_string();
+        self.push_stage(name);
+    }
+
+    fn push_stage(&mut self, name: &str) {
+        let at = self.pending.len();
+        if let Some(last) = self.stages.last_mut() {
+            last.end = at;
+        }
+        self.stages.push(Stage { name: name.to_string(), start: at, end: at });
+    }
+
+    /// Add one dispatch: binding 0 is `params` (a uniform), bindings 1.. are `buffers` in order.
+    pub fn dispatch<P: bytemuck::Pod>(&mut self, kernel: &Kernel, params: &P, buffers: &[&wgpu::Buffer], groups: [u32; 3]) {
+        if self.profile {
+            let name = format!("{}/{}", self.current, kernel.name);
+            self.push_stage(&name);
+        } else if self.stages.is_empty() {
+            self.stage("main");
+        }
+        let pipeline = &kernel.pipeline;
+        let align = self.ctx.limits.min_uniform_buffer_offset_alignment.max(16) as usize;
+        let offset = self.uniforms.len().next_multiple_of(align);
+        self.uniforms.resize(offset, 0);
+        let bytes = bytemuck::bytes_of(params);
+        self.uniforms.extend_from_slice(bytes);
+        let size = bytes.len().next_multiple_of(16);
+        self.uniforms.resize(offset + size, 0);
+        self.pending.push(Pending {
+            pipeline: pipeline.clone(),
+            buffers: buffers.iter().map(|b| (*b).clone()).collect(),
+            uniform_offset: offset as u64,
+            uniform_size: size as u64,
+            groups,
+        });
+    }
+
+    pub fn finish(mut self) -> Result<Plan> {
+        let n = self.pending.len();
+        if let Some(last) = self.stages.last_mut() {
+            last.end = n;
+        }
+        let ctx = self.ctx;
+        let uniform = ctx.create_buffer(
+            "plan uniforms",
+            self.uniforms.len().max(16) as u64,
+            wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+        )?;
+        if !self.uniforms.is_empty() {
+            ctx.queue.write_buffer(&uniform, 0, &self.uniforms);
+        }
+        let scope = ctx.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let mut dispatches = Vec::with_capacity(n);
+        for p in self.pending {
+            let layout = p.pipeline.get_bind_group_layout(0);
+            let mut entries = vec![wgpu::BindGroupEntry {
+                binding: 0,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: &uniform,
+                    offset: p.uniform_offset,
+                    size: wgpu::BufferSize::new(p.uniform_size),
+                }),
+            }];
+            for (i, b) in p.buffers.iter().enumerate() {
+                entries.push(wgpu::BindGroupEntry { binding: i as u32 + 1, resource: b.as_entire_binding() });
+            }
+            let bind_group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor { label: None, layout: &layout, entries: &entries });
+            dispatches.push(Dispatch { pipeline: p.pipeline, bind_group, groups: p.groups });
+        }
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::Gpu(format!("building the dispatch plan: {e}")));
+        }
+        let timestamps = if self.timestamps && ctx.has_timestamps() && !self.stages.is_empty() {
+            Some(Timestamps::new(ctx, self.stages.len())?)
+        } else {
+            None
+        };
+        Ok(Plan { dispatches, stages: self.stages, _uniform: uniform, timestamps })
+    }
+}
+
+struct Timestamps {
+    query_set: wgpu::QuerySet,
+    resolve: wgpu::Buffer,
+    readback: wgpu::Buffer,
+    count: u32,
+}
+
+impl Timestamps {
+    fn new(ctx: &GpuContext, stages: usize) -> Result<Self> {
+        let count = (stages * 2) as u32;
+        let query_set = ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
+            label: Some("stage timestamps"),
+            ty: wgpu::QueryType::Timestamp,
+            count,
+        });
+        let bytes = count as u64 * 8;
+        let resolve = ctx.create_buffer("timestamp resolve", bytes, wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC)?;
+        let readback = ctx.create_buffer("timestamp readback", bytes, wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST)?;
+        Ok(Self { query_set, resolve, readback, count })
+    }
+}
+
+/// A recorded forward pass.
+pub struct Plan {
+    dispatches: Vec<Dispatch>,
+    stages: Vec<Stage>,
+    _uniform: wgpu::Buffer,
+    timestamps: Option<Timestamps>,
+}
+
+impl Plan {
+    pub fn stage_names(&self) -> Vec<&str> {
+        self.stages.iter().map(|s| s.name.as_str()).collect()
+    }
+
+    pub fn dispatch_count(&self) -> usize {
+        self.dispatches.len()
+    }
+
+    /// Record stages `range` (all: `0..n`) into `enc`, one compute pass per stage.
+    pub fn encode_stages(&self, enc: &mut wgpu::CommandEncoder, range: std::ops::Range<usize>) {
+        for si in range.clone() {
+            let Some(stage) = self.stages.get(si) else { break };
+            let timestamp_writes = self.timestamps.as_ref().map(|t| wgpu::ComputePassTimestampWrites {
+                query_set: &t.query_set,
+                beginning_of_pass_write_index: Some(si as u32 * 2),
+                end_of_pass_write_index: Some(si as u32 * 2 + 1),
+            });
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(&stage.name), timestamp_writes });
+            for d in &self.dispatches[stage.start..stage.end] {
+                pass.set_pipeline(&d.pipeline);
+                pass.set_bind_group(0, &d.bind_group, &[]);
+                pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
+            }
+        }
+        if let Some(t) = &self.timestamps {
+            // Resolve the whole set (offsets must be 256-aligned); stages not run read 0.
+            enc.resolve_query_set(&t.query_set, 0..t.count, &t.resolve, 0);
+            enc.copy_buffer_to_buffer(&t.resolve, 0, &t.readback, 0, Some(t.count as u64 * 8));
+        }
+    }
+
+    pub fn encode(&self, enc: &mut wgpu::CommandEncoder) {
+        self.encode_stages(enc, 0..self.stages.len());
+    }
+
+    /// Record, submit once, wait.
+    /// Validation errors (an engine bug) become an Err instead of a panic or a log line.
+    pub fn run(&self, ctx: &GpuContext) -> Result<()> {
+        self.run_stages(ctx, 0..self.stages.len())
+    }
+
+    /// Record, submit and wait for stages `range` only (per-stage wall-clock timing).
+    pub fn run_stages(&self, ctx: &GpuContext, range: std::ops::Range<usize>) -> Result<()> {
+        ctx.check_lost()?;
+        let scope = ctx.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        self.encode_stages(&mut enc, range);
+        let idx = ctx.queue.submit([enc.finish()]);
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::Gpu(format!("running the plan: {e}")));
+        }
+        ctx.wait(Some(idx))
+    }
+
+    /// GPU milliseconds per stage of the last completed run, when the adapter has timestamps.
+    pub fn stage_gpu_ms(&self, ctx: &GpuContext) -> Result<Option<Vec<(String, f64)>>> {
+        let Some(t) = &self.timestamps else { return Ok(None) };
+        let slice = t.readback.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        ctx.wait(None)?;
+        match rx.recv() {
+            Ok(Ok(())) => {}
+            _ => return Err(Error::Gpu("mapping timestamps failed".into())),
+        }
+        let period = ctx.queue.get_timestamp_period() as f64;
+        let mut out = Vec::new();
+        {
+            let view = slice.get_mapped_range().map_err(|e| Error::Gpu(format!("timestamps: {e}")))?;
+            let ticks: &[u64] = bytemuck::cast_slice(&view);
+            for (i, s) in self.stages.iter().enumerate() {
+                let (a, b) = (ticks[2 * i], ticks[2 * i + 1]);
+                out.push((s.name.clone(), b.saturating_sub(a) as f64 * period / 1e6));
+            }
+        }
+        t.readback.unmap();
+        Ok(Some(out))
+    }
+}

@@ -1,0 +1,233 @@
+//! Multi-head softmax attention without a materialised score matrix.
+
+use crate::error::{Error, Result};
+use crate::gpu::{groups_1d, kernels, AdapterKind, GpuTensor, PlanBuilder};
+
+/// Which attention kernel: chosen by adapter kind unless forced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AttentionVariant {
+    /// One query per lane, keys loaded by every lane (`attention.wgsl`): any head_dim <= 128
+    /// that is a multiple of 4, any vec4-aligned layout.
+    Gpu,
+    /// Register tiles of queries per lane, each key/value row loaded once per workgroup and
+    /// handed to the lanes with subgroup broadcasts (`attention_cpu.wgsl`): for CPU adapters.
+    /// Takes head_dim 64 and 128 with 8-float aligned layouts; anything else runs `Gpu`.
+    Cpu,
+}
+
+impl AttentionVariant {
+    pub fn for_kind(kind: AdapterKind) -> Self {
+        match kind {
+            AdapterKind::Cpu => Self::Cpu,
+            AdapterKind::Gpu => Self::Gpu,
+        }
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    batch: u32,
+    heads: u32,
+    seq_q: u32,
+    seq_k: u32,
+    head_dim4: u32,
+    q_stride4: u32,
+    k_stride4: u32,
+    o_stride4: u32,
+    q_offset4: u32,
+    k_offset4: u32,
+    v_offset4: u32,
+    causal: u32,
+    scale: f32,
+    alibi_max: f32,
+    flags: u32,
+    v_stride4: u32,
+}
+
+/// Where q, k, v and o live. All offsets and strides are in f32 elements and must be multiples
+/// of 4 (the kernel loads vec4). Query row (b, i) starts at `q_offset + (b*seq_q + i)*q_stride`
+/// and head h at `+ h*head_dim`; keys and values likewise with their offsets and strides.
+#[derive(Clone, Debug)]
+pub struct AttentionShape {
+    pub batch: usize,
+    pub heads: usize,
+    pub head_dim: usize,
+    pub seq_q: usize,
+    pub seq_k: usize,
+    pub q_offset: usize,
+    pub q_stride: usize,
+    pub k_offset: usize,
+    pub v_offset: usize,
+    /// Row strides of keys and values.
+    pub k_stride: usize,
+    pub v_stride: usize,
+    pub o_stride: usize,
+    pub scale: f32,
+    pub causal: bool,
+    /// ALiBi bias maximum (MPT: 8); 0 disables it.
+    pub alibi_max: f32,
+}
+
+impl AttentionShape {
+    /// Self-attention over a fused QKV buffer `[batch*seq, 3*width]` (q | k | v), output `[batch*seq, width]`.
+    pub fn fused_qkv(batch: usize, seq: usize, heads: usize, head_dim: usize) -> Self {
+        let width = heads * head_dim;
+        Self {
+            batch,
+            heads,
+            head_dim,
+            seq_q: seq,
+            seq_k: seq,
+            q_offset: 0,
+            q_stride: 3 * width,
+            k_offset: width,
+            v_offset: 2 * width,
+            k_stride: 3 * width,
+            v_stride: 3 * width,
+            o_stride: width,
+            scale: 1.0 / (head_dim as f32).sqrt(),
+            causal: false,
+            alibi_max: 0.0,
+        }
+    }
+}
+
+/// Record `o = attention(q, k, v)` with k and v in one buffer (`kv`).
+pub fn attention(
+    plan: &mut PlanBuilder,
+    s: &AttentionShape,
+    q: &GpuTensor,
+    kv: &GpuTensor,
+    key_mask: Option<&GpuTensor>,
+    o: &GpuTensor,
+) -> Result<()> {
+    attention_kv(plan, s, q, kv, kv, key_mask, o)
+}
+
+/// Record `o = attention(q, k, v)`; `key_mask` (`[batch, seq_k]`, 0 = hidden) is optional.
+pub fn attention_kv(
+    plan: &mut PlanBuilder,
+    s: &AttentionShape,
+    q: &GpuTensor,
+    k: &GpuTensor,
+    v: &GpuTensor,
+    key_mask: Option<&GpuTensor>,
+    o: &GpuTensor,
+) -> Result<()> {
+    let variant = AttentionVariant::for_kind(plan.ctx().kind);
+    attention_with(plan, variant, s, q, k, v, key_mask, o)
+}
+
+/// [`attention_kv`] with the kernel family forced (tests and benchmarks).
+#[allow(clippy::too_many_arguments)]
+pub fn attention_with(
+    plan: &mut PlanBuilder,
+    variant: AttentionVariant,
+    s: &AttentionShape,
+    q: &GpuTensor,
+    k: &GpuTensor,
+    v: &GpuTensor,
+    key_mask: Option<&GpuTensor>,
+    o: &GpuTensor,
+) -> Result<()> {
+    let fours = [s.head_dim, s.q_offset, s.q_stride, s.k_offset, s.v_offset, s.k_stride, s.v_stride, s.o_stride];
+    if fours.iter().any(|v| v % 4 != 0) || s.head_dim == 0 || s.head_dim > 128 {
+        return Err(Error::shape("attention", format!("layout not vec4-aligned or head_dim > 128: {s:?}")));
+    }
+    let width = s.heads * s.head_dim;
+    let last = |off: usize, stride: usize, rows: usize| off + rows.saturating_sub(1) * stride + width;
+    if last(s.q_offset, s.q_stride, s.batch * s.seq_q) > q.numel()
+        || last(s.k_offset, s.k_stride, s.batch * s.seq_k) > k.numel()
+        || last(s.v_offset, s.v_stride, s.batch * s.seq_k) > v.numel()
+        || last(0, s.o_stride, s.batch * s.seq_q) > o.numel()
+    {
+        return Err(Error::shape("attention", format!("layout exceeds its buffers: {s:?}")));
+    }
+    if let Some(m) = key_mask {
+        if m.numel() != s.batch * s.seq_k {
+            return Err(Error::shape("attention", format!("key mask has {} values, expected {}", m.numel(), s.batch * s.seq_k)));
+        }
+    }
+    let ctx = plan.ctx();
+    let params = Params {
+        batch: s.batch as u32,
+        heads: s.heads as u32,
+        seq_q: s.seq_q as u32,
+        seq_k: s.seq_k as u32,
+        head_dim4: (s.head_dim / 4) as u32,
+        q_stride4: (s.q_stride / 4) as u32,
+        k_stride4: (s.k_stride / 4) as u32,
+        o_stride4: (s.o_stride / 4) as u32,
+        q_offset4: (s.q_offset / 4) as u32,
+        k_offset4: (s.k_offset / 4) as u32,
+        v_offset4: (s.v_offset / 4) as u32,
+        causal: s.causal as u32,
+        scale: s.scale,
+        alibi_max: s.alibi_max,
+        flags: key_mask.is_some() as u32,
+        v_stride4: (s.v_stride / 4) as u32,
+    };
+    let mask = key_mask.map(|m| &m.buffer).unwrap_or(ctx.dummy());
+    let buffers = [&q.buffer, &k.buffer, &v.buffer, mask, &o.buffer];
+    if s.batch * s.heads * s.seq_q == 0 {
+        return Ok(());
+    }
+    if variant == AttentionVariant::Cpu && cpu_kernel_fits(ctx, s) {
+        // Query tiles of 8 * QPL rows per workgroup (workgroup x) for each (batch, head)
+        // (workgroup y): full tiles of CPU_QPL, then one tile just large enough for the rest
+        // (257 queries: 4 x 64 + 8).
+        let qpl_max = if s.head_dim == 128 { CPU_QPL_128 } else { CPU_QPL_64 };
+        let tile = 8 * qpl_max;
+        let bulk = s.seq_q / tile * tile;
+        let rest = s.seq_q - bulk;
+        for (first, count, qpl) in [(0, bulk, qpl_max), (bulk, rest, rest.div_ceil(8))] {
+            if count == 0 {
+                continue;
+            }
+            let consts = [
+                ("QPL", qpl as f64),
+                ("HD128", if s.head_dim == 128 { 1.0 } else { 0.0 }),
+                ("MASKED", if key_mask.is_some() { 1.0 } else { 0.0 }),
+            ];
+            let pipeline = ctx.kernel(&kernels::ATTENTION_CPU, &consts)?;
+            let p = CpuParams { base: params, q_first: first as u32, pad: [0; 3] };
+            let groups = [count.div_ceil(8 * qpl) as u32, (s.batch * s.heads) as u32, 1];
+            plan.dispatch(&pipeline, &p, &buffers, groups);
+        }
+        return Ok(());
+    }
+    let pipeline = ctx.kernel(&kernels::ATTENTION, &[])?;
+    let n = (s.batch * s.heads * s.seq_q).div_ceil(64) as u32;
+    plan.dispatch(&pipeline, &params, &buffers, groups_1d(ctx, n));
+    Ok(())
+}
+
+/// `attention_cpu.wgsl`'s parameters: the generic ones and the first query of the dispatch.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct CpuParams {
+    base: Params,
+    q_first: u32,
+    pad: [u32; 3],
+}
+
+/// Queries per lane of the CPU kernel's full tiles (a workgroup owns 8 times as many).
+const CPU_QPL_64: usize = 8;
+const CPU_QPL_128: usize = 4;
+
+/// Whether `attention_cpu.wgsl` can run this attention: it reads rows as vec4<u64> (8 floats),
+/// so every offset and stride must be a multiple of 8 floats and a head exactly 64 or 128
+/// floats; it hands rows between the 8 lanes of a workgroup with subgroup broadcasts, so the
+/// adapter needs subgroups of at least 8 and 64-bit integers; (batch, head) pairs index
+/// workgroups in y.
+fn cpu_kernel_fits(ctx: &crate::gpu::GpuContext, s: &AttentionShape) -> bool {
+    let features = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_INT64;
+    let eights = [s.q_offset, s.q_stride, s.k_offset, s.k_stride, s.v_offset, s.v_stride, s.o_stride];
+    ctx.features.contains(features)
+        && ctx.info.subgroup_min_size >= 8
+        && (s.head_dim == 64 || s.head_dim == 128)
+        && eights.iter().all(|v| v % 8 == 0)
+        && s.seq_k > 0
+        && s.batch * s.heads <= ctx.limits.max_compute_workgroups_per_dimension as usize
+}

@@ -1,0 +1,126 @@
+//! cosFormer bidirectional linear attention (SPEC §4), after the q/k (ReLU) and v projections.
+//!
+//! Both of its products are matmuls, so they run on the tuned matmul kernels: per head,
+//! kv = k~^T [v | 1] (the 1-column gives sum_j k~_j) and num = q~ kv, then a division by the
+//! clamped denominator. The re-weighted features come from `cosformer_feats.wgsl`.
+
+use super::matmul::{matmul, Activation, Linear, MatView, WeightStorage};
+use crate::error::{Error, Result};
+use crate::gpu::{groups_1d, kernels, GpuContext, GpuTensor, PlanBuilder};
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct FeatParams {
+    seq: u32,
+    heads: u32,
+    head_dim: u32,
+    mode: u32,
+    pad: u32,
+    head: u32,
+    _p: [u32; 2],
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct NormParams {
+    seq: u32,
+    heads: u32,
+    head_dim: u32,
+    pad: u32,
+}
+
+/// The re-weighting table `[sin(pi (i+1) / 2m) for i < m, then cos(...)]`, m = seq, computed in
+/// f32 in the reference's order ((i+1) * pi/2 / m).
+pub fn trig_table(ctx: &GpuContext, seq: usize) -> Result<GpuTensor> {
+    let ang: Vec<f32> = (0..seq).map(|i| (i + 1) as f32 * std::f32::consts::FRAC_PI_2 / seq as f32).collect();
+    let mut t: Vec<f32> = ang.iter().map(|a| a.sin()).collect();
+    t.extend(ang.iter().map(|a| a.cos()));
+    ctx.upload("cosformer.trig", &[2, seq], &t)
+}
+
+/// Buffers for one cosFormer of `seq` positions and `heads` heads of `head_dim`.
+pub struct Cosformer {
+    seq: usize,
+    heads: usize,
+    hd: usize,
+    /// Columns of the per-head products: hd values + the sum column, rounded up to 8 (the
+    /// tuned CPU matmul takes N % 8 == 0).
+    pad: usize,
+    trig: GpuTensor,
+    qf: GpuTensor,
+    kt: GpuTensor,
+    /// Per head: [v_h | 1 | 0...] `[seq, pad]` and kv_h `[2hd, pad]`, as matmul weights.
+    vaug: Vec<Linear>,
+    kv: Vec<Linear>,
+    num: GpuTensor,
+}
+
+impl Cosformer {
+    pub fn new(ctx: &GpuContext, seq: usize, heads: usize, head_dim: usize) -> Result<Self> {
+        if seq == 0 || heads == 0 || head_dim == 0 {
+            return Err(Error::shape("cosformer", format!("seq {seq}, heads {heads}, head_dim {head_dim}")));
+        }
+        let pad = (head_dim + 1).next_multiple_of(8);
+        let f = 2 * head_dim;
+        let mut vaug = Vec::new();
+        let mut kv = Vec::new();
+        for h in 0..heads {
+            vaug.push(Linear { w_t: ctx.tensor(&format!("cosformer.vaug.{h}"), &[seq, pad])?, bias: None, storage: WeightStorage::F32 });
+            kv.push(Linear { w_t: ctx.tensor(&format!("cosformer.kv.{h}"), &[f, pad])?, bias: None, storage: WeightStorage::F32 });
+        }
+        Ok(Self {
+            seq,
+            heads,
+            hd: head_dim,
+            pad,
+            trig: trig_table(ctx, seq)?,
+            qf: ctx.tensor("cosformer.qf", &[seq, heads * f])?,
+            kt: ctx.tensor("cosformer.kt", &[heads * f, seq])?,
+            vaug,
+            kv,
+            num: ctx.tensor("cosformer.num", &[heads, seq, pad])?,
+        })
+    }
+
+    /// `o = cosformer(q, k, v)`: all `[seq, heads*hd]`, q and k after their ReLU.
+    pub fn record(&self, plan: &mut PlanBuilder, q: &GpuTensor, k: &GpuTensor, v: &GpuTensor, o: &GpuTensor) -> Result<()> {
+        let (seq, heads, hd, pad) = (self.seq, self.heads, self.hd, self.pad);
+        let width = heads * hd;
+        for (name, t) in [("q", q), ("k", k), ("v", v), ("o", o)] {
+            if t.numel() != seq * width {
+                return Err(Error::shape("cosformer", format!("{name} {:?}, expected [{seq}, {width}]", t.shape)));
+            }
+        }
+        let ctx = plan.ctx();
+        let feats = ctx.kernel(&kernels::COSFORMER_FEATS, &[])?;
+        let f = 2 * hd;
+        let fp = |mode: u32, head: usize| FeatParams {
+            seq: seq as u32,
+            heads: heads as u32,
+            head_dim: hd as u32,
+            mode,
+            pad: pad as u32,
+            head: head as u32,
+            _p: [0; 2],
+        };
+        let n = |count: usize| groups_1d(ctx, count.div_ceil(64) as u32);
+        plan.dispatch(&feats, &fp(0, 0), &[&q.buffer, &self.trig.buffer, &self.qf.buffer], n(seq * heads * f));
+        plan.dispatch(&feats, &fp(1, 0), &[&k.buffer, &self.trig.buffer, &self.kt.buffer], n(heads * f * seq));
+        for h in 0..heads {
+            plan.dispatch(&feats, &fp(2, h), &[&v.buffer, &self.trig.buffer, &self.vaug[h].w_t.buffer], n(seq * pad));
+        }
+        for h in 0..heads {
+            // kv_h [2hd, pad] = kt_h [2hd, seq] x vaug_h [seq, pad]
+            let kt_h = MatView { t: &self.kt, offset: h * f * seq, ld: seq };
+            matmul(plan, kt_h, f, &self.vaug[h], self.kv[h].w_t.mat(), Activation::None, false)?;
+            // num_h [seq, pad] = qf_h [seq, 2hd] x kv_h [2hd, pad]
+            let qf_h = MatView { t: &self.qf, offset: h * f, ld: heads * f };
+            let num_h = MatView { t: &self.num, offset: h * seq * pad, ld: pad };
+            matmul(plan, qf_h, seq, &self.kv[h], num_h, Activation::None, false)?;
+        }
+        let norm = ctx.kernel(&kernels::COSFORMER_NORM, &[])?;
+        let np = NormParams { seq: seq as u32, heads: heads as u32, head_dim: hd as u32, pad: pad as u32 };
+        plan.dispatch(&norm, &np, &[&self.num.buffer, &o.buffer], n(seq * width));
+        Ok(())
+    }
+}

@@ -1,0 +1,333 @@
+//! Weight sources: a memory-mapped safetensors file read by the authors' tensor names, or a
+//! seeded synthetic initializer that builds paper-size weights without a file (benchmarks).
+//!
+//! Models first declare every tensor they need ([`TensorSpec`]); [`WeightSource::validate`]
+//! checks them all (present, shape, dtype, finite) and reports every problem at once, before
+//! anything is uploaded.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use safetensors::tensor::{Dtype, Metadata};
+
+use crate::error::{Error, Result};
+use crate::model::config::ModelConfig;
+
+/// A tensor a model needs, and how its synthetic values should look.
+#[derive(Debug, Clone)]
+pub struct TensorSpec {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub init: Init,
+}
+
+/// Synthetic initialisation kinds (values of a realistic scale, so activations stay finite).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Init {
+    /// Uniform with the variance of N(0, 1/fan_in): weights of a Linear/conv.
+    FanIn(usize),
+    /// 1 + small noise: LayerNorm gains.
+    One,
+    /// Small noise: biases.
+    Small,
+    /// Uniform of the given standard deviation: embeddings.
+    Std(f32),
+}
+
+impl TensorSpec {
+    pub fn new(name: impl Into<String>, shape: &[usize], init: Init) -> Self {
+        Self { name: name.into(), shape: shape.to_vec(), init }
+    }
+
+    /// `{prefix}.weight` of an nn.Linear without bias, `[n, k]`.
+    pub fn weight(prefix: &str, n: usize, k: usize) -> Self {
+        Self::new(format!("{prefix}.weight"), &[n, k], Init::FanIn(k))
+    }
+
+    /// `{prefix}.weight` `[n, k]` and `{prefix}.bias` `[n]` of an nn.Linear.
+    pub fn linear(prefix: &str, n: usize, k: usize) -> [Self; 2] {
+        [Self::weight(prefix, n, k), Self::new(format!("{prefix}.bias"), &[n], Init::Small)]
+    }
+
+    /// `{prefix}.weight` and `{prefix}.bias` of an nn.LayerNorm over `d`.
+    pub fn layernorm(prefix: &str, d: usize) -> [Self; 2] {
+        [Self::new(format!("{prefix}.weight"), &[d], Init::One), Self::new(format!("{prefix}.bias"), &[d], Init::Small)]
+    }
+}
+
+pub trait WeightSource {
+    /// A human-readable description (file path or "synthetic seed N").
+    fn describe(&self) -> String;
+    /// The tensor as f32 in its stored (PyTorch) layout; `spec.shape` must match.
+    fn load(&self, spec: &TensorSpec) -> Result<Vec<f32>>;
+    /// Check every spec at once, before any upload.
+    fn validate(&self, specs: &[TensorSpec]) -> Result<()>;
+    /// The tensor has been uploaded: its host copy may be dropped (memory-mapped pages).
+    fn release(&self, _spec: &TensorSpec) {}
+    /// Tensor names the source holds that no spec asked for (a file: candidates for a warning).
+    fn extra(&self, _specs: &[TensorSpec]) -> Vec<String> {
+        Vec::new()
+    }
+    /// Total bytes of the specs' tensors as stored (for progress reports).
+    fn bytes(&self, specs: &[TensorSpec]) -> u64 {
+        specs.iter().map(|s| s.shape.iter().product::<usize>() as u64 * 4).sum()
+    }
+}
+
+/// A memory-mapped `.safetensors` file.
+pub struct SafetensorsFile {
+    path: String,
+    mmap: memmap2::Mmap,
+    data_start: usize,
+    meta: Metadata,
+}
+
+fn dtype_name(d: Dtype) -> String {
+    format!("{d:?}")
+}
+
+impl SafetensorsFile {
+    pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        let p = path.as_ref();
+        let path = p.display().to_string();
+        let file = std::fs::File::open(p).map_err(|source| Error::Io { path: path.clone(), source })?;
+        // SAFETY: the file is mapped read-only; a file truncated by another process while mapped
+        // is outside what any reader can defend against.
+        let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(|source| Error::Io { path: path.clone(), source })?;
+        let (n, meta) = safetensors::SafeTensors::read_metadata(&mmap)
+            .map_err(|e| Error::Format { path: path.clone(), message: format!("not a valid safetensors file: {e}") })?;
+        Ok(Self { path, mmap, data_start: 8 + n, meta })
+    }
+
+    pub fn path(&self) -> &str {
+        &self.path
+    }
+
+    pub fn metadata(&self) -> HashMap<String, String> {
+        self.meta.metadata().clone().unwrap_or_default()
+    }
+
+    /// The model configuration from the metadata key `robouniview.config`.
+    pub fn config(&self) -> Result<ModelConfig> {
+        let md = self.metadata();
+        let json = md.get("robouniview.config").ok_or_else(|| Error::Format {
+            path: self.path.clone(),
+            message: "metadata has no `robouniview.config` (see docs/weights.md)".into(),
+        })?;
+        ModelConfig::from_json(json).map_err(|e| Error::Format { path: self.path.clone(), message: e.to_string() })
+    }
+
+    pub fn names(&self) -> Vec<String> {
+        let mut v: Vec<String> = self.meta.tensors().into_keys().collect();
+        v.sort();
+        v
+    }
+
+    pub fn contains(&self, name: &str) -> bool {
+        self.meta.info(name).is_some()
+    }
+
+    /// Raw bytes, dtype and shape of a tensor.
+    pub fn raw(&self, name: &str) -> Result<(Dtype, Vec<usize>, &[u8])> {
+        let info = self.meta.info(name).ok_or_else(|| Error::MissingTensor { name: name.to_string() })?;
+        let (a, b) = info.data_offsets;
+        let bytes = self
+            .mmap
+            .get(self.data_start + a..self.data_start + b)
+            .ok_or_else(|| Error::Format { path: self.path.clone(), message: format!("tensor `{name}` lies outside the file") })?;
+        Ok((info.dtype, info.shape.clone(), bytes))
+    }
+
+    /// A tensor as f32 (f16 and bf16 are widened), any shape.
+    pub fn f32_any(&self, name: &str) -> Result<(Vec<usize>, Vec<f32>)> {
+        let (dtype, shape, bytes) = self.raw(name)?;
+        let v = match dtype {
+            Dtype::F32 => bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+            Dtype::F16 => bytes.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
+            Dtype::BF16 => bytes.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
+            other => return Err(Error::TensorDtype { name: name.into(), expected: "F32, F16 or BF16".into(), found: dtype_name(other) }),
+        };
+        Ok((shape, v))
+    }
+
+    /// An f64 tensor (calibrations and reference points in fixtures).
+    pub fn f64_any(&self, name: &str) -> Result<(Vec<usize>, Vec<f64>)> {
+        let (dtype, shape, bytes) = self.raw(name)?;
+        if dtype != Dtype::F64 {
+            return Err(Error::TensorDtype { name: name.into(), expected: "F64".into(), found: dtype_name(dtype) });
+        }
+        Ok((shape, bytes.chunks_exact(8).map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]])).collect()))
+    }
+
+    /// An f64 `[R, C]` tensor as a row-major matrix (calibrations).
+    pub fn f64_matrix<const R: usize, const C: usize>(&self, name: &str) -> Result<[[f64; C]; R]> {
+        let (shape, v) = self.f64_any(name)?;
+        if shape != [R, C] {
+            return Err(Error::TensorShape { name: name.into(), expected: vec![R, C], found: shape });
+        }
+        let mut m = [[0f64; C]; R];
+        for (r, row) in m.iter_mut().enumerate() {
+            row.copy_from_slice(&v[r * C..(r + 1) * C]);
+        }
+        Ok(m)
+    }
+
+    /// A u8 `[H, W, 3]` RGB image: (width, height, bytes).
+    pub fn rgb(&self, name: &str) -> Result<(usize, usize, &[u8])> {
+        let (shape, data) = self.u8_any(name)?;
+        if shape.len() != 3 || shape[2] != 3 {
+            return Err(Error::TensorShape { name: name.into(), expected: vec![0, 0, 3], found: shape });
+        }
+        Ok((shape[1], shape[0], data))
+    }
+
+    /// A u8 tensor (images in fixtures).
+    pub fn u8_any(&self, name: &str) -> Result<(Vec<usize>, &[u8])> {
+        let (dtype, shape, bytes) = self.raw(name)?;
+        if dtype != Dtype::U8 {
+            return Err(Error::TensorDtype { name: name.into(), expected: "U8".into(), found: dtype_name(dtype) });
+        }
+        Ok((shape, bytes))
+    }
+
+    fn check_one(&self, spec: &TensorSpec) -> Result<()> {
+        let (dtype, shape, _) = self.raw(&spec.name)?;
+        if !matches!(dtype, Dtype::F32 | Dtype::F16 | Dtype::BF16) {
+            return Err(Error::TensorDtype { name: spec.name.clone(), expected: "F32, F16 or BF16".into(), found: dtype_name(dtype) });
+        }
+        if shape != spec.shape {
+            return Err(Error::TensorShape { name: spec.name.clone(), expected: spec.shape.clone(), found: shape });
+        }
+        let (_, v) = self.f32_any(&spec.name)?;
+        if v.iter().any(|x| !x.is_finite()) {
+            return Err(Error::NonFinite { name: spec.name.clone() });
+        }
+        Ok(())
+    }
+}
+
+/// Tensors a checkpoint carries that inference never reads (SPEC §2, §4, §10): not warned about.
+pub fn known_unused(name: &str) -> bool {
+    const UNUSED_SUFFIXES: &[&str] = &[
+        ".norm1.weight",
+        ".norm1.bias",
+        ".norm3.weight",
+        ".norm3.bias",
+        ".linear1.weight",
+        ".linear1.bias",
+        ".linear2.weight",
+        ".linear2.bias",
+    ];
+    name.starts_with("vision_encoder.visual.ln_post.")
+        || name == "vision_encoder.visual.proj"
+        || (name.starts_with("vision_encoder.") && !name.starts_with("vision_encoder.visual."))
+        || name.starts_with("uvformer.cam_level_embed")
+        || name.starts_with("uvformer.feat_level_embed")
+        || name.starts_with("uvformer.level_embed")
+        || (name.starts_with("uvformer.") && UNUSED_SUFFIXES.iter().any(|s| name.ends_with(s)))
+        || name.starts_with("lang_encoder.transformer.ln_f.")
+        || name.starts_with("lang_encoder.transformer.norm_f.")
+}
+
+impl WeightSource for SafetensorsFile {
+    fn describe(&self) -> String {
+        self.path.clone()
+    }
+
+    fn release(&self, spec: &TensorSpec) {
+        #[cfg(unix)]
+        if let Some(info) = self.meta.info(&spec.name) {
+            let page = 4096;
+            let start = (self.data_start + info.data_offsets.0).next_multiple_of(page);
+            let end = (self.data_start + info.data_offsets.1) / page * page;
+            if end > start {
+                // SAFETY: a read-only, file-backed mapping: dropped pages are re-read from the
+                // file if touched again, so no data is lost.
+                let _ = unsafe { self.mmap.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, start, end - start) };
+            }
+        }
+        #[cfg(not(unix))]
+        let _ = spec;
+    }
+
+    fn extra(&self, specs: &[TensorSpec]) -> Vec<String> {
+        let wanted: std::collections::HashSet<&str> = specs.iter().map(|s| s.name.as_str()).collect();
+        self.names()
+            .into_iter()
+            .filter(|n| {
+                !wanted.contains(n.as_str())
+                    && !known_unused(n)
+                    && !n.starts_with("input.")
+                    && !n.starts_with("expected.")
+                    && !n.starts_with("resize.")
+            })
+            .collect()
+    }
+
+    fn bytes(&self, specs: &[TensorSpec]) -> u64 {
+        specs.iter().filter_map(|s| self.meta.info(&s.name)).map(|i| (i.data_offsets.1 - i.data_offsets.0) as u64).sum()
+    }
+
+    fn load(&self, spec: &TensorSpec) -> Result<Vec<f32>> {
+        let (shape, v) = self.f32_any(&spec.name)?;
+        if shape != spec.shape {
+            return Err(Error::TensorShape { name: spec.name.clone(), expected: spec.shape.clone(), found: shape });
+        }
+        Ok(v)
+    }
+
+    fn validate(&self, specs: &[TensorSpec]) -> Result<()> {
+        let errors: Vec<Error> = specs.iter().filter_map(|s| self.check_one(s).err()).collect();
+        match errors.len() {
+            0 => Ok(()),
+            1 => Err(errors.into_iter().next().unwrap_or(Error::Config("unreachable".into()))),
+            _ => Err(Error::Many(errors)),
+        }
+    }
+}
+
+/// Seeded synthetic weights: every tensor's values depend only on (seed, name), so runs and
+/// machines agree. Used for paper-size benchmarks, where no real checkpoint is at hand.
+pub struct Synthetic {
+    pub seed: u64,
+}
+
+fn fnv1a(s: &str) -> u64 {
+    let mut h = 0xcbf29ce484222325u64;
+    for b in s.bytes() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x100000001b3);
+    }
+    h
+}
+
+impl WeightSource for Synthetic {
+    fn describe(&self) -> String {
+        format!("synthetic weights (seed {})", self.seed)
+    }
+
+    fn load(&self, spec: &TensorSpec) -> Result<Vec<f32>> {
+        let n: usize = spec.shape.iter().product();
+        let mut state = self.seed ^ fnv1a(&spec.name) | 1;
+        // xorshift64*: fast enough to make a billion values in seconds.
+        let mut next = || {
+            state ^= state >> 12;
+            state ^= state << 25;
+            state ^= state >> 27;
+            let r = state.wrapping_mul(0x2545F4914F6CDD1D);
+            ((r >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        };
+        // A uniform in [-a, a] has std a / sqrt(3).
+        let (offset, amp) = match spec.init {
+            Init::FanIn(f) => (0.0, (3.0 / f.max(1) as f32).sqrt()),
+            Init::One => (1.0, 0.1),
+            Init::Small => (0.0, 0.02),
+            Init::Std(s) => (0.0, s * 3f32.sqrt()),
+        };
+        Ok((0..n).map(|_| offset + amp * next()).collect())
+    }
+
+    fn validate(&self, _specs: &[TensorSpec]) -> Result<()> {
+        Ok(())
+    }
+}
