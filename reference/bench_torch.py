@@ -12,19 +12,19 @@ built from the reference modules in ``robouniview_ref/`` (the authors' code, por
 open_clip's ``VisionTransformer``:
 
 ``preprocess``  both uint8 images (200x200 static, 84x84 gripper) -> Pillow bicubic resize to
-                S x S -> [0, 1] -> mean/std normalisation (SPEC section 1)
+                S x S -> [0, 1] -> mean/std normalisation (docs/model.md §1)
 ``cameras``     the UVFormer reference points and valid_weight from the two calibrations
-                (float64 numpy, SPEC section 3)
+                (float64 numpy, docs/model.md §3)
 ``vit``         the ViT of both images as a batch of 2, normalized images -> the last block's
-                tokens before ``ln_post`` (SPEC section 2)
+                tokens before ``ln_post`` (docs/model.md §2)
 ``uvformer``    UVFormer (cosFormer + MSDeformAttn layers) / valid_weight, + sine position
-                (a constant, computed once), alignment layer -> 400 media tokens (SPEC 4)
+                (a constant, computed once), alignment layer -> 400 media tokens (docs/model.md §4)
 ``gripper``     gripper tokens + PETR embedding (a constant of the intrinsics, computed once)
-                -> perceiver resampler -> 64 media tokens (SPEC 5)
+                -> perceiver resampler -> 64 media tokens (docs/model.md §5)
 ``decoder``     token ids -> ``wte`` -> the layers - 1 (gated cross-attention + MPT block) layers
-                the policy reads (``hidden_layers`` = before_last: hidden_states[-1]) (SPEC 6)
-``head``        max-pool over the prompt + robot-state embedding (SPEC 7; the engine's ``head``)
-``lstm``        the LSTM from a zero state over the 12-step history, and both MLP heads (SPEC 7;
+                the policy reads (``hidden_layers`` = before_last: hidden_states[-1]) (docs/model.md §6)
+``head``        max-pool over the prompt + robot-state embedding (docs/model.md §7; the engine's ``head``)
+``lstm``        the LSTM from a zero state over the 12-step history, and both MLP heads (docs/model.md §7;
                 the engine's ``lstm`` stage); ``--stage head`` reports ``head`` and ``lstm``
 ``step``        one whole control step: uint8 images + calibrations + robot_obs + token ids ->
                 the 7-value action, all of the above chained

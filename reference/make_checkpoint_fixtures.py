@@ -334,7 +334,7 @@ def expected_unused(engine: dict, layers: int) -> set:
 
 
 def check_layout(model: dict) -> None:
-    """The synthetic fine-tune holds what SPEC section 9 says the released ones hold."""
+    """The synthetic fine-tune holds what docs/model.md §9 says the released ones hold."""
     ft = model["checkpoints"]["finetune"]
     names = list(ft)
     assert all(n.startswith("module.") for n in names)

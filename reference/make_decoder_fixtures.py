@@ -5,8 +5,8 @@
     python reference/make_decoder_fixtures.py [--seed 0] [--out tests/fixtures]
                                               [--tokenizer weights/tokenizer_tiny.json]
 
-A tiny MPT + OpenFlamingo gated cross-attention decoder (SPEC section 6) and the LSTM policy
-head (SPEC section 7) with randomised weights under the authors' names (``lang_encoder.*``,
+A tiny MPT + OpenFlamingo gated cross-attention decoder (docs/model.md §6) and the LSTM policy
+head (docs/model.md §7) with randomised weights under the authors' names (``lang_encoder.*``,
 ``lm_head.*``), run over one episode of 20 control steps: a first subtask of 14 steps (so
 steps 13 and 14 of it run past the 12-step window and re-run the LSTM over the last 12
 features), ``reset()``, and a second subtask of 6 steps. Each step has its own instruction
@@ -18,9 +18,9 @@ the 3 MB budget), and ``--media-every-step`` writes them for every step.
 Checks before writing (all must pass):
 * OpenFlamingo's own ``GatedCrossAttentionBlock`` (installed open-flamingo) and the port in
   ``robouniview_ref/decoder.py`` give the same decoder output;
-* the upstream-shaped stateful LSTM history code equals the one-rule form of SPEC section 7
+* the upstream-shaped stateful LSTM history code equals the one-rule form of docs/model.md §7
   (last output of the LSTM run from zero over the most recent min(t, 12) features);
-* an independent float64 evaluation of the SPEC formulas that reads only the state dict and
+* an independent float64 evaluation of the formulas of docs/model.md that reads only the state dict and
   the token ids agrees with every stored stage (relative error < 1e-5);
 * every gripper probability is at least 1e-3 away from 0.5 (otherwise the weights are drawn
   again from the next sub-seed);
@@ -196,7 +196,7 @@ def run_episode(lang, head, tok, steps, cfg):
         obs = torch.from_numpy(st["robot_obs"])[None]
         r = head.step(hidden, obs)
         sub_features.append(r["feature"][0])
-        # SPEC section 7: the same output by the one-rule form.
+        # docs/model.md §7: the same output by the one-rule form.
         alt = head.window_rule_output(torch.stack(sub_features))
         torch.testing.assert_close(alt, r["lstm_out"][0], rtol=1e-5, atol=1e-6)
         out.append({
@@ -210,7 +210,7 @@ def run_episode(lang, head, tok, steps, cfg):
 
 # --------------------------------------------------------------------------------------------
 def float64_spec(sd: dict, cfg: dict, pcfg: dict, steps, results) -> dict:
-    """SPEC sections 6-7 from the formulas, float64, from the state dict and the token ids only."""
+    """docs/model.md §6-§7 from the formulas, float64, from the state dict and the token ids only."""
     sd = {k: v.double() for k, v in sd.items()}
     D, H, L = cfg["d_model"], cfg["heads"], cfg["layers"]
     hd, eps = D // H, cfg["ln_eps"]
@@ -396,7 +396,7 @@ def make(seed: int, tok_path: Path, out_path: Path, media_every: int) -> dict:
         print(f"open-flamingo {lang.open_flamingo_version} GatedCrossAttentionBlock vs port: rel err {e:.1e}")
         assert e < 1e-6, e
 
-    # Cross-check 2: float64 SPEC formulas.
+    # Cross-check 2: float64 formulas of docs/model.md.
     sd = {"lang_encoder." + k: v for k, v in lang.state_dict().items()}
     sd.update({"lm_head." + k: v for k, v in head.state_dict().items()})
     f64 = float64_spec(sd, cfg, POLICY, steps, res)

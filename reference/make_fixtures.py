@@ -8,12 +8,12 @@ Writes, under --out (relative paths are taken from the repository root):
 * ``vit_tiny.safetensors``: a tiny CLIP vision tower (open_clip's own ``VisionTransformer``,
   image 56, patch 14, width 64, 2 layers, 4 heads, MLP 256, QuickGELU) with randomised
   weights under the authors' names (``vision_encoder.visual.*``), two camera images
-  (``input.*``) and every intermediate stage of SPEC sections 1 and 2 (``expected.*``).
+  (``input.*``) and every intermediate stage of docs/model.md §1 and §2 (``expected.*``).
 * ``resize.safetensors``: byte-exact cases of Pillow's bicubic resize (``resize.<name>.*``).
 * ``uvformer_tiny.safetensors`` and ``uvformer_tiny_unseen.safetensors``: the same ViT, weights
   and images plus a tiny UVFormer, alignment layer, PETR and perceiver (``robouniview_ref``,
   ported from the authors' code), CALVIN camera calibrations (``input.calib.*``) and every stage
-  of SPEC sections 3-5: reference points, decoder layers, sine position, media tokens. The two
+  of docs/model.md §3-§5: reference points, decoder layers, sine position, media tokens. The two
   files differ only in the camera poses (``_unseen``: another static camera and fov, another
   gripper pose).
 
@@ -23,11 +23,11 @@ files (on the same machine and library versions; see reference/README.md).
 The reference is tied to upstream code on purpose: the stage outputs are captured with forward
 hooks while open_clip's ``VisionTransformer.forward`` runs, then checked against (1) the
 submodules run by hand, (2) the model's public output (``ln_post`` of our tokens) and (3) an
-independent float64 implementation of the formulas in SPEC section 2 that reads only the state
+independent float64 implementation of the formulas in docs/model.md §2 that reads only the state
 dict. Preprocessing is checked against open_clip's own ``image_transform``. The UVFormer
 fixtures are checked the same way: reference points against the authors' generate_reference_points
 with the real OpenCV calls and a scalar float64 evaluation, every float stage against a float64
-evaluation of SPEC sections 4-5 (``robouniview_ref/spec64.py``).
+evaluation of docs/model.md §4-§5 (``robouniview_ref/spec64.py``).
 """
 
 import argparse
@@ -193,7 +193,7 @@ def hard_image(rs: np.random.RandomState, h: int, w: int) -> np.ndarray:
 
 
 def pil_resize(img: np.ndarray, w: int, h: int) -> np.ndarray:
-    """SPEC section 1: Pillow's uint8 bicubic resize. Note Pillow takes (width, height)."""
+    """docs/model.md §1: Pillow's uint8 bicubic resize. Note Pillow takes (width, height)."""
     out = np.asarray(Image.fromarray(img, mode="RGB").resize((w, h), Image.BICUBIC))
     assert out.dtype == np.uint8 and out.shape == (h, w, 3)
     return np.ascontiguousarray(out)
@@ -326,7 +326,7 @@ def run_by_hand(model: VisionTransformer, x: torch.Tensor) -> dict:
 
 
 def run_float64_spec(sd: dict, cfg: dict, x: torch.Tensor) -> dict:
-    """SPEC section 2 written out from the formulas, in float64, reading only the state dict."""
+    """docs/model.md §2 written out from the formulas, in float64, reading only the state dict."""
     sd = {k: v.double() for k, v in sd.items()}
     x = x.double()
     B, D, p, H = x.shape[0], cfg["width"], cfg["patch_size"], cfg["heads"]
@@ -385,7 +385,7 @@ def make_vit_fixture(seed: int, path: Path) -> dict:
     rgb_static = natural_image(rs, 200, 200)
     rgb_gripper = natural_image(rs, 84, 84)
 
-    # SPEC section 1.
+    # docs/model.md §1.
     resized = np.stack([pil_resize(rgb_static, S, S), pil_resize(rgb_gripper, S, S)])
     x = torch.stack([normalize(r, cfg["mean"], cfg["std"]) for r in resized])
 
@@ -467,7 +467,7 @@ def make_resize_fixture(seed: int, path: Path) -> dict:
 
 
 # --------------------------------------------------------------------------------------------
-# UVFormer, PETR and perceiver (SPEC sections 3-5): uvformer_tiny*.safetensors
+# UVFormer, PETR and perceiver (docs/model.md §3-§5): uvformer_tiny*.safetensors
 # --------------------------------------------------------------------------------------------
 # Tiny configuration of the stages after the ViT (docs/weights.md). C = vision.width and the
 # value maps are G x G, G = image_size / patch_size (4 here, 16 in the paper).
@@ -630,7 +630,7 @@ def make_uvformer_fixture(seed: int, path: Path, vit_tensors: dict, scene_name: 
     print(f"\n== {path.name}: scene '{scene_name}'")
     cams = scene_cameras(SCENES[scene_name])
 
-    # ---- SPEC section 3: reference points -------------------------------------------------
+    # ---- docs/model.md §3: reference points ----------------------------------------------
     uv_grid = camera.create_uv_grid(camera.uv_range_from_pc_range(uv["pc_range"]), uv["voxel"])
     assert list(uv_grid.shape[:3]) == uv["grid"] + [uv["z_anchors"]], uv_grid.shape
     rp = camera.reference_points(cams, uv_grid)
@@ -649,7 +649,7 @@ def make_uvformer_fixture(seed: int, path: Path, vit_tensors: dict, scene_name: 
                                                       cam["height"], cam["width"])
             fin = np.isfinite(pr["uv_rt"])
             assert np.array_equal(raw[fin], pr["uv_rt"][fin]), "projectPoints round trip differs"
-    # (3) an independent scalar float64 evaluation of SPEC section 3.
+    # (3) an independent scalar float64 evaluation of docs/model.md §3.
     ref_s, valid_s, behind_s, margin = spec64.reference_points_scalar(cams, uv["pc_range"], uv["voxel"])
     assert np.array_equal(valid_s, valid) and np.array_equal(behind_s, behind)
     assert np.array_equal(ref_s, ref), "scalar float64 reference points differ"
@@ -665,7 +665,7 @@ def make_uvformer_fixture(seed: int, path: Path, vit_tensors: dict, scene_name: 
           f"point to a decision boundary {margin:.2e} px (checks: authors' code "
           f"{'with OpenCV ' + cv2.__version__ if HAVE_CV2 else 'without OpenCV'}, scalar float64)")
 
-    # ---- SPEC sections 4-5: the modules ---------------------------------------------------
+    # ---- docs/model.md §4-§5: the modules -----------------------------------------------
     torch.manual_seed(seed + 2000)
     model = VisionFusion(C, uv, pe_cfg, pr_cfg).eval()
     gen = torch.Generator().manual_seed(seed + 2000)
@@ -704,7 +704,7 @@ def make_uvformer_fixture(seed: int, path: Path, vit_tensors: dict, scene_name: 
     torch.testing.assert_close(out_a["petr_pe"], out["petr_pe"], rtol=1e-6, atol=1e-6)
     out.update({f"uvformer.{k}": v for k, v in cap.items()})
 
-    # ---- float64 cross-check (SPEC formulas, state dict only) -----------------------------
+    # ---- float64 cross-check (docs/model.md formulas, state dict only) --------------------
     sd = {k: v.double() for k, v in model.state_dict().items()}
     t64 = tokens.double()
     u64 = spec64.uvformer(sd, uv, t64[0], t64[1], torch.from_numpy(ref.astype(np.float32)).double(),

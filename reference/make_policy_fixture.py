@@ -20,7 +20,7 @@ Writes, under --out (relative paths are taken from the repository root):
   instruction and reset flag per step, and what the model does with them: token ids, media
   tokens (some steps), pooled vector, LSTM input and output, action and gripper probability.
 
-Each step is SPEC section 0 end to end, the colleagues' reference modules chained: Pillow
+Each step is docs/model.md §0 end to end, the colleagues' reference modules chained: Pillow
 bicubic resize + normalisation -> open_clip ViT of both cameras (tokens before ln_post) ->
 reference points from the step's calibration -> UVFormer -> + sine position -> alignment layer
 = media[0:400]; gripper tokens + PETR -> perceiver = media[400:464]; prompt -> tokenizer ->
@@ -38,7 +38,7 @@ Checks before writing (all must pass):
   evaluation, with no projected point within 1e-6 px of a decision boundary;
 * the chained episode equals ``make_decoder_fixtures.run_episode`` (upstream-shaped LSTM history
   code, checked there against the one-rule window form) fed with the chained media;
-* an independent float64 evaluation of the whole chain (SPEC formulas, state dict only:
+* an independent float64 evaluation of the whole chain (docs/model.md formulas, state dict only:
   ``make_fixtures.run_float64_spec``, ``robouniview_ref/spec64.py``,
   ``make_decoder_fixtures.float64_spec``) agrees with every stored stage (relative error < 1e-4)
   and makes the same gripper decisions;
@@ -222,7 +222,7 @@ PETR_VIEW = camera.view_matrix_from_extrinsic(np.eye(4))  # the pose PETR sees a
 
 
 def preprocess(rgb_static, rgb_gripper):
-    """SPEC section 1 for both cameras: [2, 3, S, S] f32 and the resized uint8 images."""
+    """docs/model.md §1 for both cameras: [2, 3, S, S] f32 and the resized uint8 images."""
     S = mf.TINY["image_size"]
     resized = np.stack([mf.pil_resize(rgb_static, S, S), mf.pil_resize(rgb_gripper, S, S)])
     x = torch.stack([mf.normalize(r, mf.TINY["mean"], mf.TINY["std"]) for r in resized])
@@ -231,7 +231,7 @@ def preprocess(rgb_static, rgb_gripper):
 
 @torch.no_grad()
 def vision_step(vit, fusion, rgb_static, rgb_gripper, cams) -> dict:
-    """Images + calibration of one step -> media [464, C] (SPEC sections 1-5)."""
+    """Images + calibration of one step -> media [464, C] (docs/model.md §1-§5)."""
     x, resized = preprocess(rgb_static, rgb_gripper)
     tokens = mf.run_upstream(vit, x)["vit_tokens"]          # [2, P, C], before ln_post
     rp = camera.reference_points(cams, UV_GRID)
@@ -245,7 +245,7 @@ def vision_step(vit, fusion, rgb_static, rgb_gripper, cams) -> dict:
 
 @torch.no_grad()
 def decoder_step(lang, head, tok, cfg, instruction, media, robot_obs) -> dict:
-    """Prompt + media + state of one step -> action (SPEC sections 6-7); head carries the
+    """Prompt + media + state of one step -> action (docs/model.md §6-§7); head carries the
     LSTM history between calls."""
     ids, full_len = dec.tokenize(tok, instruction, MAX_TOKENS)
     ids_t = torch.tensor([ids], dtype=torch.long)
@@ -389,7 +389,7 @@ def check_reference_points(steps, vision) -> list:
 
 
 def float64_chain(vit, fusion, lang, head, steps, vision, res, cfg) -> dict:
-    """SPEC sections 1-7 in float64 from the state dicts (no module of the fp32 chain is run)."""
+    """docs/model.md §1-§7 in float64 from the state dicts (no module of the fp32 chain is run)."""
     sd_v = vit.state_dict()
     sd_f = {k: v.double() for k, v in fusion.state_dict().items()}
     C, G = mf.TINY["width"], mf.TINY["image_size"] // mf.TINY["patch_size"]

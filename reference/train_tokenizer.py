@@ -163,7 +163,7 @@ def build(vocab_size: int) -> Tokenizer:
 
 
 def check_behaviour(tok: Tokenizer) -> None:
-    """The properties the engine relies on (SPEC section 6)."""
+    """The properties the engine relies on (docs/model.md §6)."""
     enc = tok.encode("<image>push the pink block to the left<|endofchunk|><|endoftext|>")
     ids = enc.ids
     assert ids[0] == tok.token_to_id("<image>")

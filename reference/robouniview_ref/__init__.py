@@ -1,4 +1,4 @@
-"""PyTorch / numpy reference of the RoboUniView vision stages after the ViT (SPEC sections 3-5).
+"""PyTorch / numpy reference of the RoboUniView vision stages after the ViT (docs/model.md §3-§5).
 
 Modules mirror the authors' code (liufanfanlff/RoboUniview) so that ``state_dict()`` keys are
 the authors' tensor names:

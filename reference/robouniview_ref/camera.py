@@ -1,4 +1,4 @@
-"""CALVIN camera helpers and the UVFormer reference points (SPEC section 3), float64 numpy.
+"""CALVIN camera helpers and the UVFormer reference points (docs/model.md §3), float64 numpy.
 
 Follows ``robouniview/eval/eval_utils.py`` (calibration from the CALVIN cameras) and
 ``robouniview/models/transformers/transformer_utils.py`` (``create_uv_grid``,

@@ -1,4 +1,4 @@
-"""The feature-fusion decoder (SPEC section 6): MPT-1B with OpenFlamingo gated cross-attention.
+"""The feature-fusion decoder (docs/model.md §6): MPT-1B with OpenFlamingo gated cross-attention.
 
 What the authors run (robouniview/models/factory.py, robouniview_mpt.py): the HF model
 ``mpt-1b-redpajama-200b-dolly`` (its own ``mosaic_gpt.py``, ``attention.py``,

@@ -1,4 +1,4 @@
-"""OpenFlamingo's PerceiverResampler (SPEC section 5).
+"""OpenFlamingo's PerceiverResampler (docs/model.md §5).
 
 RoboUniView builds ``PerceiverResampler(dim=vis_dim)`` from ``open_flamingo.src.helpers``
 (robouniview/models/robouniview_mpt.py); RoboFlamingo vendors open-flamingo 2.0.1. In that

@@ -1,4 +1,4 @@
-"""The gripper camera's PETR position embedding (SPEC section 5), ported from
+"""The gripper camera's PETR position embedding (docs/model.md §5), ported from
 liufanfanlff/RoboUniview robouniview/models/transformers/petr.py and the ``deproject`` /
 ``inverse_sigmoid`` helpers of robouniview/models/transformers/transformer_utils.py.
 

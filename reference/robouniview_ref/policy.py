@@ -1,4 +1,4 @@
-"""The policy head (SPEC section 7): the authors' ``DeterministicDecoder`` (``lm_head``).
+"""The policy head (docs/model.md §7): the authors' ``DeterministicDecoder`` (``lm_head``).
 
 Ported from liufanfanlff/RoboUniview ``robouniview/models/action_head.py`` (identical to
 RoboFlamingo/RoboFlamingo ``robot_flamingo/models/action_head.py``), built by

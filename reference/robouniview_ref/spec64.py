@@ -1,4 +1,4 @@
-"""Independent float64 implementations of SPEC sections 3-5, written from the formulas and
+"""Independent float64 implementations of docs/model.md §3-§5, written from the formulas and
 reading only a state dict. make_fixtures.py checks the float32 modules against them.
 
 Nothing here calls the modules of this package (or OpenCV, grid_sample, einops): every
@@ -125,7 +125,7 @@ def cosformer(sd, pre, x_q, x_k, x_v, heads, eps=1e-6, angle=0.5):
 
 
 def msdeform(sd, pre, query, ref, value_seq, shapes, heads, points, half=0.5):
-    """MSDeformAttn written from SPEC section 4 (the CUDA kernel's sampling rule), float64.
+    """MSDeformAttn written from docs/model.md §4 (the CUDA kernel's sampling rule), float64.
     query [Q, C], ref [Q, L, 2], value_seq [S, C], shapes: list of (H, W) per level."""
     Q, C = query.shape
     L = len(shapes)
@@ -159,7 +159,7 @@ def msdeform(sd, pre, query, ref, value_seq, shapes, heads, points, half=0.5):
 
 
 def uvformer(sd, cfg_uv, tok_static, tok_gripper, ref, valid_weight, C, G, mutate=None):
-    """SPEC section 4 in float64. Returns the per-layer outputs, the output after / valid_weight,
+    """docs/model.md §4 in float64. Returns the per-layer outputs, the output after / valid_weight,
     sine_pos and uv_tokens (alignment_layer output). ``mutate`` (for showing that a fixture
     catches a mistake): "swap_cams" (value levels [gripper, static]), "no_half_pixel" (sampling
     at loc * G instead of loc * G - 0.5), "cos_pi_over_m" (cosFormer angle pi i / m instead of
@@ -214,7 +214,7 @@ def bilinear_resize(img, oh, ow):
 
 
 def petr(sd, cfg_petr, K, width, height, G, C, eps=1e-5):
-    """SPEC section 5, PETR in float64, in the gripper camera's OpenCV frame (the pose PETR sees
+    """docs/model.md §5, PETR in float64, in the gripper camera's OpenCV frame (the pose PETR sees
     at evaluation is the identity): X = (u - W//2) d / f, Y = (v - H//2) d / f, Z = d for the
     integer pixels u, v. Returns (coords after inverse_sigmoid [G*G, 12], pe [G*G, C])."""
     f = float(K[0][0])

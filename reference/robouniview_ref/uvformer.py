@@ -1,4 +1,4 @@
-"""UVFormer (SPEC section 4): the authors' modules, CPU / float32.
+"""UVFormer (docs/model.md §4): the authors' modules, CPU / float32.
 
 Ported from liufanfanlff/RoboUniview:
 * ``CosformerAttention``       robouniview/models/transformers/cosformer.py (bidirectional path)

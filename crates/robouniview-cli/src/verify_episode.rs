@@ -1,4 +1,4 @@
-//! `verify` for the language half and whole episodes (SPEC §6–§7): per step the token ids
+//! `verify` for the language half and whole episodes (docs/model.md §6–§7): per step the token ids
 //! (exact), the decoder hidden state, pooled feature, LSTM input and output, the action
 //! (relative error <= 1e-4) and the gripper decision (identical at every step).
 

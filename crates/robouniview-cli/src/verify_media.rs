@@ -1,4 +1,4 @@
-//! `verify` for the UVFormer / gripper-branch stages (SPEC §3–§5): calibration helpers,
+//! `verify` for the UVFormer / gripper-branch stages (docs/model.md §3–§5): calibration helpers,
 //! reference points (exact), every UVFormer layer, the PETR embedding, the perceiver, the media.
 
 use crate::verify::{expect_f32, StageReport};

@@ -1,7 +1,7 @@
 //! Decoder (MPT + gated cross-attention), max-pool, state embedding, LSTM window and heads over
 //! a 20-step episode with a reset, against the PyTorch reference (`reference/make_decoder_fixtures.py`):
 //! token ids exact, gripper decisions identical, floats at relative error <= 1e-4. Both hidden-state
-//! variants (SPEC §6) are checked.
+//! variants (docs/model.md §6) are checked.
 mod common;
 
 use robouniview_cli::verify::verify_file;

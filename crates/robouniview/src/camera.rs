@@ -1,4 +1,4 @@
-//! Camera calibration (SPEC §3), in f64. Passed every step: the gripper camera moves with the
+//! Camera calibration (docs/model.md §3), in f64. Passed every step: the gripper camera moves with the
 //! arm, and a caller may swap in a camera the policy never saw.
 
 use crate::error::{Error, Result};

@@ -34,7 +34,7 @@ pub const ROBOT_OBS_LEN: usize = 15;
 #[derive(Debug, Clone, Default)]
 pub struct PolicyOptions {
     pub gpu: GpuOptions,
-    /// Override the configuration's choice of decoder hidden state (SPEC §6).
+    /// Override the configuration's choice of decoder hidden state (docs/model.md §6).
     pub hidden_layers: Option<HiddenLayers>,
     /// Record GPU timestamps per stage (benchmarks; see [`Policy::stage_gpu_ms`]).
     pub timestamps: bool,

@@ -1,4 +1,4 @@
-//! Image preprocessing (SPEC §1): Pillow-exact bicubic resize and CLIP normalization.
+//! Image preprocessing (docs/model.md §1): Pillow-exact bicubic resize and CLIP normalization.
 //!
 //! The resize reproduces Pillow's `Image.resize(size, Image.BICUBIC)` on uint8 RGB byte for
 //! byte, because the model was trained on Pillow output and a one-level difference in a pixel

@@ -1,4 +1,4 @@
-//! The instruction prompt (SPEC §6): `<image>{instruction.strip()}<|endofchunk|><|endoftext|>`,
+//! The instruction prompt (docs/model.md §6): `<image>{instruction.strip()}<|endofchunk|><|endoftext|>`,
 //! tokenised with the checkpoint's `tokenizer.json` (GPT-NeoX-20B BPE plus `<|endofchunk|>`,
 //! `<image>`, `<PAD>`), no BOS, truncated to at most 32 tokens and never padded: the authors run
 //! the prompt at its own length, and pads would enter the max-pool and change the action.

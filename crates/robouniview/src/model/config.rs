@@ -81,7 +81,7 @@ impl VisionConfig {
     }
 }
 
-/// PETR 3-D position embedding of the gripper camera (SPEC §5).
+/// PETR 3-D position embedding of the gripper camera (docs/model.md §5).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PetrConfig {

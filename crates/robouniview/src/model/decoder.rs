@@ -1,4 +1,4 @@
-//! Feature-fusion decoder (SPEC §6): MPT-1B blocks, each preceded by an OpenFlamingo gated
+//! Feature-fusion decoder (docs/model.md §6): MPT-1B blocks, each preceded by an OpenFlamingo gated
 //! cross-attention to the 464 media tokens. The policy reads `hidden_states[-1]`, the input of
 //! the last block (default), or the llm-foundry variant: every layer then `norm_f`.
 //!

@@ -1,4 +1,4 @@
-//! OpenFlamingo's PerceiverResampler (SPEC §5): 64 learned latents cross-attend to the gripper
+//! OpenFlamingo's PerceiverResampler (docs/model.md §5): 64 learned latents cross-attend to the gripper
 //! camera's tokens (keys/values over concat(media, latents)), with a feed-forward after each
 //! attention, and a final LayerNorm. Output rows go straight into the media buffer.
 

@@ -1,4 +1,4 @@
-//! PETR 3-D position embedding of the gripper camera's tokens (SPEC §5), as the authors' code
+//! PETR 3-D position embedding of the gripper camera's tokens (docs/model.md §5), as the authors' code
 //! computes it (`petr.py`): pixels u, v = 0..S-1 of an S x S camera (S = 84, fov 75 degrees,
 //! identity pose: the embedding is a constant of the model) deprojected at each depth,
 //! normalised by `range` into 12 channels (depth*3 + axis), resized S -> G bilinearly

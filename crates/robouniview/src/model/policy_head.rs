@@ -1,4 +1,4 @@
-//! Policy head (SPEC §7): max-pool over the prompt's tokens, plus the robot-state embedding,
+//! Policy head (docs/model.md §7): max-pool over the prompt's tokens, plus the robot-state embedding,
 //! into a 12-step history; a 4-layer LSTM over the most recent min(t, 12) features from a zero
 //! state; MLP heads for the 6 arm actions (tanh) and the gripper (sigmoid, thresholded at 0.5).
 

@@ -1,4 +1,4 @@
-//! Per-step reference points of the unified-view queries in each camera (SPEC §3), on the CPU
+//! Per-step reference points of the unified-view queries in each camera (docs/model.md §3), on the CPU
 //! in f64 in the same order of operations as the authors' numpy and OpenCV calls
 //! (`transformer_utils.project_grid_image`), so validity and the truncated pixel agree exactly.
 

@@ -1,4 +1,4 @@
-//! UVFormer (SPEC §4): 400 unified-view queries attend, through deformable attention, to both
+//! UVFormer (docs/model.md §4): 400 unified-view queries attend, through deformable attention, to both
 //! cameras' ViT tokens at the pixels where each query's 3-D pillar points project (computed per
 //! step from the calibration, `reference_points.rs`). Output: `alignment_layer(tgt / valid_weight
 //! + sine_pos)`, 400 tokens, written into the first rows of the media buffer.

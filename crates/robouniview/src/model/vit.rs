@@ -1,4 +1,4 @@
-//! CLIP ViT-L/14 vision encoder (SPEC §2), both cameras batched in one pass.
+//! CLIP ViT-L/14 vision encoder (docs/model.md §2), both cameras batched in one pass.
 //!
 //! Output: the last block's tokens before `ln_post`; camera b's token t (0-based, class token
 //! excluded) is row `b*(T+1) + 1 + t` of [`Vit::tokens`].

@@ -1,4 +1,4 @@
-//! cosFormer bidirectional linear attention (SPEC §4), after the q/k (ReLU) and v projections.
+//! cosFormer bidirectional linear attention (docs/model.md §4), after the q/k (ReLU) and v projections.
 //!
 //! Both of its products are matmuls, so they run on the tuned matmul kernels: per head,
 //! kv = k~^T [v | 1] (the 1-column gives sum_j k~_j) and num = q~ kv, then a division by the

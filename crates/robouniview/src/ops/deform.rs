@@ -1,4 +1,4 @@
-//! Multi-scale deformable attention sampling (SPEC §4), after the offset / logit projections.
+//! Multi-scale deformable attention sampling (docs/model.md §4), after the offset / logit projections.
 
 use crate::error::{Error, Result};
 use crate::gpu::{groups_1d, kernels, GpuTensor, PlanBuilder};
