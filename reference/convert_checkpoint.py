@@ -211,7 +211,7 @@ def unused_reason(name: str, cfg: dict):
     if re.fullmatch(r"uvformer\.(cam_level_embed|feat_level_embed|level_embed)", name):
         return "uvformer: level embeddings (computed, never passed to the decoder)"
     if name.startswith(("occ_decoder.", "Upsample2d_3d.")):
-        return "occupancy head of the pre-training (SPEC section 8, not run by the policy)"
+        return "occupancy head of the pre-training (docs/model.md §8, not run by the policy)"
     dc = cfg["decoder"]
     m = re.match(r"lang_encoder\.(transformer\.blocks|gated_cross_attn_layers)\.(\d+)\.", name)
     if m and used_layers(dc) <= int(m.group(2)) < dc["layers"]:

@@ -400,7 +400,7 @@ def make(seed: int, tok_path: Path, out_path: Path, media_every: int) -> dict:
     sd = {"lang_encoder." + k: v for k, v in lang.state_dict().items()}
     sd.update({"lm_head." + k: v for k, v in head.state_dict().items()})
     f64 = float64_spec(sd, cfg, POLICY, steps, res)
-    print("fp32 reference vs float64 SPEC formulas (max over steps of max|a-b|/max|b|):")
+    print("fp32 reference vs float64 docs/model.md formulas (max over steps of max|a-b|/max|b|):")
     for k in f64:
         e = max(rel_err(r[k], b) for r, b in zip(res, f64[k]))
         print(f"  {k:18s} {e:.1e}")

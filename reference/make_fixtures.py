@@ -408,8 +408,8 @@ def make_vit_fixture(seed: int, path: Path) -> dict:
         torch.testing.assert_close(hand[s], ups[s], rtol=1e-6, atol=1e-6)
         e64 = rel_err(ups[s], f64[s])
         print(f"  {s:12s} hand-run vs forward {rel_err(hand[s], ups[s]):.1e}   "
-              f"fp32 forward vs float64 SPEC formulas {e64:.1e}")
-        assert e64 < 1e-5, f"{s}: open_clip differs from the SPEC formulas ({e64})"
+              f"fp32 forward vs float64 docs/model.md formulas {e64:.1e}")
+        assert e64 < 1e-5, f"{s}: open_clip differs from the docs/model.md formulas ({e64})"
     # The public output of this open_clip is ln_post(tokens) (2.20: the tokens themselves).
     fwd = ups["_forward_tokens"]
     post = model.ln_post(ups["_transformer_out"])[:, 1:]
@@ -717,12 +717,12 @@ def make_uvformer_fixture(seed: int, path: Path, vit_tensors: dict, scene_name: 
                 "petr_coords": coords64, "petr_pe": pe64, "gripper_tokens": g64,
                 "perceiver": lat64, "media": torch.cat([u64["uv_tokens"], lat64], 0)})
     out["petr_coords"] = out["petr_coords"].reshape(out["petr_coords"].shape[0], -1).T  # [G*G, 12]
-    print("checks (relative error max|a-b|/max|b|), fp32 modules vs float64 SPEC formulas:")
+    print("checks (relative error max|a-b|/max|b|), fp32 modules vs float64 docs/model.md formulas:")
     for k in f64:
         e = rel_err(out[k], f64[k])
         a = out[k]
         print(f"  {k:22s} {e:.1e}   max|x| {float(a.abs().max()):7.3f}  std {float(a.std()):6.3f}")
-        assert e < 2e-5, f"{k}: the modules differ from the SPEC formulas ({e})"
+        assert e < 2e-5, f"{k}: the modules differ from the docs/model.md formulas ({e})"
     # Sampling offsets of a few cells: report their size (valid levels only).
     so = model.uvformer.decoder.layers[0].cross_attn.last["sampling_locations"][0]  # [Q, h, L, P, 2]
     off_cells = ((so - ref32[:, None, :, None, :]) * G).norm(dim=-1)                 # [Q, h, L, P]

@@ -510,7 +510,7 @@ def make(seed: int, tok_path: Path, out: Path, media_every_step: bool) -> tuple:
         assert e < 1e-4, (k, e)
     for r, b in zip(res, f64["action"]):
         assert float(r["action"][6]) == float(b[6]), "float64 chain makes another gripper decision"
-    print("  fp32 chain vs float64 SPEC chain (max over steps of max|a-b|/max|b|): " + ", ".join(msg)
+    print("  fp32 chain vs float64 docs/model.md chain (max over steps of max|a-b|/max|b|): " + ", ".join(msg)
           + "; same gripper decisions")
     sensitivity(lang, head, tok, cfg, vit, fusion, steps, vision, res)
 
