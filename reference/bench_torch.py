@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
-"""PyTorch CPU baseline timings for the robouniview engine.
+"""PyTorch baseline timings for the robouniview engine (CPU by default, or CUDA).
 
     python reference/bench_torch.py [--model paper|tiny] --stage vit[,uvformer,...|all]
                                     [--steps 5] [--warmup 1] [--threads N] [--json]
+                                    [--device cpu|cuda] [--autocast fp16|bf16]
     python reference/bench_torch.py --matmul 257x1024x4096 [--json]
     python reference/bench_torch.py --model tiny --check-episode
 
@@ -51,12 +52,26 @@ tiny configuration of docs/weights.md. ``--check-episode`` (tiny only) loads the
 
 ``--matmul MxKxN`` times ``x[M,K] @ w[K,N]`` and reports GFLOP/s = 2*M*N*K / t (median).
 
+``--device cuda`` builds the same modules on the CPU (same seeds, same constants), moves them
+to the GPU and times each stage with ``torch.cuda.synchronize()`` before and after it, so
+``median_ms`` is the wall-clock time of the whole stage (host work, uploads and kernels), as the
+engine measures it; ``gpu_median_ms`` is the same interval measured with CUDA events. Host
+parts stay on the host: Pillow resizing and the reference points run on the CPU and their
+results are uploaded inside the stage; the step ends with the action copied back. fp32 on
+CUDA means IEEE fp32 (TF32 is switched off for matmuls and convolutions); ``--autocast fp16``
+(or ``bf16``) runs the stages under ``torch.autocast`` (CUDA only; with random weights the
+fp16 action may be inaccurate, the timing stands). Without a usable GPU ``--device cuda``
+stops with an error that says why.
+
 With ``--json`` one JSON object is printed (progress goes to stderr):
-``{"framework": "pytorch", "torch": ..., "threads": n, "device": "cpu", "model": "paper",
-   "stages": {"vit": {"median_ms": .., "p90_ms": .., "steps": n}, ...}, "gflops": float or null,
-   "peak_rss_mb": ..}`` plus ``build_s``, ``wall_s``, ``load_average`` (1-minute, at start and
-end: other processes skew the timings), ``prompt_tokens``, ``history`` and ``notes``;
-``"matmul": {"shape": [M, K, N], "median_ms": ..}`` when --matmul is given.
+``{"framework": "pytorch", "torch": ..., "threads": n, "device": "cpu"|"cuda", "dtype": "fp32",
+   "model": "paper", "stages": {"vit": {"median_ms": .., "p90_ms": .., "steps": n}, ...},
+   "gflops": float or null, "peak_rss_mb": ..}`` plus ``build_s``, ``wall_s``, ``load_average``
+(1-minute, at start and end: other processes skew the timings), ``prompt_tokens``, ``history``
+and ``notes``; ``"matmul": {"shape": [M, K, N], "median_ms": ..}`` when --matmul is given.
+``dtype`` is ``"fp32"``, ``"fp16-autocast"`` or ``"bf16-autocast"``. On CUDA every timing also
+has ``gpu_median_ms``, and the object has ``gpu`` (the device name), ``cuda`` (torch's CUDA
+version) and ``cuda_peak_mb`` (``torch.cuda.max_memory_allocated``).
 
 Where the computation differs from the engine's (same results, other work):
 * ``uvformer`` runs the authors' modules: ``value_proj`` over the value sequence repeated once
@@ -71,6 +86,7 @@ Where the computation differs from the engine's (same results, other work):
 """
 
 import argparse
+import contextlib
 import json
 import os
 import resource
@@ -126,6 +142,7 @@ PETR_FOV = 75.0  # hard-coded in the authors' PETR (cam(..., 84, 84, 75))
 PROMPT_TINY = [481, 288, 259, 305, 264, 267, 259, 297, 480, 0]
 PROMPT_PAPER = [50278, 288, 259, 305, 264, 267, 259, 297, 50277, 0]
 
+AUTOCAST = {"fp16": torch.float16, "bf16": torch.bfloat16}  # --autocast (CUDA only)
 STAGES = ["preprocess", "cameras", "vit", "uvformer", "gripper", "decoder", "head", "lstm", "step"]
 NOTES = [
     "step: uint8 images (200x200, 84x84) + calibrations + robot_obs + 10 prompt token ids -> "
@@ -142,7 +159,9 @@ def percentile(xs, q):
     return float(np.percentile(np.asarray(xs, dtype=np.float64), q))
 
 
-def time_it(fn, steps, warmup):
+def time_it(fn, steps, warmup, device="cpu"):
+    if device == "cuda":
+        return time_it_cuda(fn, steps, warmup)
     for _ in range(warmup):
         fn()
     times = []
@@ -151,6 +170,50 @@ def time_it(fn, steps, warmup):
         fn()
         times.append((time.perf_counter() - t0) * 1e3)
     return {"median_ms": statistics.median(times), "p90_ms": percentile(times, 90), "steps": steps}
+
+
+def time_it_cuda(fn, steps, warmup):
+    """Kernels run asynchronously: synchronize before (nothing earlier is counted) and after
+    (everything the stage launched is). CUDA events give the GPU's view of the same interval."""
+    for _ in range(warmup):
+        fn()
+    torch.cuda.synchronize()
+    times, gpu = [], []
+    start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+    for _ in range(steps):
+        torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        start.record()
+        fn()
+        end.record()
+        torch.cuda.synchronize()
+        times.append((time.perf_counter() - t0) * 1e3)
+        gpu.append(start.elapsed_time(end))
+    return {"median_ms": statistics.median(times), "p90_ms": percentile(times, 90), "steps": steps,
+            "gpu_median_ms": statistics.median(gpu)}
+
+
+def cuda_unavailable_reason():
+    """None when --device cuda can run, else why not (in words)."""
+    if torch.version.cuda is None:
+        return f"this torch ({torch.__version__}) is built without CUDA"
+    if not torch.cuda.is_available():
+        return (f"torch {torch.__version__} (CUDA {torch.version.cuda}) finds no usable GPU: "
+                f"no device, no driver, or CUDA_VISIBLE_DEVICES hides it")
+    return None
+
+
+def strict_fp32():
+    """fp32 means IEEE fp32 on CUDA too: no TF32 in matmuls or cuDNN convolutions (cuDNN's
+    default is TF32; the ViT's patch embedding is a convolution)."""
+    if hasattr(torch.backends.cuda.matmul, "fp32_precision"):  # torch >= 2.9
+        torch.backends.cuda.matmul.fp32_precision = "ieee"
+        torch.backends.cudnn.conv.fp32_precision = "ieee"
+        if hasattr(torch.backends.cudnn, "rnn"):
+            torch.backends.cudnn.rnn.fp32_precision = "ieee"
+    else:
+        torch.backends.cuda.matmul.allow_tf32 = False
+        torch.backends.cudnn.allow_tf32 = False
 
 
 def peak_rss_mb():
@@ -212,10 +275,11 @@ def _ref_modules():
 
 
 class Model:
-    """The pieces of one configuration, built on demand (once) and shared by every stage."""
+    """The pieces of one configuration, built on demand (once) and shared by every stage.
+    Built on the CPU (the constants need numpy); ``to_device`` then moves them to ``device``."""
 
-    def __init__(self, name, log):
-        self.name, self.cfg, self.log = name, CONFIGS[name], log
+    def __init__(self, name, log, device="cpu"):
+        self.name, self.cfg, self.log, self.device = name, CONFIGS[name], log, device
         self.mf, self.camera, self.dec, self.pol, self._VisionFusion = _ref_modules()
         self.vit = self.fusion = self.lang = self.head = None
         self.build_s = 0.0
@@ -288,16 +352,26 @@ class Model:
     def n_params(m):
         return sum(p.numel() for p in m.parameters()) if m is not None else 0
 
+    def to_device(self):
+        """Move what is built, modules and constants, to ``self.device`` (a no-op on the CPU)."""
+        for attr in ("vit", "fusion", "lang", "head"):
+            if getattr(self, attr) is not None:
+                getattr(self, attr).to(self.device)
+        if self.fusion is not None:
+            self.sine_pos = self.sine_pos.to(self.device)
+            self.petr_pe = self.petr_pe.to(self.device)
+
     # ---- stages -----------------------------------------------------------------------------
     def preprocess(self, rgb_static, rgb_gripper):
         S = self.cfg["vision"]["image_size"]
         mf = self.mf
         return torch.stack([mf.normalize(mf.pil_resize(rgb_static, S, S), MEAN, STD),
-                            mf.normalize(mf.pil_resize(rgb_gripper, S, S), MEAN, STD)])
+                            mf.normalize(mf.pil_resize(rgb_gripper, S, S), MEAN, STD)]).to(self.device)
 
     def cameras(self, cams):
         rp = self.camera.reference_points(cams, self.uv_grid)
-        return torch.from_numpy(rp["ref"]).float(), torch.from_numpy(rp["valid_weight"])
+        return (torch.from_numpy(rp["ref"]).float().to(self.device),
+                torch.from_numpy(rp["valid_weight"]).to(self.device))
 
     @torch.no_grad()
     def uvformer(self, tokens, ref32, vw):
@@ -358,7 +432,7 @@ class Model:
         ref32, vw = self.cameras(cams)
         media = torch.cat([self.uvformer(tokens, ref32, vw), self.gripper(tokens)], 0)
         hidden = self.decoder(ids, media)
-        history.append(self.feature(hidden, torch.from_numpy(robot_obs)[None]))
+        history.append(self.feature(hidden, torch.from_numpy(robot_obs)[None].to(self.device)))
         del history[:-self.cfg["policy"]["window"]]
         action, prob = self.lstm(history)
         return action, prob, media
@@ -374,7 +448,7 @@ def bench_inputs(m):
     cams = mf.scene_cameras(mf.SCENES["seen"])
     robot_obs = np.zeros(15, np.float32)
     robot_obs[14] = 1.0
-    ids = torch.tensor([PROMPT_PAPER if m.name == "paper" else PROMPT_TINY], dtype=torch.long)
+    ids = torch.tensor([PROMPT_PAPER if m.name == "paper" else PROMPT_TINY], dtype=torch.long, device=m.device)
     return rgb_static, rgb_gripper, cams, robot_obs, ids
 
 
@@ -386,26 +460,28 @@ def run_stages(m, stages, args, log):
         m.need_fusion()
     if want & {"decoder", "head", "lstm", "step"}:
         m.need_lang()
+    m.to_device()
+    dev = m.device
     cfg = m.cfg
     C, S = cfg["vision"]["width"], cfg["vision"]["image_size"]
     G = S // cfg["vision"]["patch_size"]
     D, W = cfg["decoder"]["d_model"], cfg["policy"]["window"]
     rgb_static, rgb_gripper, cams, robot_obs, ids = bench_inputs(m)
-    state = torch.from_numpy(robot_obs)[None]
-    g = torch.Generator().manual_seed(0)
+    state = torch.from_numpy(robot_obs)[None].to(dev)
+    g = torch.Generator().manual_seed(0)  # CPU random numbers, moved: the same on every device
 
     # Inputs of each stage: what the previous stages compute, where they are built.
     with torch.no_grad():
         x = m.preprocess(rgb_static, rgb_gripper)
         ref32, vw = m.cameras(cams)
-        tokens = vit_tokens(m.vit, x) if m.vit is not None else torch.randn(2, G * G, C, generator=g)
+        tokens = vit_tokens(m.vit, x) if m.vit is not None else torch.randn(2, G * G, C, generator=g).to(dev)
         Q = cfg["uvformer"]["grid"][0] * cfg["uvformer"]["grid"][1]
         media = (torch.cat([m.uvformer(tokens, ref32, vw), m.gripper(tokens)], 0) if m.fusion is not None
-                 else torch.randn(Q + cfg["perceiver"]["latents"], C, generator=g))
+                 else torch.randn(Q + cfg["perceiver"]["latents"], C, generator=g).to(dev))
         if m.lang is not None:
             hidden = m.decoder(ids, media)
             feat = m.feature(hidden, state)
-            history = [feat + 0.01 * torch.randn(feat.shape, generator=g) for _ in range(W - 1)] + [feat]
+            history = [feat + 0.01 * torch.randn(feat.shape, generator=g).to(dev) for _ in range(W - 1)] + [feat]
     assert tokens.shape == (2, G * G, C), tokens.shape
     assert media.shape == (Q + cfg["perceiver"]["latents"], C), media.shape
 
@@ -434,15 +510,21 @@ def run_stages(m, stages, args, log):
             def fn():
                 action, _, _ = m.step(rgb_static, rgb_gripper, cams, robot_obs, ids, hist)
                 assert len(hist) == W
-                return action
-        r = time_it(fn, args.steps, args.warmup)
+                # The engine's step ends with the action on the host; on the CPU it is there.
+                return action.cpu() if dev == "cuda" else action
+        r = time_it(fn, args.steps, args.warmup, dev)
         result[name] = r
-        log(f"{name:<10} median {r['median_ms']:10.2f} ms   p90 {r['p90_ms']:10.2f} ms   "
+        gpu = f"   gpu {r['gpu_median_ms']:10.2f} ms" if "gpu_median_ms" in r else ""
+        log(f"{name:<10} median {r['median_ms']:10.2f} ms   p90 {r['p90_ms']:10.2f} ms{gpu}   "
             f"({r['steps']} steps, peak RSS {peak_rss_mb():.0f} MB)")
         if name == "step":
             with torch.no_grad():
                 action, prob, _ = m.step(rgb_static, rgb_gripper, cams, robot_obs, ids, hist)
-            assert torch.isfinite(action).all() and torch.isfinite(prob), action
+            finite = bool(torch.isfinite(action).all() and torch.isfinite(prob))
+            if args.autocast is None:
+                assert finite, action
+            elif not finite:  # reduced precision on random weights: the timing stands
+                log(f"           WARNING: non-finite action under {args.autocast} autocast")
             log(f"           action {[round(float(v), 4) for v in action]} (gripper p {float(prob):.4f}; "
                 f"random weights)")
     return result
@@ -485,8 +567,10 @@ def check_episode(m, log):
         dummy = torch.zeros(1, C, G, G)
         pe = m.fusion.petr(dummy, [m.petr_view], m.fusion.position_embedding(dummy), 84, 84, PETR_FOV)
         m.petr_pe = pe.flatten(2).transpose(1, 2)[0].contiguous()
+    m.to_device()
+
     def err(a, b):
-        a, b = torch.as_tensor(a).double(), torch.as_tensor(b).double()
+        a, b = torch.as_tensor(a).cpu().double(), torch.as_tensor(b).double()
         return float((a - b).abs().max() / b.abs().max().clamp_min(1e-30))
 
     n_steps = int(ep["input.steps"][0])
@@ -503,7 +587,7 @@ def check_episode(m, log):
             hist, t = [], 0
         t += 1
         max_t = max(max_t, t)
-        ids = torch.from_numpy(ep[q + "token_ids"].astype(np.int64))[None]
+        ids = torch.from_numpy(ep[q + "token_ids"].astype(np.int64))[None].to(m.device)
         action, prob, media = m.step(ep[p + "rgb_static"], ep[p + "rgb_gripper"], cams, ep[p + "robot_obs"], ids, hist)
         if q + "media" in ep:
             e_media = max(e_media, err(media, ep[q + "media"]))
@@ -550,6 +634,10 @@ def main(argv=None):
     ap.add_argument("--matmul", type=parse_mkn, default=None, metavar="MxKxN")
     ap.add_argument("--check-episode", action="store_true",
                     help="(tiny) check the step against tests/fixtures/episode_tiny.safetensors")
+    ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu",
+                    help="where the modules run (default cpu); cuda times with torch.cuda.synchronize")
+    ap.add_argument("--autocast", choices=sorted(AUTOCAST), default=None,
+                    help="(cuda) run under torch.autocast with this dtype instead of fp32")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     stages = parse_stages(args.stage, ap)
@@ -559,6 +647,15 @@ def main(argv=None):
         ap.error("--check-episode needs --model tiny")
     if args.steps < 1 or args.warmup < 0:
         ap.error("--steps must be >= 1 and --warmup >= 0")
+    if args.autocast is not None and args.device != "cuda":
+        ap.error("--autocast needs --device cuda (the CPU baseline is fp32)")
+    if args.autocast is not None and args.check_episode:
+        ap.error("--check-episode checks fp32 results to 1e-4: not with --autocast")
+    if args.device == "cuda":
+        why = cuda_unavailable_reason()
+        if why is not None:
+            ap.error(f"--device cuda: {why}")
+        strict_fp32()
 
     t_start = time.perf_counter()
     load_start = os.getloadavg()[0]  # other processes on the machine skew CPU timings
@@ -572,26 +669,36 @@ def main(argv=None):
         "framework": "pytorch",
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
-        "device": "cpu",
+        "device": args.device,
+        "dtype": "fp32" if args.autocast is None else f"{args.autocast}-autocast",
         "model": args.model,
         "stages": {},
         "gflops": None,
     }
+    if args.device == "cuda":
+        result["gpu"] = torch.cuda.get_device_name()
+        result["cuda"] = torch.version.cuda
+        log(f"device: {result['gpu']} (CUDA {result['cuda']}), {result['dtype']}")
+    # Every timed call runs inside this (a no-op for fp32).
+    precision = (torch.autocast(device_type="cuda", dtype=AUTOCAST[args.autocast]) if args.autocast is not None
+                 else contextlib.nullcontext())
 
     if args.matmul is not None:
         m, k, n = args.matmul
         g = torch.Generator().manual_seed(0)
-        x = torch.randn(m, k, generator=g)
-        w = torch.randn(k, n, generator=g)
-        with torch.no_grad():
-            r = time_it(lambda: x @ w, args.steps, args.warmup)
+        x = torch.randn(m, k, generator=g).to(args.device)
+        w = torch.randn(k, n, generator=g).to(args.device)
+        with torch.no_grad(), precision:
+            r = time_it(lambda: x @ w, args.steps, args.warmup, args.device)
         result["gflops"] = 2.0 * m * n * k / (r["median_ms"] * 1e-3) / 1e9
         result["matmul"] = {"shape": [m, k, n], "median_ms": r["median_ms"]}
+        if "gpu_median_ms" in r:
+            result["matmul"]["gpu_median_ms"] = r["gpu_median_ms"]
         log(f"matmul [{m},{k}] @ [{k},{n}]: median {r['median_ms']:.2f} ms, "
             f"p90 {r['p90_ms']:.2f} ms -> {result['gflops']:.1f} GFLOP/s")
 
     if args.check_episode:
-        ok, errs = check_episode(Model("tiny", log), log)
+        ok, errs = check_episode(Model("tiny", log, args.device), log)
         result["check_episode"] = dict(errs, ok=ok)
         if not ok:
             if args.json:
@@ -601,17 +708,20 @@ def main(argv=None):
     if stages:
         log(f"model {args.model}: {json.dumps({k: v for k, v in CONFIGS[args.model].items()})}")
         log(f"torch {torch.__version__}, {result['threads']} threads, load average {load_start:.2f}; "
-            f"--steps {args.steps} --warmup {args.warmup}")
+            f"{args.device}, {result['dtype']}; --steps {args.steps} --warmup {args.warmup}")
         for n_ in NOTES:
             log(f"  note: {n_}")
-        model = Model(args.model, log)
-        result["stages"] = run_stages(model, stages, args, log)
+        model = Model(args.model, log, args.device)
+        with precision:
+            result["stages"] = run_stages(model, stages, args, log)
         result["build_s"] = model.build_s
         result["prompt_tokens"] = len(PROMPT_TINY)
         result["history"] = CONFIGS[args.model]["policy"]["window"]
         result["notes"] = NOTES
 
     result["peak_rss_mb"] = peak_rss_mb()
+    if args.device == "cuda":
+        result["cuda_peak_mb"] = torch.cuda.max_memory_allocated() / 2**20
     result["wall_s"] = time.perf_counter() - t_start
     result["load_average"] = [load_start, os.getloadavg()[0]]  # 1-minute, at start and end
     log(f"peak RSS {result['peak_rss_mb']:.0f} MB, wall {result['wall_s']:.1f} s, "

@@ -122,7 +122,10 @@ class MSDeformAttn(nn.Module):
             N, Len_q, self.n_heads, self.n_levels * self.n_points)
         attention_weights = F.softmax(attention_weights, -1).view(
             N, Len_q, self.n_heads, self.n_levels, self.n_points)
+        # The shapes stay a host tensor (the sampling loop reads them as ints); the divisor goes
+        # where the offsets are (a no-op on the CPU).
         offset_normalizer = torch.stack([input_spatial_shapes[..., 1], input_spatial_shapes[..., 0]], -1)
+        offset_normalizer = offset_normalizer.to(sampling_offsets.device)
         sampling_locations = reference_points[:, :, None, :, None, :] \
             + sampling_offsets / offset_normalizer[None, None, None, :, None, :]
         self.last = {"sampling_locations": sampling_locations, "attention_weights": attention_weights}
