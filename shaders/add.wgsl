@@ -1,7 +1,7 @@
 // y[y_offset + i] = a[a_offset + i] + b[b_offset + i % b_len] for i < n: residual adds,
 // row-broadcast adds (b_len = cols), and adds into or out of a slice of a bigger buffer
 // (e.g. the gripper camera's tokens inside the ViT's batch).
-struct Params { n: u32, b_len: u32, a_offset: u32, b_offset: u32, y_offset: u32, _p0: u32, _p1: u32, _p2: u32 }
+#params AddParams
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> a: array<f32>;
 @group(0) @binding(2) var<storage, read> b: array<f32>;

@@ -7,12 +7,7 @@
 // one fused QKV buffer. bias: causal (key j visible to query i iff j <= i + seq_k - seq_q) and
 // ALiBi (slope_h = 2^(-alibi_max (h+1) / heads), bias = slope_h * (j - (seq_k - 1))).
 // key_mask (bit 0 of flags): keys with mask value 0 get -inf (padded prompts in a batch).
-struct Params {
-    batch: u32, heads: u32, seq_q: u32, seq_k: u32,
-    head_dim4: u32, q_stride4: u32, k_stride4: u32, o_stride4: u32,
-    q_offset4: u32, k_offset4: u32, v_offset4: u32, causal: u32,
-    scale: f32, alibi_max: f32, flags: u32, v_stride4: u32,
-}
+#params AttentionParams
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> q: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> kbuf: array<vec4<f32>>;

@@ -1,5 +1,5 @@
 // y[y_offset + i] = x[x_offset + i]: resets state that a plan refines in place (latents).
-struct Params { n: u32, x_offset: u32, y_offset: u32, _p: u32 }
+#params CopyParams
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read_write> y: array<f32>;

@@ -5,7 +5,7 @@
 // so that kv_h = kt_h vaug_h holds sum_j k~_j^T v_j and, in column hd, sum_j k~_j; and
 // num_h = qf_h kv_h holds numerator and denominator of every output row.
 // sin_i = sin(pi (i+1) / 2m) etc. come from a table computed once (`trig`: sines, then cosines).
-struct Params { seq: u32, heads: u32, head_dim: u32, mode: u32, pad: u32, head: u32, _p0: u32, _p1: u32 }
+#params CosformerFeatsParams
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> src: array<f32>;    // q, k or v: [seq, heads*hd]
 @group(0) @binding(2) var<storage, read> trig: array<f32>;   // [2, seq]

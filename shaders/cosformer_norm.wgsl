@@ -1,6 +1,6 @@
 // cosFormer output: o[i, h*hd + d] = num[h, i, d] / max(num[h, i, hd], 1e-6), where num holds,
 // per head, q~_i . kv[:, d] in columns < hd and q~_i . ksum in column hd (see cosformer_feats).
-struct Params { seq: u32, heads: u32, head_dim: u32, pad: u32 }
+#params CosformerNormParams
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> num: array<f32>;      // [heads, seq, pad]
 @group(0) @binding(2) var<storage, read_write> o: array<f32>;  // [seq, heads*hd]

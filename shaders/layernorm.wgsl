@@ -2,10 +2,7 @@
 // One invocation per row, two passes (mean, then centred variance) as PyTorch's result is
 // the exact biased variance. No workgroup memory: cheap on CPU adapters and the rows are few.
 // flags: bit 0 has beta (bias). x and y may be the same rows of different buffers.
-struct Params {
-    rows: u32, dim: u32, flags: u32, eps: f32,
-    x_offset: u32, ldx: u32, y_offset: u32, ldy: u32,
-}
+#params LayerNormParams
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read> gamma: array<f32>;

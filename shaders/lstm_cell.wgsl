@@ -2,7 +2,7 @@
 //   c = f * c_prev + i * g,  h = o * tanh(c)
 // `gates` row already holds W_ih x_t + W_hh h_{t-1} + b_ih + b_hh. flags bit 0: c_prev is zero
 // (the first step of a run from a zero state).
-struct Params { hidden: u32, gates_offset: u32, h_offset: u32, flags: u32 }
+#params LstmCellParams
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> gates: array<f32>;
 @group(0) @binding(2) var<storage, read_write> c: array<f32>;  // [hidden], updated in place

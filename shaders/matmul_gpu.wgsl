@@ -11,13 +11,25 @@
 // K and any x/y offset and stride work. Invocation (tx, ty) owns rows ty + 16 i (i = 0..3) and
 // columns 4 tx .. 4 tx + 3: its x reads from workgroup memory are broadcasts within a row of the
 // workgroup and its w reads are consecutive vec4s.
-struct Params {
-    m: u32, n: u32, k: u32, flags: u32,
-    x_offset: u32, ldx: u32, y_offset: u32, ldy: u32,
-}
+//
+// F16: w stored as f16 (same tiles, same semantics), widened to f32 when staged; x, bias, y and
+// every sum stay f32. w layout: 64-column panels of halves, two per u32 (low 16 bits = the lower
+// column). Panel p = columns 64p .. 64p + 63, stored K rows x 64 halves (128 bytes per row),
+// panel after panel: element (k, n) is half ((n / 64) * K + k) * 64 + n % 64. N is padded with
+// zero columns to a multiple of 64, the tile width, so a tile's 64 columns of a k row are 32
+// consecutive u32 (128 bytes) and each invocation stages 2 u32 (4 values) per stage.
+// unpack2x16float is core WGSL: no shader-f16 feature needed.
+#variant matmul_gpu
+#variant matmul_gpu_f16 F16
+#include "common/activation.wgsl"
+#params MatmulParams
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
+#ifdef F16
+@group(0) @binding(2) var<storage, read> w: array<u32>;      // [K, N] halves in 64-column panels
+#else
 @group(0) @binding(2) var<storage, read> w: array<f32>;      // [K, N]
+#endif
 @group(0) @binding(3) var<storage, read> bias: array<f32>;   // [N], or a dummy
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
 
@@ -48,6 +60,20 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
             if (gr < p.m && gk < p.k) { v = x[p.x_offset + gr * p.ldx + gk]; }
             xs[r][t % 16u] = v;
         }
+#ifdef F16
+        // Stage w, 16 k x 64 columns (panel wg.x): invocation t loads columns 2 (t % 32), + 1 of k
+        // rows t / 32 + 8 i, one u32 each (32 consecutive invocations read 32 consecutive u32).
+        // Columns past N are the panel's zero padding.
+        for (var i = 0u; i < 2u; i++) {
+            let kk = t / 32u + 8u * i;
+            let c = 2u * (t % 32u);
+            let gk = k0 + kk;
+            var v = vec2<f32>();
+            if (gk < p.k) { v = unpack2x16float(w[(wg.x * p.k + gk) * 32u + t % 32u]); }
+            ws[kk][c / 4u][c % 4u] = v.x;
+            ws[kk][c / 4u][c % 4u + 1u] = v.y;
+        }
+#else
         // Stage w, 16 k x 64 columns: invocation t loads column t % 64 of k rows t / 64 + 4 i
         // (64 consecutive invocations read 64 consecutive floats).
         for (var i = 0u; i < 4u; i++) {
@@ -59,6 +85,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
             if (gk < p.k && gc < p.n) { v = w[gk * p.n + gc]; }
             ws[kk][c / 4u][c % 4u] = v;
         }
+#endif
         workgroupBarrier();
         for (var kk = 0u; kk < TK; kk++) {
             let b = ws[kk][tx];
@@ -70,7 +97,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
         workgroupBarrier();
     }
 
-    let act = p.flags & 0xffu;
+    let act = p.flags & {{MATMUL_ACT_MASK}}u;
     for (var i = 0u; i < 4u; i++) {
         let row = row0 + ty + 16u * i;
         if (row >= p.m) { continue; }
@@ -78,10 +105,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
             let col = col0 + tx * 4u + j;
             if (col >= p.n) { continue; }
             var v = acc[i][j];
-            if ((p.flags & 0x100u) != 0u) { v += bias[col]; }
+            if ((p.flags & {{MATMUL_HAS_BIAS}}u) != 0u) { v += bias[col]; }
             v = activate(v, act);
             let yi = p.y_offset + row * p.ldy + col;
-            if ((p.flags & 0x200u) != 0u) { v += y[yi]; }
+            if ((p.flags & {{MATMUL_ACCUMULATE}}u) != 0u) { v += y[yi]; }
             y[yi] = v;
         }
     }

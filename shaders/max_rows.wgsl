@@ -1,5 +1,5 @@
 // y[c] = max over rows r < rows of x[r, c]: the policy's max-pool over prompt tokens.
-struct Params { rows: u32, cols: u32, _p0: u32, _p1: u32 }
+#params MaxRowsParams
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read_write> y: array<f32>;

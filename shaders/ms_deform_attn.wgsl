@@ -5,10 +5,7 @@
 // outside the map contribute zero. Levels share value maps: level l reads camera map l % cams
 // (the value sequence repeats the cameras' tokens per z anchor). One invocation per
 // (q, h, 4 channels).
-struct Params {
-    queries: u32, heads: u32, head_dim: u32, levels: u32,
-    points: u32, cams: u32, grid: u32, value_rows_per_cam: u32,
-}
+#params DeformParams
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> value: array<vec4<f32>>;   // [cams*G*G, heads*hd]
 @group(0) @binding(2) var<storage, read> offsets: array<f32>;       // [Q, heads*L*P*2] (x, y)

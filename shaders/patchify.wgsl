@@ -1,7 +1,7 @@
 // im2col for the patch embedding: images [B, 3, S, S] (normalized, CHW) -> rows [B*G*G, 3*P*P]
 // in (channel, ky, kx) order, so that a matmul with conv1.weight viewed as [D, 3*P*P] (and
 // transposed) equals Conv2d(3, D, P, stride P, bias=False). Patch index g = gy*G + gx.
-struct Params { batch: u32, size: u32, psize: u32, grid: u32 }
+#params PatchifyParams
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> img: array<f32>;
 @group(0) @binding(2) var<storage, read_write> cols: array<f32>;

@@ -1,5 +1,5 @@
 // y[r, c] = x[r, c] / d[r]: the UVFormer output divided by each query's valid-view count.
-struct Params { rows: u32, cols: u32, _p0: u32, _p1: u32 }
+#params ScaleRowsParams
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read> d: array<f32>;

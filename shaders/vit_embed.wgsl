@@ -1,5 +1,5 @@
 // Token sequence of the ViT: out[b, 0] = class_embedding + pos[0]; out[b, 1+t] = patch[b, t] + pos[1+t].
-struct Params { batch: u32, tokens: u32, width: u32, _p: u32 }
+#params VitEmbedParams
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> patches: array<f32>;  // [B*T, D]
 @group(0) @binding(2) var<storage, read> cls: array<f32>;      // [D]

@@ -1,5 +1,6 @@
-// Shared by every kernel with a fused activation; the loader prepends it (see src/gpu/kernels.rs).
-// Codes: 0 none, 1 QuickGELU x*sigmoid(1.702x), 2 exact (erf) GELU, 3 ReLU, 4 tanh, 5 sigmoid.
+// The fused activations, included by every kernel that has them (`#include
+// "common/activation.wgsl"`). The codes are ops::Activation's, substituted at build time:
+// {{ACT_NONE}} none, {{ACT_QUICK_GELU}} QuickGELU x*sigmoid(1.702x), {{ACT_GELU}} exact (erf) GELU, {{ACT_RELU}} ReLU, {{ACT_TANH}} tanh, {{ACT_SIGMOID}} sigmoid.
 
 // erf via erfc's Chebyshev fit (Numerical Recipes erfcc): fractional error < 1.2e-7, far below
 // the 1e-4 stage tolerance. WGSL has no erf builtin.
@@ -16,13 +17,14 @@ fn sigmoid_(x: f32) -> f32 {
     return 1.0 / (1.0 + exp(-x));
 }
 
+// Anything else, ACT_NONE included, is the identity.
 fn activate(x: f32, act: u32) -> f32 {
     switch act {
-        case 1u: { return x * sigmoid_(1.702 * x); }
-        case 2u: { return 0.5 * x * (1.0 + erf_approx(x * 0.70710678118654752)); }
-        case 3u: { return max(x, 0.0); }
-        case 4u: { return tanh(x); }
-        case 5u: { return sigmoid_(x); }
+        case {{ACT_QUICK_GELU}}u: { return x * sigmoid_(1.702 * x); }
+        case {{ACT_GELU}}u: { return 0.5 * x * (1.0 + erf_approx(x * 0.70710678118654752)); }
+        case {{ACT_RELU}}u: { return max(x, 0.0); }
+        case {{ACT_TANH}}u: { return tanh(x); }
+        case {{ACT_SIGMOID}}u: { return sigmoid_(x); }
         default: { return x; }
     }
 }

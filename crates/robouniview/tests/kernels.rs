@@ -7,7 +7,7 @@
 //! near 1e-6 of the output's scale, so 1e-5 passes a correct kernel and fails any indexing bug
 //! (which gives errors of order 1).
 //!
-//! f16 weight storage (`WeightStorage::F16`, the `*_f16.wgsl` kernels) is held to the same 1e-5:
+//! f16 weight storage (`WeightStorage::F16`, the `matmul_*_f16` kernels) is held to the same 1e-5:
 //! the reference then uses the same f16-rounded weights (`w16` below), so the only difference
 //! left is f32 summation order; rounding the weights is tested on its own, exactly.
 mod common;

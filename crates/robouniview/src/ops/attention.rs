@@ -1,5 +1,6 @@
 //! Multi-head softmax attention without a materialised score matrix.
 
+use super::params::AttentionParams;
 use crate::error::{Error, Result};
 use crate::gpu::{groups_1d, kernels, AdapterKind, GpuTensor, PlanBuilder};
 
@@ -22,27 +23,6 @@ impl AttentionVariant {
             AdapterKind::Gpu => Self::Gpu,
         }
     }
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    batch: u32,
-    heads: u32,
-    seq_q: u32,
-    seq_k: u32,
-    head_dim4: u32,
-    q_stride4: u32,
-    k_stride4: u32,
-    o_stride4: u32,
-    q_offset4: u32,
-    k_offset4: u32,
-    v_offset4: u32,
-    causal: u32,
-    scale: f32,
-    alibi_max: f32,
-    flags: u32,
-    v_stride4: u32,
 }
 
 /// Where q, k, v and o live. All offsets and strides are in f32 elements and must be multiples
@@ -150,7 +130,7 @@ pub fn attention_with(
         }
     }
     let ctx = plan.ctx();
-    let params = Params {
+    let params = AttentionParams {
         batch: s.batch as u32,
         heads: s.heads as u32,
         seq_q: s.seq_q as u32,
@@ -167,6 +147,7 @@ pub fn attention_with(
         alibi_max: s.alibi_max,
         flags: key_mask.is_some() as u32,
         v_stride4: (s.v_stride / 4) as u32,
+        ..Default::default()
     };
     let mask = key_mask.map(|m| &m.buffer).unwrap_or(ctx.dummy());
     let buffers = [&q.buffer, &k.buffer, &v.buffer, mask, &o.buffer];
@@ -191,7 +172,7 @@ pub fn attention_with(
                 ("MASKED", if key_mask.is_some() { 1.0 } else { 0.0 }),
             ];
             let pipeline = ctx.kernel(&kernels::ATTENTION_CPU, &consts)?;
-            let p = CpuParams { base: params, q_first: first as u32, pad: [0; 3] };
+            let p = AttentionParams { q_first: first as u32, ..params };
             let groups = [count.div_ceil(8 * qpl) as u32, (s.batch * s.heads) as u32, 1];
             plan.dispatch(&pipeline, &p, &buffers, groups);
         }
@@ -201,15 +182,6 @@ pub fn attention_with(
     let n = (s.batch * s.heads * s.seq_q).div_ceil(64) as u32;
     plan.dispatch(&pipeline, &params, &buffers, groups_1d(ctx, n));
     Ok(())
-}
-
-/// `attention_cpu.wgsl`'s parameters: the generic ones and the first query of the dispatch.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct CpuParams {
-    base: Params,
-    q_first: u32,
-    pad: [u32; 3],
 }
 
 /// Queries per lane of the CPU kernel's full tiles (a workgroup owns 8 times as many).

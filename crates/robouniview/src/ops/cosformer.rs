@@ -5,29 +5,9 @@
 //! clamped denominator. The re-weighted features come from `cosformer_feats.wgsl`.
 
 use super::matmul::{matmul, Activation, Linear, MatView, WeightStorage};
+use super::params::{CosformerFeatsParams, CosformerNormParams};
 use crate::error::{Error, Result};
 use crate::gpu::{groups_1d, kernels, GpuContext, GpuTensor, PlanBuilder};
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct FeatParams {
-    seq: u32,
-    heads: u32,
-    head_dim: u32,
-    mode: u32,
-    pad: u32,
-    head: u32,
-    _p: [u32; 2],
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct NormParams {
-    seq: u32,
-    heads: u32,
-    head_dim: u32,
-    pad: u32,
-}
 
 /// The re-weighting table `[sin(pi (i+1) / 2m) for i < m, then cos(...)]`, m = seq, computed in
 /// f32 in the reference's order ((i+1) * pi/2 / m).
@@ -94,14 +74,14 @@ impl Cosformer {
         let ctx = plan.ctx();
         let feats = ctx.kernel(&kernels::COSFORMER_FEATS, &[])?;
         let f = 2 * hd;
-        let fp = |mode: u32, head: usize| FeatParams {
+        let fp = |mode: u32, head: usize| CosformerFeatsParams {
             seq: seq as u32,
             heads: heads as u32,
             head_dim: hd as u32,
             mode,
             pad: pad as u32,
             head: head as u32,
-            _p: [0; 2],
+            ..Default::default()
         };
         let n = |count: usize| groups_1d(ctx, count.div_ceil(64) as u32);
         plan.dispatch(&feats, &fp(0, 0), &[&q.buffer, &self.trig.buffer, &self.qf.buffer], n(seq * heads * f));
@@ -119,7 +99,7 @@ impl Cosformer {
             matmul(plan, qf_h, seq, &self.kv[h], num_h, Activation::None, false)?;
         }
         let norm = ctx.kernel(&kernels::COSFORMER_NORM, &[])?;
-        let np = NormParams { seq: seq as u32, heads: heads as u32, head_dim: hd as u32, pad: pad as u32 };
+        let np = CosformerNormParams { seq: seq as u32, heads: heads as u32, head_dim: hd as u32, pad: pad as u32 };
         plan.dispatch(&norm, &np, &[&self.num.buffer, &o.buffer], n(seq * width));
         Ok(())
     }

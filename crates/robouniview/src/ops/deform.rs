@@ -1,20 +1,8 @@
 //! Multi-scale deformable attention sampling (SPEC §4), after the offset / logit projections.
 
+use super::params::DeformParams;
 use crate::error::{Error, Result};
 use crate::gpu::{groups_1d, kernels, GpuTensor, PlanBuilder};
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    queries: u32,
-    heads: u32,
-    head_dim: u32,
-    levels: u32,
-    points: u32,
-    cams: u32,
-    grid: u32,
-    value_rows_per_cam: u32,
-}
 
 #[derive(Debug, Clone, Copy)]
 pub struct DeformShape {
@@ -58,7 +46,7 @@ pub fn ms_deform_attn(
         ));
     }
     let ctx = plan.ctx();
-    let params = Params {
+    let params = DeformParams {
         queries: s.queries as u32,
         heads: s.heads as u32,
         head_dim: (width / s.heads) as u32,

@@ -1,27 +1,8 @@
 //! Small memory-bound kernels: residual add, patch im2col, ViT token assembly.
 
+use super::params::{AddParams, CopyParams, LstmCellParams, MaxRowsParams, PatchifyParams, ScaleRowsParams, VitEmbedParams};
 use crate::error::{Error, Result};
 use crate::gpu::{groups_1d, kernels, GpuTensor, PlanBuilder};
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct P4 {
-    a: u32,
-    b: u32,
-    c: u32,
-    d: u32,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct AddParams {
-    n: u32,
-    b_len: u32,
-    a_offset: u32,
-    b_offset: u32,
-    y_offset: u32,
-    _p: [u32; 3],
-}
 
 /// `y = a + b`, where `b` is either as long as `a` or one row broadcast over `a`'s rows.
 pub fn add(plan: &mut PlanBuilder, a: &GpuTensor, b: &GpuTensor, y: &GpuTensor) -> Result<()> {
@@ -55,7 +36,7 @@ pub fn add_slices(
         a_offset: a_offset as u32,
         b_offset: b_offset as u32,
         y_offset: y_offset as u32,
-        _p: [0; 3],
+        ..Default::default()
     };
     plan.dispatch(&p, &params, &[&a.buffer, &b.buffer, &y.buffer], groups_1d(ctx, n.div_ceil(64) as u32));
     Ok(())
@@ -68,7 +49,7 @@ pub fn copy(plan: &mut PlanBuilder, x: &GpuTensor, x_offset: usize, y: &GpuTenso
     }
     let ctx = plan.ctx();
     let p = ctx.kernel(&kernels::COPY, &[])?;
-    let params = P4 { a: n as u32, b: x_offset as u32, c: y_offset as u32, d: 0 };
+    let params = CopyParams { n: n as u32, x_offset: x_offset as u32, y_offset: y_offset as u32, _p: 0 };
     plan.dispatch(&p, &params, &[&x.buffer, &y.buffer], groups_1d(ctx, n.div_ceil(64) as u32));
     Ok(())
 }
@@ -81,7 +62,7 @@ pub fn scale_rows(plan: &mut PlanBuilder, x: &GpuTensor, d: &GpuTensor, y: &GpuT
     }
     let ctx = plan.ctx();
     let p = ctx.kernel(&kernels::SCALE_ROWS, &[])?;
-    let params = P4 { a: rows as u32, b: (x.numel() / rows) as u32, c: 0, d: 0 };
+    let params = ScaleRowsParams { rows: rows as u32, cols: (x.numel() / rows) as u32, ..Default::default() };
     plan.dispatch(&p, &params, &[&x.buffer, &d.buffer, &y.buffer], groups_1d(ctx, x.numel().div_ceil(64) as u32));
     Ok(())
 }
@@ -97,7 +78,7 @@ pub fn patchify(plan: &mut PlanBuilder, img: &GpuTensor, batch: usize, size: usi
     let n = cols.numel();
     plan.dispatch(
         &p,
-        &P4 { a: batch as u32, b: size as u32, c: patch as u32, d: grid as u32 },
+        &PatchifyParams { batch: batch as u32, size: size as u32, psize: patch as u32, grid: grid as u32 },
         &[&img.buffer, &cols.buffer],
         groups_1d(ctx, n.div_ceil(64) as u32),
     );
@@ -125,7 +106,7 @@ pub fn vit_embed(
     let p = ctx.kernel(&kernels::VIT_EMBED, &[])?;
     plan.dispatch(
         &p,
-        &P4 { a: batch as u32, b: tokens as u32, c: width as u32, d: 0 },
+        &VitEmbedParams { batch: batch as u32, tokens: tokens as u32, width: width as u32, _p: 0 },
         &[&patches.buffer, &cls.buffer, &pos.buffer, &out.buffer],
         groups_1d(ctx, out.numel().div_ceil(64) as u32),
     );
@@ -142,7 +123,7 @@ pub fn max_rows(plan: &mut PlanBuilder, x: &GpuTensor, rows: usize, y: &GpuTenso
     let p = ctx.kernel(&kernels::MAX_ROWS, &[])?;
     plan.dispatch(
         &p,
-        &P4 { a: rows as u32, b: cols as u32, c: 0, d: 0 },
+        &MaxRowsParams { rows: rows as u32, cols: cols as u32, ..Default::default() },
         &[&x.buffer, &y.buffer],
         groups_1d(ctx, cols.div_ceil(64) as u32),
     );
@@ -168,7 +149,8 @@ pub fn lstm_cell(
     }
     let ctx = plan.ctx();
     let p = ctx.kernel(&kernels::LSTM_CELL, &[])?;
-    let params = P4 { a: hidden as u32, b: gates_offset as u32, c: h_offset as u32, d: zero_state as u32 };
+    let params =
+        LstmCellParams { hidden: hidden as u32, gates_offset: gates_offset as u32, h_offset: h_offset as u32, flags: zero_state as u32 };
     plan.dispatch(&p, &params, &[&gates.buffer, &c.buffer, &h.buffer], [(hidden as u32).div_ceil(64), 1, 1]);
     Ok(())
 }

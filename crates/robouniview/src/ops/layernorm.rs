@@ -1,21 +1,9 @@
 //! LayerNorm over the last dimension, with or without bias.
 
 use super::matmul::MatView;
+use super::params::LayerNormParams;
 use crate::error::{Error, Result};
 use crate::gpu::{groups_1d, kernels, GpuTensor, PlanBuilder};
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    rows: u32,
-    dim: u32,
-    flags: u32,
-    eps: f32,
-    x_offset: u32,
-    ldx: u32,
-    y_offset: u32,
-    ldy: u32,
-}
 
 /// A LayerNorm's parameters on the GPU.
 #[derive(Clone, Debug)]
@@ -35,7 +23,7 @@ pub fn layernorm(plan: &mut PlanBuilder, x: MatView, rows: usize, ln: &LayerNorm
         }
     }
     let ctx = plan.ctx();
-    let params = Params {
+    let params = LayerNormParams {
         rows: rows as u32,
         dim: dim as u32,
         flags: ln.beta.is_some() as u32,

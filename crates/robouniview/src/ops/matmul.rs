@@ -4,23 +4,15 @@
 //! columns are consecutive in memory and a thread can load them as vec4.
 //!
 //! Weights are stored as f32 or, optionally, f16 ([`WeightStorage`]): half the memory and half
-//! the weight traffic. Every kernel has an f16 twin (`shaders/matmul_*_f16.wgsl`) that widens the
-//! halves with `unpack2x16float` (core WGSL, so no adapter feature is needed): x, bias, y and the
-//! accumulation stay f32. f16 weights are laid out in 64-column panels (see [`f16_panels`]): the
+//! the weight traffic. Every kernel has an f16 variant (`matmul_*_f16`, the `F16` branches of
+//! `shaders/matmul_*.wgsl`) that widens the halves with `unpack2x16float` (core WGSL, so no
+//! adapter feature is needed): x, bias, y and the accumulation stay f32. f16 weights are laid out in 64-column panels (see [`f16_panels`]): the
 //! 64 columns a tile of either tiled kernel computes are then one contiguous stream.
 
+pub use super::params::Activation;
+use super::params::{MatmulParams, MATMUL_ACCUMULATE, MATMUL_HAS_BIAS};
 use crate::error::{Error, Result};
 use crate::gpu::{groups_1d, kernels, AdapterKind, GpuContext, GpuTensor, PlanBuilder};
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Activation {
-    None = 0,
-    QuickGelu = 1,
-    Gelu = 2,
-    Relu = 3,
-    Tanh = 4,
-    Sigmoid = 5,
-}
 
 /// Which matmul kernel: chosen by adapter kind unless forced.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -112,8 +104,8 @@ impl Linear {
     }
 }
 
-/// Width of the column panels of f16 weights: the tile width of `matmul_cpu_f16.wgsl` and
-/// `matmul_gpu_f16.wgsl`.
+/// Width of the column panels of f16 weights: the tile width of the `matmul_cpu_f16` and
+/// `matmul_gpu_f16` kernels.
 pub const F16_PANEL: usize = 64;
 
 /// A `[K, N]` f32 matrix as the f16 weight layout: each half the f32 rounded to nearest even
@@ -126,7 +118,7 @@ pub const F16_PANEL: usize = 64;
 /// its weights as one sequential stream. On lavapipe the `[K, N]` row layout (128 bytes per k row
 /// of a tile, 2N bytes apart) made the f16 CPU kernel 0.55-0.7x as fast as the f32 one for weights
 /// of 4 MB and more although it moves half the bytes; panels make it 1.15-1.6x as fast on the ViT
-/// shapes and 1.9-4.5x at M = 12 (see `shaders/matmul_cpu_f16.wgsl`).
+/// shapes and 1.9-4.5x at M = 12 (see `shaders/matmul_cpu.wgsl`).
 pub fn f16_panels(w_t: &[f32], k: usize, n: usize) -> Vec<u16> {
     let np = n.next_multiple_of(F16_PANEL);
     let mut out = vec![0u16; k * np];
@@ -156,19 +148,6 @@ impl GpuTensor {
     pub fn mat(&self) -> MatView<'_> {
         MatView { t: self, offset: 0, ld: self.cols() }
     }
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    flags: u32,
-    x_offset: u32,
-    ldx: u32,
-    y_offset: u32,
-    ldy: u32,
 }
 
 fn check_view(what: &str, v: &MatView, rows: usize, cols: usize) -> Result<()> {
@@ -208,8 +187,8 @@ pub fn matmul_with(
         }
     }
     let ctx = plan.ctx();
-    let flags = act as u32 | if lin.bias.is_some() { 0x100 } else { 0 } | if accumulate { 0x200 } else { 0 };
-    let params = Params {
+    let flags = act as u32 | if lin.bias.is_some() { MATMUL_HAS_BIAS } else { 0 } | if accumulate { MATMUL_ACCUMULATE } else { 0 };
+    let params = MatmulParams {
         m: m as u32,
         n: n as u32,
         k: k as u32,
@@ -275,9 +254,10 @@ const _: () = assert!(F16_PANEL == CPU_COLS && F16_PANEL == GPU_TILE);
 
 /// Whether `matmul_cpu.wgsl` can run this product. It reads x and w as vec4<u64> (8 floats), so
 /// w rows must start on 8-float boundaries (N % 8 == 0) and every x value must lie in a whole
-/// 32-byte element of its buffer (`matmul_cpu_f16.wgsl` reads 8 halves of w as one vec4<u32>
-/// and needs the same N % 8 == 0, for its stores of 8 columns, and the same x conditions); it hands x values between the 8 lanes of a workgroup with
-/// subgroup broadcasts, so the adapter must have subgroups of at least 8.
+/// 32-byte element of its buffer (the `F16` variant reads 8 halves of w as one vec4<u32> and
+/// needs the same N % 8 == 0, for its stores of 8 columns, and the same x conditions); it hands
+/// x values between the 8 lanes of a workgroup with subgroup broadcasts, so the adapter must have
+/// subgroups of at least 8.
 fn cpu_tiles_fit(ctx: &GpuContext, x: &MatView, m: usize, k: usize, n: usize) -> bool {
     let features = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_INT64;
     let x_end = (x.offset + (m - 1) * x.ld + k) as u64 * 4;
@@ -292,7 +272,7 @@ fn cpu_tiles_fit(ctx: &GpuContext, x: &MatView, m: usize, k: usize, n: usize) ->
 fn dispatch_rows(
     plan: &mut PlanBuilder,
     pipeline: &crate::gpu::kernels::Kernel,
-    params: &Params,
+    params: &MatmulParams,
     buffers: &[&wgpu::Buffer],
     start: usize,
     rows: usize,
@@ -307,7 +287,7 @@ fn dispatch_rows(
     let mut r = start;
     while r < start + rows {
         let count = chunk.min(start + rows - r);
-        let p = Params {
+        let p = MatmulParams {
             m: count as u32,
             x_offset: params.x_offset + (r * params.ldx as usize) as u32,
             y_offset: params.y_offset + (r * params.ldy as usize) as u32,
