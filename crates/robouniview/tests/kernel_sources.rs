@@ -1,0 +1,257 @@
+//! The kernel sources, which `build.rs` expands from the templates in `shaders/` (this test
+//! includes `build.rs` and runs the same code). Fails when
+//! - a variant's WGSL differs from its committed copy `shaders/generated/<name>.wgsl`, or a copy
+//!   has no variant: a template, a Params struct or the preprocessor changed what a kernel
+//!   compiles. Review the change, then update the copies with
+//!   `ROBOUNIVIEW_BLESS=1 cargo test --release -p robouniview --test kernel_sources`;
+//! - the library's compiled-in sources are not what the templates expand to now;
+//! - a variant does not parse or validate as WGSL (naga, wgpu's own front end);
+//! - a kernel's uniform `struct Params` differs from its Rust struct in `ops::params` in member
+//!   names, types, offsets or size;
+//! - the preprocessor's directives, expressions or error messages misbehave (the unit tests at
+//!   the end, on small templates written here).
+
+#[path = "../build.rs"]
+#[allow(dead_code)]
+mod build_script;
+
+use std::path::{Path, PathBuf};
+
+use build_script::{expand, generate_all, variants, Variant};
+use robouniview::gpu::kernels;
+use robouniview::ops::{params, Activation};
+
+fn shaders() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shaders")
+}
+
+/// Line (1-based) where two texts first differ.
+fn first_difference(a: &str, b: &str) -> usize {
+    a.lines().zip(b.lines()).position(|(x, y)| x != y).unwrap_or(a.lines().count().min(b.lines().count())) + 1
+}
+
+#[test]
+fn generated_kernels_match_their_committed_copies() {
+    let generated = generate_all(&shaders()).unwrap();
+    let built: Vec<&str> = kernels::ALL.iter().map(|k| k.name).collect();
+    let expanded: Vec<&str> = generated.iter().map(|g| g.variant.name.as_str()).collect();
+    assert_eq!(built, expanded, "the library was built from other templates than shaders/ holds");
+    for (k, g) in kernels::ALL.iter().zip(&generated) {
+        assert!(
+            k.source == g.source,
+            "{}: compiled-in source differs from the templates' expansion at line {}",
+            k.name,
+            first_difference(k.source, &g.source)
+        );
+        assert_eq!((k.template, k.defines.len()), (g.variant.template.as_str(), g.variant.defines.len()), "{}", k.name);
+    }
+
+    let dir = shaders().join("generated");
+    let mut problems = Vec::new();
+    for g in &generated {
+        let path = dir.join(format!("{}.wgsl", g.variant.name));
+        match std::fs::read_to_string(&path) {
+            Ok(copy) if copy == g.source => {}
+            Ok(copy) => problems.push(format!(
+                "{}: differs from shaders/generated/{0}.wgsl from line {}",
+                g.variant.name,
+                first_difference(&copy, &g.source)
+            )),
+            Err(_) => problems.push(format!("{}: no shaders/generated/{0}.wgsl", g.variant.name)),
+        }
+    }
+    let copies: Vec<PathBuf> = std::fs::read_dir(&dir).map(|d| d.filter_map(|e| e.ok()).map(|e| e.path()).collect()).unwrap_or_default();
+    let stale: Vec<PathBuf> = copies
+        .into_iter()
+        .filter(|p| !generated.iter().any(|g| p.file_name().is_some_and(|n| n == format!("{}.wgsl", g.variant.name).as_str())))
+        .collect();
+    problems.extend(
+        stale.iter().map(|p| format!("shaders/generated/{}: a copy of no variant", p.file_name().unwrap_or_default().to_string_lossy())),
+    );
+
+    if std::env::var_os("ROBOUNIVIEW_BLESS").is_some() {
+        std::fs::create_dir_all(&dir).unwrap();
+        for g in &generated {
+            std::fs::write(dir.join(format!("{}.wgsl", g.variant.name)), &g.source).unwrap();
+        }
+        for p in &stale {
+            std::fs::remove_file(p).unwrap();
+        }
+        return;
+    }
+    assert!(
+        problems.is_empty(),
+        "{}\nReview the change, then update the copies: ROBOUNIVIEW_BLESS=1 cargo test --release -p robouniview --test kernel_sources",
+        problems.join("\n")
+    );
+}
+
+fn parse(k: &kernels::KernelSource) -> naga::Module {
+    naga::front::wgsl::parse_str(k.source).unwrap_or_else(|e| panic!("{}: {}", k.name, e.emit_to_string(k.source)))
+}
+
+#[test]
+fn every_variant_is_valid_wgsl() {
+    // What the kernels need beyond core WGSL: subgroups and 64-bit integers (the CPU kernels; the
+    // host checks the adapter has them) and unpack2x16float (the f16 weight kernels; wgpu grants
+    // it with the downlevel flag SHADER_F16_IN_F32, which Vulkan, Metal and DX12 devices have).
+    use naga::valid::Capabilities;
+    let caps = Capabilities::SUBGROUP | Capabilities::SHADER_INT64 | Capabilities::SHADER_FLOAT16_IN_FLOAT32;
+    for k in kernels::ALL {
+        let module = parse(k);
+        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), caps)
+            .validate(&module)
+            .unwrap_or_else(|e| panic!("{}: {}", k.name, e.emit_to_string(k.source)));
+        assert!(module.entry_points.iter().any(|e| e.name == "main"), "{}: no entry point `main`", k.name);
+    }
+}
+
+/// The Rust struct a kernel's Params were written from, named in the line `#params` writes.
+fn rust_params(k: &kernels::KernelSource) -> &'static robouniview::ops::ParamsLayout {
+    let marker = "// Params: robouniview::ops::params::";
+    let line = k.source.lines().find_map(|l| l.strip_prefix(marker)).unwrap_or_else(|| panic!("{}: no `#params`", k.name));
+    let name = line.split_whitespace().next().unwrap();
+    params::ALL.iter().find(|p| p.name == name).unwrap_or_else(|| panic!("{}: no Params struct {name}", k.name))
+}
+
+#[test]
+fn params_layouts_match_the_rust_structs() {
+    let mut used = Vec::new();
+    for k in kernels::ALL {
+        let module = parse(k);
+        let rust = rust_params(k);
+        used.push(rust.name);
+        let uniform = module
+            .global_variables
+            .iter()
+            .map(|(_, g)| g)
+            .find(|g| g.space == naga::AddressSpace::Uniform && g.binding.as_ref().is_some_and(|b| (b.group, b.binding) == (0, 0)))
+            .unwrap_or_else(|| panic!("{}: no uniform at group 0 binding 0", k.name));
+        let ty = &module.types[uniform.ty];
+        let naga::TypeInner::Struct { members, span } = &ty.inner else { panic!("{}: the uniform is not a struct", k.name) };
+        let got: Vec<(String, &str, usize)> = members
+            .iter()
+            .map(|m| {
+                let ty = match module.types[m.ty].inner {
+                    naga::TypeInner::Scalar(naga::Scalar::U32) => "u32",
+                    naga::TypeInner::Scalar(naga::Scalar::I32) => "i32",
+                    naga::TypeInner::Scalar(naga::Scalar::F32) => "f32",
+                    ref other => panic!("{}: member {:?} is {other:?}", k.name, m.name),
+                };
+                (m.name.clone().unwrap_or_default(), ty, m.offset as usize)
+            })
+            .collect();
+        let want: Vec<(String, &str, usize)> = rust.fields.iter().map(|f| (f.name.to_string(), f.ty, f.offset)).collect();
+        assert_eq!(got, want, "{}: WGSL Params vs {}", k.name, rust.name);
+        assert_eq!(*span as usize, rust.size, "{}: WGSL Params size vs size_of::<{}>()", k.name, rust.name);
+    }
+    for p in params::ALL {
+        assert!(used.contains(&p.name), "{} is the Params of no kernel", p.name);
+    }
+}
+
+/// Every activation has its code in the shaders' `activate` switch (its numerics are tested in
+/// tests/kernels.rs).
+#[test]
+fn activation_codes_reach_the_shaders() {
+    let src = kernels::MATMUL_GPU.source;
+    for (act, code) in
+        [(Activation::QuickGelu, 1), (Activation::Gelu, 2), (Activation::Relu, 3), (Activation::Tanh, 4), (Activation::Sigmoid, 5)]
+    {
+        assert_eq!(act as u32, code);
+        assert!(src.contains(&format!("case {code}u:")), "{act:?}: no `case {code}u:` in {}", kernels::MATMUL_GPU.name);
+    }
+}
+
+// The preprocessor, on templates written here.
+
+fn variant(defines: &[(&str, &str)]) -> Variant {
+    Variant { name: "t".into(), template: "t.wgsl".into(), defines: defines.iter().map(|(n, v)| (n.to_string(), v.to_string())).collect() }
+}
+
+fn include(path: &str) -> Result<String, String> {
+    match path {
+        "common/a.wgsl" => Ok("fn a() -> u32 { return {{N}}u; }\n".into()),
+        "common/loop.wgsl" => Ok("#include \"common/loop.wgsl\"\n".into()),
+        _ => Err(format!("no file {path}")),
+    }
+}
+
+/// The expansion without its first line (which names the template).
+fn run(text: &str, defines: &[(&str, &str)]) -> Result<String, String> {
+    expand(&variant(defines), text, &include).map(|s| s.split_once('\n').unwrap().1.to_string())
+}
+
+#[test]
+fn preprocessor_conditionals() {
+    let t = "#ifdef F16\nhalf\n#elif N > 2\nbig\n#else\nsmall\n#endif\n#ifndef F16\nnot f16\n#endif\n";
+    assert_eq!(run(t, &[("F16", "1")]).unwrap(), "half\n");
+    assert_eq!(run(t, &[("N", "3")]).unwrap(), "big\nnot f16\n");
+    assert_eq!(run(t, &[("N", "2")]).unwrap(), "small\nnot f16\n");
+    let nested = "#if A\n#if B\nab\n#else\na\n#endif\n#endif\n";
+    assert_eq!(run(nested, &[("A", "1"), ("B", "0")]).unwrap(), "a\n");
+    assert_eq!(run(nested, &[("A", "0"), ("B", "1")]).unwrap(), "");
+}
+
+#[test]
+fn preprocessor_loops_and_expressions() {
+    let t = "#define M 3\n#for i in 0..M\n#for j in i..2\nv{{i}}{{j}} = {{8 * i + j}}u; {{\"xyzw\"[j]}}\n#endfor\n#endfor\n";
+    assert_eq!(run(t, &[]).unwrap(), "v00 = 0u; x\nv01 = 1u; y\nv11 = 9u; y\n");
+    // C precedence, comparisons as 0/1, division and remainder, unary minus and not.
+    let e = "{{1 + 2 * 3 - 4 / 2 % 3}} {{(1 + 2) * 3}} {{2 < 3 && 3 <= 3 || 0}} {{!(1 == 1)}} {{-7 / 2}} {{\"ab\" == \"ab\"}} {{0x10}}\n";
+    assert_eq!(run(e, &[]).unwrap(), "5 9 1 0 -3 1 16\n");
+    // A name alone substitutes its text as written; an expression its decimal value.
+    assert_eq!(run("{{MATMUL_HAS_BIAS}} {{MATMUL_HAS_BIAS + 0}} {{ACT_QUICK_GELU}}\n", &[]).unwrap(), "0x100 256 1\n");
+    assert_eq!(run("{{S}}\n", &[("S", "hello")]).unwrap(), "hello\n");
+}
+
+#[test]
+fn preprocessor_includes_params_and_variants() {
+    assert_eq!(run("#include \"common/a.wgsl\"\nx\n", &[("N", "7")]).unwrap(), "fn a() -> u32 { return 7u; }\nx\n");
+    let s = run("#params CopyParams\n", &[]).unwrap();
+    assert!(s.contains("struct Params {\n    n: u32, x_offset: u32, y_offset: u32, _p: u32,\n}\n"), "{s}");
+    let vs = variants("mm.wgsl", "#variant mm\n#variant mm_f16 F16 TILE=64\nbody\n").unwrap();
+    assert_eq!(
+        vs[1],
+        Variant {
+            name: "mm_f16".into(),
+            template: "mm.wgsl".into(),
+            defines: vec![("F16".into(), "1".into()), ("TILE".into(), "64".into())]
+        }
+    );
+    assert_eq!(
+        variants("plain.wgsl", "body\n").unwrap(),
+        vec![Variant { name: "plain".into(), template: "plain.wgsl".into(), defines: vec![] }]
+    );
+    // `#variant` lines produce no text.
+    assert_eq!(run("#variant t\nbody\n", &[]).unwrap(), "body\n");
+}
+
+#[test]
+fn preprocessor_errors_name_file_line_and_problem() {
+    let err = |t: &str| run(t, &[]).unwrap_err();
+    for (template, want) in [
+        ("a\n#if X\n#endif\n", "shaders/t.wgsl:2: unknown name `X`"),
+        ("#if 1\nx\n", "shaders/t.wgsl:1: `#if` without `#endif`"),
+        ("x\n#endif\n", "shaders/t.wgsl:2: `#endif` without an opening"),
+        ("#for i in 0..2\n", "shaders/t.wgsl:1: `#for` without `#endfor`"),
+        ("#for i 0..2\n#endfor\n", "`#for NAME in FROM..TO`"),
+        ("#frobnicate\n", "shaders/t.wgsl:1: unknown directive `#frobnicate`"),
+        ("x {{1 + }}\n", "shaders/t.wgsl:1: `1 +` ends too early"),
+        ("x {{1\n", "`{{` without `}}`"),
+        ("{{1 / 0}}\n", "division by zero"),
+        ("{{\"ab\"[2]}}\n", "index 2 out of \"ab\""),
+        ("#define A 1\n#define A 2\n", "shaders/t.wgsl:2: `A` is already defined"),
+        ("#for i in 0..2\n#for i in 0..2\n#endfor\n#endfor\n", "`i` is already defined"),
+        ("#params NoSuchParams\n", "no Params struct `NoSuchParams`"),
+        ("#include \"common/nope.wgsl\"\n", "shaders/t.wgsl:1: no file common/nope.wgsl"),
+        ("#include \"common/loop.wgsl\"\n", "nested more than 8 deep"),
+        ("#if 1\n#variant t_x\n#endif\n", "`#variant` belongs at the top level"),
+    ] {
+        let e = err(template);
+        assert!(e.contains(want), "{template:?}: got {e:?}, want it to contain {want:?}");
+    }
+    assert!(variants("mm.wgsl", "#variant other\n").unwrap_err().contains("must be lower_snake_case and start with `mm`"));
+    assert!(variants("mm.wgsl", "#variant mm\n#variant mm\n").unwrap_err().contains("declared twice"));
+    assert!(expand(&variant(&[("MATMUL_HAS_BIAS", "1")]), "x\n", &include).unwrap_err().contains("redefines `MATMUL_HAS_BIAS`"));
+}
