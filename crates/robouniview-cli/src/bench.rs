@@ -4,15 +4,17 @@
 
 use std::time::Instant;
 
+use crate::synthetic::{synthetic_image, TINY_TOKENIZER};
 use robouniview::camera::Camera;
 use robouniview::error::{Error, Result};
 use robouniview::gpu::{GpuContext, PlanBuilder};
 use robouniview::model::config::ModelConfig;
 use robouniview::model::media::MediaEncoder;
+use robouniview::model::probe::Stepwise;
 use robouniview::model::vit::Vit;
-use robouniview::model::{Loader, WeightStorage};
+use robouniview::model::WeightStorage;
 use robouniview::ops::{self, Activation, Linear};
-use robouniview::preprocess::{CameraPreprocessor, RgbImage};
+use robouniview::preprocess::RgbImage;
 use robouniview::weights::{SafetensorsFile, Synthetic, WeightSource};
 
 /// Stages `bench` knows, in pipeline order.
@@ -146,17 +148,20 @@ pub fn bench_matmul(
     Ok(r)
 }
 
-/// Deterministic test images of the camera sizes (smooth colour ramps with a pattern).
-pub fn synthetic_image(w: usize, h: usize, seed: usize) -> Vec<u8> {
-    let mut v = Vec::with_capacity(w * h * 3);
-    for y in 0..h {
-        for x in 0..w {
-            v.push(((x * 255) / w.max(1)) as u8);
-            v.push(((y * 255) / h.max(1)) as u8);
-            v.push((((x / 7 + y / 5 + seed) % 2) * 200 + 20) as u8);
+/// The benchmarked vision stages: the whole vision half, or the ViT alone (a file without the
+/// UVFormer).
+enum Vision {
+    Half(Box<MediaEncoder>),
+    Vit(Box<Vit>),
+}
+
+impl Vision {
+    fn stepwise(&self) -> &dyn Stepwise {
+        match self {
+            Vision::Half(m) => m.as_ref(),
+            Vision::Vit(v) => v.as_ref(),
         }
     }
-    v
 }
 
 pub enum ModelChoice {
@@ -207,31 +212,17 @@ pub fn bench_model(
         ModelChoice::Tiny => (ModelConfig::tiny(), &synthetic, "tiny (synthetic weights)".into()),
         ModelChoice::File(p) => {
             file = SafetensorsFile::open(p)?;
-            (file.config()?, &file, p.clone())
+            (ModelConfig::from_file(&file)?, &file, p.clone())
         }
     };
     let vc = cfg.vision.clone();
-    let loader = Loader::new(ctx, src).with_weight_storage(storage);
     // With the UVFormer and gripper branch configured, the vision half is benchmarked whole.
-    let mut media = None;
-    let mut _vit_only = None;
-    let mut plan = if profile { PlanBuilder::profiling(ctx) } else { PlanBuilder::new(ctx) };
-    let images = if cfg.has_media() {
-        src.validate(&robouniview::model::media::tensor_specs(&cfg)?)?;
-        let m = MediaEncoder::load(ctx, &loader, &cfg)?;
-        m.record(&mut plan)?;
-        let imgs = m.vit.images.clone();
-        media = Some(m);
-        imgs
-    } else {
-        src.validate(&robouniview::model::vit::tensor_specs(&vc))?;
-        let v = Vit::load(ctx, &loader, &vc, 2)?;
-        plan.stage("vit");
-        v.record(&mut plan)?;
-        let imgs = v.images.clone();
-        _vit_only = Some(v);
-        imgs
+    let mut vision = match cfg.media() {
+        Ok(mc) => Vision::Half(Box::new(MediaEncoder::load(ctx, src, storage, &mc)?)),
+        Err(_) => Vision::Vit(Box::new(Vit::load(ctx, src, storage, &vc, 2)?)),
     };
+    let mut plan = if profile { PlanBuilder::profiling(ctx) } else { PlanBuilder::new(ctx) };
+    vision.stepwise().record(&mut plan)?;
     let plan = plan.finish()?;
     ctx.wait(None)?;
     let mut report = report_base(ctx, &name);
@@ -241,9 +232,7 @@ pub fn bench_model(
     let cams = (Camera::calvin_static(), Camera::example_gripper());
     let static_img = synthetic_image(cams.0.width, cams.0.height, 0);
     let gripper_img = synthetic_image(cams.1.width, cams.1.height, 1);
-    let mut pre = CameraPreprocessor::new(2, vc.image_size, vc.mean, vc.std);
-    let plane = 3 * vc.image_size * vc.image_size;
-    let mut normalized = vec![0f32; 2 * plane];
+    let mut pre = vc.preprocessor(2);
     let names = plan.stage_names().iter().map(|s| s.to_string()).collect::<Vec<_>>();
     let wanted: Vec<bool> = names.iter().map(|n| stages.iter().any(|s| s == n)).collect();
     let mut host: Vec<(&str, Vec<f64>)> = vec![("preprocess", Vec::new()), ("cameras", Vec::new())];
@@ -252,13 +241,18 @@ pub fn bench_model(
     for step in 0..warmup.max(1) + steps.max(1) {
         let timed = step >= warmup.max(1);
         let t = Instant::now();
-        let (a, b) = normalized.split_at_mut(plane);
-        pre.process(0, "static camera", &RgbImage::new("static camera", cams.0.width, cams.0.height, &static_img)?, a)?;
-        pre.process(1, "gripper camera", &RgbImage::new("gripper camera", cams.1.width, cams.1.height, &gripper_img)?, b)?;
-        ctx.write(&images, &normalized)?;
+        let images = [
+            ("static camera", &RgbImage::new("static camera", cams.0.width, cams.0.height, &static_img)?),
+            ("gripper camera", &RgbImage::new("gripper camera", cams.1.width, cams.1.height, &gripper_img)?),
+        ];
+        let normalized = pre.prepare(&images)?;
+        match &vision {
+            Vision::Half(m) => m.write_images(ctx, normalized)?,
+            Vision::Vit(v) => v.write_images(ctx, normalized)?,
+        }
         let pre_ms = t.elapsed().as_secs_f64() * 1e3;
         let t = Instant::now();
-        if let Some(m) = media.as_mut() {
+        if let Vision::Half(m) = &mut vision {
             m.set_cameras(ctx, [&cams.0, &cams.1])?;
         }
         let cam_ms = t.elapsed().as_secs_f64() * 1e3;
@@ -314,7 +308,7 @@ pub fn bench_model(
     };
     for (name, t) in &host {
         // "cameras" (reference points) exists only with the UVFormer.
-        let exists = *name != "cameras" || media.is_some();
+        let exists = *name != "cameras" || matches!(vision, Vision::Half(_));
         if exists && stages.iter().any(|s| s == name) {
             report.stages.push(timing(name, t, &[]));
         }
@@ -412,9 +406,6 @@ impl BenchReport {
     }
 }
 
-/// The tokenizer used with synthetic weights (the committed tiny BPE; any prompt tokenises).
-pub const TINY_TOKENIZER: &str = include_str!("../../../weights/tokenizer_tiny.json");
-
 /// Full control steps through [`Policy`]: every stage's GPU time (timestamps, when offered),
 /// the host parts, and the whole step's wall-clock latency.
 pub fn bench_policy(
@@ -437,9 +428,9 @@ pub fn bench_policy(
         }
         ModelChoice::File(p) => (Policy::load(p, None, &options)?, p.clone()),
     };
-    let mut report = report_base(&policy.ctx, &name);
+    let mut report = report_base(policy.gpu(), &name);
     report.weight_storage = storage;
-    report.load_ms = policy.load_ms;
+    report.load_ms = policy.load_ms();
     let cams = (Camera::calvin_static(), Camera::example_gripper());
     let static_img = synthetic_image(cams.0.width, cams.0.height, 0);
     let gripper_img = synthetic_image(cams.1.width, cams.1.height, 1);
@@ -467,7 +458,7 @@ pub fn bench_policy(
             continue;
         }
         wall.push(action.latency_ms);
-        let t = &policy.timings;
+        let t = policy.timings();
         for (name, v) in host.iter_mut() {
             v.push(match *name {
                 "text" => t.text_ms,
@@ -493,8 +484,8 @@ pub fn bench_policy(
     }
     let (median, p90) = percentiles(&wall);
     report.stages.push(StageTiming { name: "step".into(), median_ms: median, p90_ms: p90, gpu_median_ms: None });
-    report.weight_bytes = crate::verify::all_specs(&policy.cfg)?.iter().map(|s| s.shape.iter().product::<usize>() as u64 * 4).sum();
+    report.weight_bytes = robouniview::model::tensor_specs(policy.config())?.iter().map(|s| s.numel() as u64 * 4).sum();
     report.peak_rss_bytes = crate::soak::peak_rss_bytes().unwrap_or(0);
-    report.gpu_bytes = policy.ctx.bytes_allocated();
+    report.gpu_bytes = policy.gpu().bytes_allocated();
     Ok(report)
 }

@@ -2,10 +2,49 @@
 //! camera images, both calibrations, the robot state, the instruction and a reset flag. Read
 //! by `robouniview run` (replay) and `verify` (with expected actions).
 
-use crate::verify_episode::{instruction, reset_flag, steps};
 use robouniview::camera::Camera;
-use robouniview::error::Result;
+use robouniview::error::{Error, Result};
+use robouniview::tokenizer::PromptTokenizer;
 use robouniview::weights::SafetensorsFile;
+
+/// The step count `input.steps` (U32 `[1]`) of an episode or decoder fixture.
+pub fn steps(f: &SafetensorsFile) -> Result<usize> {
+    let (d, _, b) = f.raw("input.steps")?;
+    if d != safetensors::Dtype::U32 || b.len() != 4 {
+        return Err(Error::TensorDtype { name: "input.steps".into(), expected: "U32 [1]".into(), found: format!("{d:?}") });
+    }
+    Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+}
+
+/// A U32 tensor (token ids).
+pub fn u32s(f: &SafetensorsFile, key: &str) -> Result<Vec<u32>> {
+    let (d, _, b) = f.raw(key)?;
+    if d != safetensors::Dtype::U32 {
+        return Err(Error::TensorDtype { name: key.into(), expected: "U32".into(), found: format!("{d:?}") });
+    }
+    Ok(b.chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+}
+
+/// Step `s`'s instruction (UTF-8 bytes).
+pub fn instruction(f: &SafetensorsFile, s: usize) -> Result<String> {
+    let key = format!("input.step.{s}.instruction");
+    let (_, bytes) = f.u8_any(&key)?;
+    String::from_utf8(bytes.to_vec()).map_err(|_| Error::Format { path: f.path().into(), message: format!("{key} is not UTF-8") })
+}
+
+/// Whether step `s` starts a new subtask.
+pub fn reset_flag(f: &SafetensorsFile, s: usize) -> Result<bool> {
+    let key = format!("input.step.{s}.reset");
+    Ok(f.contains(&key) && f.u8_any(&key)?.1.first() == Some(&1))
+}
+
+/// The tokenizer a fixture embeds in its metadata.
+pub fn tokenizer_of(f: &SafetensorsFile) -> Result<PromptTokenizer> {
+    match f.metadata().get("robouniview.tokenizer") {
+        Some(j) => PromptTokenizer::from_json(j),
+        None => Err(Error::Format { path: f.path().into(), message: "metadata has no robouniview.tokenizer".into() }),
+    }
+}
 
 pub struct Episode {
     pub file: SafetensorsFile,

@@ -4,7 +4,10 @@
 
 pub mod bench;
 pub mod episode;
+pub mod report;
 pub mod soak;
+pub mod synthetic;
 pub mod verify;
 pub mod verify_episode;
 pub mod verify_media;
+pub mod verify_vision;

@@ -262,7 +262,9 @@ fn run_bench(
         && !profile
         && stage == "all"
         && match &model_choice {
-            ModelChoice::File(p) => robouniview::weights::SafetensorsFile::open(p)?.config()?.has_policy(),
+            ModelChoice::File(p) => {
+                robouniview::model::config::ModelConfig::from_file(&robouniview::weights::SafetensorsFile::open(p)?)?.has_policy()
+            }
             _ => true,
         };
     if full {
@@ -299,7 +301,7 @@ fn run_episode(weights: &str, tokenizer: Option<&str>, episode: &str, storage: W
     let ep = robouniview_cli::episode::Episode::open(episode)?;
     let mut policy =
         Policy::load(weights, tokenizer, &PolicyOptions { gpu: device.options()?, weight_storage: storage, ..Default::default() })?;
-    eprintln!("adapter: {}; loaded in {:.0} ms; {} steps", policy.ctx.describe(), policy.load_ms, ep.steps);
+    eprintln!("adapter: {}; loaded in {:.0} ms; {} steps", policy.adapter_info(), policy.load_ms(), ep.steps);
     for s in 0..ep.steps {
         let st = ep.step(s)?;
         if st.reset {
@@ -330,7 +332,7 @@ fn soak(steps: usize, every: usize, weights: Option<&str>, device: &DeviceArgs) 
         Some(w) => robouniview::policy::Policy::load(w, None, &PolicyOptions { gpu, ..Default::default() })?,
         None => soak::tiny_policy(&gpu)?,
     };
-    println!("adapter: {}; {steps} steps, a reset every 50", policy.ctx.describe());
+    println!("adapter: {}; {steps} steps, a reset every 50", policy.adapter_info());
     let t = std::time::Instant::now();
     let samples = soak::soak(&mut policy, steps, every, 50, |s| {
         println!("step {:>7}  rss {:>8.1} MB  gpu buffers {}", s.step, s.rss_bytes as f64 / 1e6, s.gpu_buffers);

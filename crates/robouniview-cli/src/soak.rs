@@ -1,7 +1,7 @@
 //! Long runs: many control steps on one policy, watching resident memory and the GPU buffer
 //! count (`robouniview soak`). Both must stay flat after the first steps.
 
-use crate::bench::{synthetic_image, TINY_TOKENIZER};
+use crate::synthetic::{synthetic_image, TINY_TOKENIZER};
 use robouniview::camera::Camera;
 use robouniview::error::Result;
 use robouniview::model::config::ModelConfig;
@@ -63,7 +63,7 @@ pub fn soak(
         };
         policy.step(&obs)?;
         if (step + 1) % every.max(1) == 0 || step + 1 == steps {
-            let s = SoakSample { step: step + 1, rss_bytes: rss_bytes().unwrap_or(0), gpu_buffers: policy.ctx.buffers_created() };
+            let s = SoakSample { step: step + 1, rss_bytes: rss_bytes().unwrap_or(0), gpu_buffers: policy.gpu().buffers_created() };
             on_sample(&s);
             samples.push(s);
         }

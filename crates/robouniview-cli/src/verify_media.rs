@@ -1,17 +1,19 @@
 //! `verify` for the UVFormer / gripper-branch stages (SPEC §3–§5): calibration helpers,
 //! reference points (exact), every UVFormer layer, the PETR embedding, the perceiver, the media.
 
-use crate::verify::{expect_f32, StageReport};
+use crate::report::{check_probe, expect_f32, StageReport};
+use crate::verify_vision::verify_vit;
 use robouniview::camera::Camera;
 use robouniview::error::{Error, Result};
-use robouniview::gpu::{GpuContext, PlanBuilder};
-use robouniview::model::perceiver::Perceiver;
+use robouniview::gpu::GpuContext;
+use robouniview::model::config::{MediaConfig, ModelConfig};
+use robouniview::model::media::MediaEncoder;
+use robouniview::model::petr;
+use robouniview::model::probe::{Part, Probe, Stepwise};
 use robouniview::model::reference_points::{reference_points, roundtrip, undistort_bounds};
-use robouniview::model::uvformer::{UvFormer, CAMERAS};
-use robouniview::model::vit::Vit;
-use robouniview::model::{petr, Loader, WeightStorage};
-use robouniview::ops::{self, matmul::MatView};
-use robouniview::weights::{SafetensorsFile, WeightSource};
+use robouniview::model::uvformer::CAMERAS;
+use robouniview::model::WeightStorage;
+use robouniview::weights::SafetensorsFile;
 
 /// The camera `role` (static, gripper) of a fixture, and the report on its CALVIN helper.
 fn camera(f: &SafetensorsFile, role: &str, width: usize, height: usize, reports: &mut Vec<StageReport>) -> Result<Camera> {
@@ -33,11 +35,22 @@ fn camera(f: &SafetensorsFile, role: &str, width: usize, height: usize, reports:
     Ok(cam)
 }
 
-pub fn verify_media(ctx: &GpuContext, f: &SafetensorsFile, vit: &Vit, storage: WeightStorage) -> Result<Vec<StageReport>> {
-    let cfg = f.config()?;
-    let (Some(uc), Some(pc), Some(rc)) = (&cfg.uvformer, &cfg.petr, &cfg.perceiver) else { return Ok(Vec::new()) };
+/// The vision half of a UVFormer fixture, part by part: the ViT stages, the calibration helpers,
+/// reference points, every UVFormer layer, PETR, the perceiver and the media. `normalized`: the
+/// fixture's images after preprocessing.
+pub fn verify_media(
+    ctx: &GpuContext,
+    f: &SafetensorsFile,
+    cfg: &ModelConfig,
+    mc: &MediaConfig,
+    normalized: &[f32],
+    storage: WeightStorage,
+) -> Result<Vec<StageReport>> {
+    let (uc, pc) = (&mc.uvformer, &mc.petr);
     let cams_cfg = cfg.cameras.clone().unwrap_or_default();
-    let mut reports = Vec::new();
+    let mut media = MediaEncoder::load(ctx, f, storage, mc)?;
+    media.write_images(ctx, normalized)?;
+    let mut reports = verify_vit(ctx, f, &media, &mc.vision)?;
     let stat = camera(f, "static", cams_cfg.r#static.width, cams_cfg.r#static.height, &mut reports)?;
     let grip = camera(f, "gripper", cams_cfg.gripper.width, cams_cfg.gripper.height, &mut reports)?;
 
@@ -95,66 +108,30 @@ pub fn verify_media(ctx: &GpuContext, f: &SafetensorsFile, vit: &Vit, storage: W
         reports.push(r);
     }
 
-    // UVFormer, layer by layer.
-    let mut specs = robouniview::model::uvformer::tensor_specs(uc, vit.cfg.width);
-    specs.extend(petr::tensor_specs(pc, vit.cfg.width));
-    specs.extend(robouniview::model::perceiver::tensor_specs(rc, vit.cfg.width));
-    f.validate(&specs)?;
-    let loader = Loader::new(ctx, f).with_weight_storage(storage);
-    let (d, g) = (vit.cfg.width, vit.cfg.grid());
-    let t = vit.cfg.tokens();
-    let uv = UvFormer::load(ctx, &loader, uc, d, g)?;
-    let points: Vec<f32> = rp.points.iter().map(|v| *v as f32).collect();
-    ctx.write(&uv.ref_points, &points)?;
-    ctx.write(&uv.valid_weight, &rp.valid_weight)?;
-    let x = vit.tokens();
-    let cam_tokens = [MatView { t: x, offset: d, ld: d }, MatView { t: x, offset: (t + 2) * d, ld: d }];
+    // UVFormer, layer by layer, then its output.
+    media.set_cameras(ctx, [&stat, &grip])?;
+    let (d, g) = (mc.vision.width, mc.vision.grid());
+    let latents = mc.perceiver.latents;
+    let check = |reports: &mut Vec<StageReport>, key: &str, shape: &[usize], probe: Probe, name: &str| {
+        check_probe(ctx, f, &media, reports, key, shape, probe, name)
+    };
     for i in 0..uc.layers {
-        let mut plan = PlanBuilder::new(ctx);
-        uv.record_layer(&mut plan, i, cam_tokens)?;
-        plan.finish()?.run(ctx)?;
-        if let Some(want) = expect_f32(f, &format!("expected.uvformer.layer.{i}"), &[q, d])? {
-            reports.push(StageReport::float(&format!("uvformer.layer.{i}"), &ctx.read(uv.layer_output(i))?, &want));
-        }
+        media.run_part(ctx, Part::UvLayer(i))?;
+        check(&mut reports, &format!("expected.uvformer.layer.{i}"), &[q, d], Probe::UvLayer(i), &format!("uvformer.layer.{i}"))?;
     }
-    let latents = rc.latents;
-    let media = ctx.tensor("media", &[q + latents, d])?;
-    let mut plan = PlanBuilder::new(ctx);
-    uv.record_output(&mut plan, media.mat())?;
-    plan.finish()?.run(ctx)?;
-    if let Some(want) = expect_f32(f, "expected.uvformer.out", &[q, d])? {
-        reports.push(StageReport::float("uvformer.out", &ctx.read(&uv.tgt_out)?, &want));
-    }
-    if let Some(want) = expect_f32(f, "expected.sine_pos", &[q, d])? {
-        reports.push(StageReport::float("sine_pos", &ctx.read(uv.sine_pos())?, &want));
-    }
-    if let Some(want) = expect_f32(f, "expected.uv_tokens", &[q, d])? {
-        reports.push(StageReport::float("uv_tokens", &ctx.read(&media)?[..q * d], &want));
-    }
+    media.run_part(ctx, Part::UvOutput)?;
+    check(&mut reports, "expected.uvformer.out", &[q, d], Probe::UvDivided, "uvformer.out")?;
+    check(&mut reports, "expected.sine_pos", &[q, d], Probe::SinePos, "sine_pos")?;
+    check(&mut reports, "expected.uv_tokens", &[q, d], Probe::UvTokens, "uv_tokens")?;
 
-    // Gripper branch: PETR embedding (constant), tokens + pe, perceiver.
+    // Gripper branch: PETR embedding (constant, host coordinates), tokens + pe, perceiver.
     if let Some(want) = expect_f32(f, "expected.petr_coords", &[g * g, 3 * pc.depths.len()])? {
         reports.push(StageReport::float("petr_coords", &petr::petr_coords(pc, g), &want));
     }
-    let pe = petr::position_embedding(ctx, &loader, pc, d, g)?;
-    if let Some(want) = expect_f32(f, "expected.petr_pe", &[g * g, d])? {
-        reports.push(StageReport::float("petr_pe", &ctx.read(&pe)?, &want));
-    }
-    let gripper_tokens = ctx.tensor("gripper_tokens", &[g * g, d])?;
-    let perceiver = Perceiver::load(ctx, &loader, rc, d, g * g)?;
-    let mut plan = PlanBuilder::new(ctx);
-    ops::add_slices(&mut plan, x, (t + 2) * d, &pe, 0, g * g * d, &gripper_tokens, 0, g * g * d)?;
-    perceiver.record(&mut plan, &gripper_tokens, MatView { t: &media, offset: q * d, ld: d })?;
-    plan.finish()?.run(ctx)?;
-    if let Some(want) = expect_f32(f, "expected.gripper_tokens", &[g * g, d])? {
-        reports.push(StageReport::float("gripper_tokens", &ctx.read(&gripper_tokens)?, &want));
-    }
-    let media_v = ctx.read(&media)?;
-    if let Some(want) = expect_f32(f, "expected.perceiver", &[latents, d])? {
-        reports.push(StageReport::float("perceiver", &media_v[q * d..], &want));
-    }
-    if let Some(want) = expect_f32(f, "expected.media", &[q + latents, d])? {
-        reports.push(StageReport::float("media", &media_v, &want));
-    }
+    check(&mut reports, "expected.petr_pe", &[g * g, d], Probe::PetrPe, "petr_pe")?;
+    media.run_part(ctx, Part::Gripper)?;
+    check(&mut reports, "expected.gripper_tokens", &[g * g, d], Probe::GripperTokens, "gripper_tokens")?;
+    check(&mut reports, "expected.perceiver", &[latents, d], Probe::Perceiver, "perceiver")?;
+    check(&mut reports, "expected.media", &[q + latents, d], Probe::Media, "media")?;
     Ok(reports)
 }

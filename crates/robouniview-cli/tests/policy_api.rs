@@ -9,7 +9,7 @@ use robouniview::policy::{Observation, Policy, PolicyOptions};
 use robouniview::preprocess::RgbImage;
 use robouniview::tokenizer::PromptTokenizer;
 use robouniview::weights::Synthetic;
-use robouniview_cli::bench::TINY_TOKENIZER;
+use robouniview_cli::synthetic::{synthetic_image, TINY_TOKENIZER};
 
 fn policy(seed: u64) -> Policy {
     let tok = PromptTokenizer::from_json(TINY_TOKENIZER).unwrap();
@@ -28,8 +28,8 @@ fn inputs() -> Inputs {
     let mut obs = [0.1f32; 15];
     obs[14] = -1.0;
     Inputs {
-        s: robouniview_cli::bench::synthetic_image(200, 200, 0),
-        g: robouniview_cli::bench::synthetic_image(84, 84, 1),
+        s: synthetic_image(200, 200, 0),
+        g: synthetic_image(84, 84, 1),
         cs: Camera::calvin_static(),
         cg: Camera::example_gripper(),
         obs,
@@ -113,14 +113,14 @@ fn steady_loop_allocates_nothing_and_is_deterministic() {
         let mut actions = Vec::new();
         let first = p.step(&observe(&i, "open the drawer")).unwrap();
         actions.push(first.as_array());
-        let before = p.ctx.buffers_created();
+        let before = p.gpu().buffers_created();
         for s in 1..steps {
             if s == 15 {
                 p.reset();
             }
             actions.push(p.step(&observe(&i, "open the drawer")).unwrap().as_array());
         }
-        (actions, before, p.ctx.buffers_created())
+        (actions, before, p.gpu().buffers_created())
     };
     let (a, before, after) = run(30);
     assert_eq!(before, after, "GPU buffers were created during steady-state steps");
@@ -138,7 +138,7 @@ fn lost_device_is_an_error_not_a_panic() {
     let mut p = policy(4);
     let i = inputs();
     p.step(&observe(&i, "open the drawer")).unwrap();
-    p.ctx.device.destroy();
+    p.gpu().device.destroy();
     let err = p.step(&observe(&i, "open the drawer")).unwrap_err();
     assert!(matches!(err, robouniview::Error::DeviceLost(_)), "{err}");
     assert!(err.to_string().contains("load it again"), "{err}");

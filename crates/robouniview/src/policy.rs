@@ -11,15 +11,19 @@ use std::time::Instant;
 
 use crate::camera::Camera;
 use crate::error::{Error, Result};
-use crate::gpu::{GpuContext, GpuOptions, GpuTensor, Plan, PlanBuilder, Readback};
-use crate::model::config::ModelConfig;
-use crate::model::decoder::{Decoder, HiddenLayers, MAX_TOKENS};
+use crate::gpu::{GpuContext, GpuOptions, Plan, PlanBuilder};
+use crate::model::config::{FullConfig, ModelConfig};
+use crate::model::decoder::{HiddenLayers, MAX_TOKENS};
+use crate::model::language::PolicyCore;
+use crate::model::loader::{self, Loader};
 use crate::model::media::MediaEncoder;
-use crate::model::policy_head::{PolicyHead, ARM_DIMS};
-use crate::model::{Loader, WeightStorage};
+use crate::model::policy_head::ARM_DIMS;
+pub use crate::model::policy_head::ROBOT_OBS_LEN;
+use crate::model::probe::{Probe, Stepwise};
+use crate::model::WeightStorage;
 use crate::preprocess::{CameraPreprocessor, RgbImage};
 use crate::tokenizer::PromptTokenizer;
-use crate::weights::{SafetensorsFile, TensorSpec, WeightSource};
+use crate::weights::{SafetensorsFile, WeightSource};
 
 /// Relative tolerance of float outputs with f16 weights (a weight file in f16, or any weights
 /// stored as f16 on the GPU): half precision keeps 11 significant bits (rounding 2^-11 = 4.9e-4
@@ -27,9 +31,6 @@ use crate::weights::{SafetensorsFile, TensorSpec, WeightSource};
 /// on `lstm_out` of the tiny episode, so 5e-2 passes f16 rounding and still fails a wrong tensor
 /// (errors of order 1). Token ids and gripper decisions stay exact.
 pub const F16_REL_TOL: f64 = 5e-2;
-
-/// Length of CALVIN's `robot_obs`.
-pub const ROBOT_OBS_LEN: usize = 15;
 
 #[derive(Debug, Clone, Default)]
 pub struct PolicyOptions {
@@ -89,165 +90,19 @@ impl Action {
     }
 }
 
-/// Decoder + policy head over a media tensor: the language half of a step.
-pub struct PolicyCore {
-    pub decoder: Decoder,
-    pub head: PolicyHead,
-    /// `decoder_plans[t - 1]`: the decoder and feature pooling for a prompt of t tokens.
-    decoder_plans: Vec<Plan>,
-    /// `head_plans[n - 1]` for history n = 1..=window, and `head_plans[window]`: full history
-    /// with the oldest entry dropped first.
-    head_plans: Vec<Plan>,
-    readback: Readback,
-    /// Steps since the last reset.
-    steps: usize,
-    embed: Vec<f32>,
-    grip: Vec<f32>,
-    out: [f32; 8],
-    /// The plans the last step ran.
-    last: (usize, usize),
-}
-
-pub fn core_specs(cfg: &ModelConfig) -> Result<Vec<TensorSpec>> {
-    let (Some(dc), Some(pc)) = (&cfg.decoder, &cfg.policy) else {
-        return Err(Error::Config("the configuration lacks the decoder or policy section".into()));
-    };
-    let mut v = crate::model::decoder::tensor_specs(dc, cfg.vision.width);
-    v.extend(crate::model::policy_head::tensor_specs(pc, dc.d_model));
-    Ok(v)
-}
-
-impl PolicyCore {
-    pub fn load(ctx: &GpuContext, loader: &Loader, cfg: &ModelConfig, media: &GpuTensor) -> Result<Self> {
-        Self::load_with(ctx, loader, cfg, media, false)
-    }
-
-    pub fn load_with(ctx: &GpuContext, loader: &Loader, cfg: &ModelConfig, media: &GpuTensor, timestamps: bool) -> Result<Self> {
-        let builder = |ctx| if timestamps { PlanBuilder::new(ctx) } else { PlanBuilder::new(ctx).without_timestamps() };
-        let (Some(dc), Some(pc)) = (&cfg.decoder, &cfg.policy) else {
-            return Err(Error::Config("the configuration lacks the decoder or policy section".into()));
-        };
-        let decoder = Decoder::load(ctx, loader, dc, cfg.vision.width, media.rows())?;
-        let head = PolicyHead::load(ctx, loader, pc, dc.d_model)?;
-        let mut decoder_plans = Vec::with_capacity(MAX_TOKENS);
-        for t in 1..=MAX_TOKENS {
-            let mut plan = builder(ctx);
-            plan.stage("decoder");
-            decoder.record(&mut plan, t, media)?;
-            plan.stage("head");
-            head.record_feature(&mut plan, decoder.hidden(), t)?;
-            decoder_plans.push(plan.finish()?);
-        }
-        let mut head_plans = Vec::with_capacity(pc.window + 1);
-        for (n, shift) in (1..=pc.window).map(|n| (n, false)).chain(std::iter::once((pc.window, true))) {
-            let mut plan = builder(ctx);
-            plan.stage("lstm");
-            head.record_step(&mut plan, n, shift)?;
-            head_plans.push(plan.finish()?);
-        }
-        let readback = Readback::new(ctx, "policy.readback", 32)?;
-        Ok(Self {
-            decoder,
-            head,
-            decoder_plans,
-            head_plans,
-            readback,
-            steps: 0,
-            embed: Vec::new(),
-            grip: Vec::new(),
-            out: [0.0; 8],
-            last: (0, 0),
-        })
-    }
-
-    /// GPU ms per stage of the last step (plans built with timestamps).
-    pub fn stage_gpu_ms(&self, ctx: &GpuContext) -> Result<Vec<(String, f64)>> {
-        let mut v = self.decoder_plans[self.last.0].stage_gpu_ms(ctx)?.unwrap_or_default();
-        v.extend(self.head_plans[self.last.1].stage_gpu_ms(ctx)?.unwrap_or_default());
-        Ok(v)
-    }
-
-    pub fn reset(&mut self) {
-        self.steps = 0;
-    }
-
-    /// Benchmarks: from now on run as if the history were full (the LSTM over `window`
-    /// features, the steady state of a long subtask), whatever the history holds.
-    pub fn assume_full_history(&mut self) {
-        self.steps = self.steps.max(self.head.cfg.window);
-    }
-
-    /// Upload the prompt and robot state; returns the plans to run this step.
-    fn prepare(&mut self, ctx: &GpuContext, ids: &[u32], robot_obs: &[f32]) -> Result<(usize, usize)> {
-        if robot_obs.len() != ROBOT_OBS_LEN {
-            return Err(Error::BadInput {
-                what: "robot state".into(),
-                message: format!("has {} values, expected {ROBOT_OBS_LEN}", robot_obs.len()),
-            });
-        }
-        if let Some(i) = robot_obs.iter().position(|v| !v.is_finite()) {
-            return Err(Error::BadInput { what: "robot state".into(), message: format!("value {i} is {}", robot_obs[i]) });
-        }
-        let t = ids.len();
-        if t == 0 || t > MAX_TOKENS {
-            return Err(Error::BadInput { what: "prompt".into(), message: format!("{t} tokens (1..={MAX_TOKENS})") });
-        }
-        self.decoder.embed(ids, &mut self.embed)?;
-        ctx.write_at(&self.decoder.x, 0, &self.embed)?;
-        ctx.write(&self.head.arm_obs, &robot_obs[..ARM_DIMS])?;
-        self.head.gripper_embedding(robot_obs[ROBOT_OBS_LEN - 1], &mut self.grip);
-        ctx.write_at(&self.head.state_in, self.decoder.cfg.d_model, &self.grip)?;
-        let window = self.head.cfg.window;
-        let head = if self.steps >= window { window } else { self.steps };
-        Ok((t - 1, head))
-    }
-
-    fn encode(&mut self, enc: &mut wgpu::CommandEncoder, plans: (usize, usize)) {
-        self.last = plans;
-        self.decoder_plans[plans.0].encode(enc);
-        self.head_plans[plans.1].encode(enc);
-        self.readback.copy_from(enc, &self.head.out.buffer, 0, 32);
-    }
-
-    fn finish(&mut self, ctx: &GpuContext) -> Result<(f32, [f32; ARM_DIMS], f32)> {
-        self.readback.read_into(ctx, &mut self.out)?;
-        self.steps += 1;
-        let mut arm = [0f32; ARM_DIMS];
-        arm.copy_from_slice(&self.out[..ARM_DIMS]);
-        let prob = self.out[ARM_DIMS];
-        if arm.iter().chain(std::iter::once(&prob)).any(|v| !v.is_finite()) {
-            return Err(Error::NonFinite { name: "action (check the weights and inputs)".into() });
-        }
-        Ok((if prob > 0.5 { 1.0 } else { -1.0 }, arm, prob))
-    }
-
-    /// One step of the language half with `media` already in place (tests, decoder fixtures).
-    pub fn step_with_media(&mut self, ctx: &GpuContext, ids: &[u32], robot_obs: &[f32]) -> Result<Action> {
-        let start = Instant::now();
-        let plans = self.prepare(ctx, ids, robot_obs)?;
-        let mut enc = ctx.device.create_command_encoder(&Default::default());
-        self.encode(&mut enc, plans);
-        ctx.queue.submit([enc.finish()]);
-        let (gripper, arm, gripper_prob) = self.finish(ctx)?;
-        Ok(Action { arm, gripper, gripper_prob, warnings: Vec::new(), latency_ms: start.elapsed().as_secs_f64() * 1e3 })
-    }
-}
-
 /// The whole policy.
 pub struct Policy {
-    pub ctx: GpuContext,
-    pub cfg: ModelConfig,
-    pub media: MediaEncoder,
-    pub core: PolicyCore,
+    ctx: GpuContext,
+    /// The file's configuration (with [`PolicyOptions::hidden_layers`] applied).
+    cfg: ModelConfig,
+    media: MediaEncoder,
+    core: PolicyCore,
     media_plan: Plan,
     tokenizer: PromptTokenizer,
     pre: CameraPreprocessor,
-    normalized: Vec<f32>,
-    /// Milliseconds the load took.
-    pub load_ms: f64,
-    /// What the load noticed but did not fail on (unused tensors).
-    pub load_warnings: Vec<String>,
-    pub timings: StepTimings,
+    load_ms: f64,
+    load_warnings: Vec<String>,
+    timings: StepTimings,
 }
 
 impl Policy {
@@ -255,10 +110,7 @@ impl Policy {
     /// `tokenizer.json`; `tokenizer = None` takes the one embedded in the weight file's metadata.
     pub fn load(weights: &str, tokenizer: Option<&str>, options: &PolicyOptions) -> Result<Self> {
         let file = SafetensorsFile::open(weights)?;
-        let mut cfg = file.config()?;
-        if let (Some(h), Some(d)) = (options.hidden_layers, cfg.decoder.as_mut()) {
-            d.hidden_layers = h;
-        }
+        let cfg = ModelConfig::from_file(&file)?;
         let tokenizer = match tokenizer {
             Some(p) => PromptTokenizer::from_file(p)?,
             None => match file.metadata().get("robouniview.tokenizer") {
@@ -270,34 +122,89 @@ impl Policy {
     }
 
     /// Build from any weight source (a file, or synthetic weights for benchmarks).
-    pub fn from_source(src: &dyn WeightSource, cfg: ModelConfig, tokenizer: PromptTokenizer, options: &PolicyOptions) -> Result<Self> {
+    pub fn from_source(src: &dyn WeightSource, mut cfg: ModelConfig, tokenizer: PromptTokenizer, options: &PolicyOptions) -> Result<Self> {
         let start = Instant::now();
+        if let (Some(h), Some(d)) = (options.hidden_layers, cfg.decoder.as_mut()) {
+            d.hidden_layers = h;
+        }
         cfg.validate()?;
-        let Some(dc) = &cfg.decoder else { return Err(Error::Config("the configuration lacks the decoder section".into())) };
-        if tokenizer.vocab_size() > dc.vocab {
+        let full: FullConfig = cfg.full()?;
+        let vocab = full.language.decoder.vocab;
+        if tokenizer.vocab_size() > vocab {
             return Err(Error::Config(format!(
-                "the tokenizer has {} tokens but the decoder's vocabulary is {}",
-                tokenizer.vocab_size(),
-                dc.vocab
+                "the tokenizer has {} tokens but the decoder's vocabulary is {vocab}",
+                tokenizer.vocab_size()
             )));
         }
-        let mut specs = crate::model::media::tensor_specs(&cfg)?;
-        specs.extend(core_specs(&cfg)?);
-        src.validate(&specs)?;
+        // Every tensor the load code reads (a dry run), validated as a whole before the GPU opens.
+        let specs = loader::expected(&full)?;
+        let unused = crate::model::unused(src, &specs, |n| full.language.decoder.skips(n));
+        if let Err(e) = src.validate(&specs) {
+            // A misspelt or swapped name shows up as missing there and as unused here.
+            if unused.is_empty() {
+                return Err(e);
+            }
+            let mut errors = match e {
+                Error::Many(v) => v,
+                other => vec![other],
+            };
+            errors.extend(unused.iter().map(|n| Error::Format {
+                path: src.describe(),
+                message: format!("holds tensor `{n}`, which no stage reads (a misspelt name?)"),
+            }));
+            return Err(Error::Many(errors));
+        }
+        let load_warnings = unused.into_iter().map(|n| format!("weight file has an unused tensor `{n}`")).collect();
         let ctx = GpuContext::new(&options.gpu)?;
-        let load_warnings: Vec<String> = src.extra(&specs).into_iter().map(|n| format!("weight file has an unused tensor `{n}`")).collect();
-        let loader = Loader::with_progress(&ctx, src, &specs).with_weight_storage(options.weight_storage);
-        let media = MediaEncoder::load(&ctx, &loader, &cfg)?;
-        let core = PolicyCore::load_with(&ctx, &loader, &cfg, &media.media, options.timestamps)?;
+        let w = Loader::new(&ctx, src, options.weight_storage, &specs).with_progress().load(&full)?;
+        let media = MediaEncoder::new(&ctx, w.media, &full.media)?;
+        let core = PolicyCore::new(&ctx, w.language, &full.language, media.media(), options.timestamps)?;
         let mut plan = if options.timestamps { PlanBuilder::new(&ctx) } else { PlanBuilder::new(&ctx).without_timestamps() };
         media.record(&mut plan)?;
         let media_plan = plan.finish()?;
-        let vc = &cfg.vision;
-        let pre = CameraPreprocessor::new(2, vc.image_size, vc.mean, vc.std);
-        let normalized = vec![0f32; 2 * 3 * vc.image_size * vc.image_size];
+        let pre = cfg.vision.preprocessor(2);
         ctx.wait(None)?;
         let load_ms = start.elapsed().as_secs_f64() * 1e3;
-        Ok(Self { ctx, cfg, media, core, media_plan, tokenizer, pre, normalized, load_ms, load_warnings, timings: StepTimings::default() })
+        Ok(Self { ctx, cfg, media, core, media_plan, tokenizer, pre, load_ms, load_warnings, timings: StepTimings::default() })
+    }
+
+    /// The configuration the policy runs (the file's, with the options applied).
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    /// The GPU the policy runs on (adapter, buffer counts).
+    pub fn gpu(&self) -> &GpuContext {
+        &self.ctx
+    }
+
+    /// The adapter in words: name, backend, type, driver.
+    pub fn adapter_info(&self) -> String {
+        self.ctx.describe()
+    }
+
+    /// Milliseconds the load took.
+    pub fn load_ms(&self) -> f64 {
+        self.load_ms
+    }
+
+    /// What the load noticed but did not fail on (unused tensors).
+    pub fn load_warnings(&self) -> &[String] {
+        &self.load_warnings
+    }
+
+    /// Host-side time of the last step's parts.
+    pub fn timings(&self) -> &StepTimings {
+        &self.timings
+    }
+
+    /// An intermediate tensor of the last step (verification; see [`Probe`]).
+    pub fn probe(&self, probe: Probe) -> Result<Vec<f32>> {
+        if probe.is_language() {
+            self.core.probe(&self.ctx, probe)
+        } else {
+            self.media.probe(&self.ctx, probe)
+        }
     }
 
     /// Start a new subtask: clears the LSTM history.
@@ -313,7 +220,7 @@ impl Policy {
 
     /// Steps since the last reset.
     pub fn steps_since_reset(&self) -> usize {
-        self.core.steps
+        self.core.steps_since_reset()
     }
 
     /// Token ids of an instruction's prompt (cached until the instruction changes).
@@ -344,11 +251,8 @@ impl Policy {
         }
         let plans = self.core.prepare(&self.ctx, &enc.ids, obs.robot_obs)?;
         let t1 = Instant::now();
-        let plane = self.normalized.len() / 2;
-        let (a, b) = self.normalized.split_at_mut(plane);
-        self.pre.process(0, "static camera image", &obs.rgb_static, a)?;
-        self.pre.process(1, "gripper camera image", &obs.rgb_gripper, b)?;
-        self.ctx.write(&self.media.vit.images, &self.normalized)?;
+        let normalized = self.pre.prepare(&[("static camera image", &obs.rgb_static), ("gripper camera image", &obs.rgb_gripper)])?;
+        self.media.write_images(&self.ctx, normalized)?;
         let t2 = Instant::now();
         warnings.extend(self.media.set_cameras(&self.ctx, [obs.calib_static, obs.calib_gripper])?);
         let t3 = Instant::now();
@@ -356,10 +260,16 @@ impl Policy {
         self.media_plan.encode(&mut encoder);
         self.core.encode(&mut encoder, plans);
         self.ctx.queue.submit([encoder.finish()]);
-        let (gripper, arm, gripper_prob) = self.core.finish(&self.ctx)?;
+        let out = self.core.finish(&self.ctx)?;
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         let t4 = Instant::now();
         self.timings = StepTimings { text_ms: ms(t0, t1), preprocess_ms: ms(t1, t2), cameras_ms: ms(t2, t3), gpu_ms: ms(t3, t4) };
-        Ok(Action { arm, gripper, gripper_prob, warnings, latency_ms: start.elapsed().as_secs_f64() * 1e3 })
+        Ok(Action {
+            arm: out.arm,
+            gripper: out.gripper,
+            gripper_prob: out.gripper_prob,
+            warnings,
+            latency_ms: start.elapsed().as_secs_f64() * 1e3,
+        })
     }
 }

@@ -34,9 +34,26 @@ pub struct RgbImage<'a> {
 /// image whose size is not the one a [`BicubicResizer`] was built for.
 #[derive(Debug, Clone, PartialEq)]
 pub enum PreprocessError {
-    BadBuffer { what: String, width: usize, height: usize, expected: usize, found: usize },
-    EmptyImage { what: String },
-    SizeMismatch { what: String, expected: (usize, usize), found: (usize, usize) },
+    BadBuffer {
+        what: String,
+        width: usize,
+        height: usize,
+        expected: usize,
+        found: usize,
+    },
+    EmptyImage {
+        what: String,
+    },
+    SizeMismatch {
+        what: String,
+        expected: (usize, usize),
+        found: (usize, usize),
+    },
+    /// [`CameraPreprocessor::prepare`] got another number of images than it has cameras.
+    CameraCount {
+        expected: usize,
+        found: usize,
+    },
 }
 
 impl fmt::Display for PreprocessError {
@@ -50,6 +67,9 @@ impl fmt::Display for PreprocessError {
             }
             PreprocessError::SizeMismatch { what, expected, found } => {
                 write!(f, "{what}: expected a {}x{} image, found {}x{}", expected.0, expected.1, found.0, found.1)
+            }
+            PreprocessError::CameraCount { expected, found } => {
+                write!(f, "{found} camera images given, the model takes {expected}")
             }
         }
     }
@@ -364,38 +384,60 @@ pub fn normalize_chw(resized_hwc: &[u8], size: usize, mean: [f32; 3], std: [f32;
     Ok(())
 }
 
-/// Per-camera resize + normalization into one `[cameras, 3, S, S]` f32 buffer, the ViT's input.
-/// Resizers are cached per input size, and buffers are reused, so a steady control loop
-/// allocates nothing here.
+/// Per-camera resize + normalization into one `[cameras, 3, S, S]` f32 buffer, the ViT's input:
+/// the one place images are prepared for the GPU ([`CameraPreprocessor::prepare`]). Resizers are
+/// cached per input size, and buffers are reused, so a steady control loop allocates nothing here.
 pub struct CameraPreprocessor {
     size: usize,
     mean: [f32; 3],
     std: [f32; 3],
     resizers: Vec<Option<BicubicResizer>>,
-    resized: Vec<u8>,
+    /// Each camera's resized image (HWC u8) of the last `prepare`.
+    resized: Vec<Vec<u8>>,
     scratch: Vec<u8>,
+    normalized: Vec<f32>,
 }
 
 impl CameraPreprocessor {
     pub fn new(cameras: usize, size: usize, mean: [f32; 3], std: [f32; 3]) -> Self {
-        Self { size, mean, std, resizers: (0..cameras).map(|_| None).collect(), resized: vec![0; size * size * 3], scratch: Vec::new() }
+        Self {
+            size,
+            mean,
+            std,
+            resizers: (0..cameras).map(|_| None).collect(),
+            resized: vec![vec![0; size * size * 3]; cameras],
+            scratch: Vec::new(),
+            normalized: vec![0.0; cameras * 3 * size * size],
+        }
     }
 
-    /// Resize camera `slot` (named `what` in errors) and normalize it into `out`, the camera's
-    /// `3*S*S` slice of the batch. Returns the resized u8 image (valid until the next call).
-    pub fn process(&mut self, slot: usize, what: &str, img: &RgbImage, out: &mut [f32]) -> Result<&[u8], PreprocessError> {
-        check_buffer(what, img.width, img.height, img.data.len())?;
-        let s = self.size;
-        let slot_resizer =
-            self.resizers.get_mut(slot).ok_or_else(|| PreprocessError::EmptyImage { what: format!("{what}: no camera slot {slot}") })?;
-        let stale = !matches!(slot_resizer, Some(r) if (r.in_w, r.in_h) == (img.width, img.height));
-        if stale {
-            *slot_resizer = Some(BicubicResizer::new(img.width, img.height, s, s));
+    /// Resize (Pillow-exact bicubic) and normalize every camera's image, in camera order, into
+    /// the encoder's input `[cameras, 3, S, S]`; each image is named in its errors.
+    pub fn prepare(&mut self, images: &[(&str, &RgbImage)]) -> Result<&[f32], PreprocessError> {
+        if images.len() != self.resizers.len() {
+            return Err(PreprocessError::CameraCount { expected: self.resizers.len(), found: images.len() });
         }
-        let resizer = slot_resizer.as_ref().ok_or_else(|| PreprocessError::EmptyImage { what: what.to_string() })?;
-        resizer.resize_into(img, &mut self.resized, &mut self.scratch).map_err(|e| rename(e, what))?;
-        normalize_chw(&self.resized, s, self.mean, self.std, out).map_err(|e| rename(e, what))?;
-        Ok(&self.resized)
+        let s = self.size;
+        let plane = 3 * s * s;
+        for (slot, (what, img)) in images.iter().enumerate() {
+            check_buffer(what, img.width, img.height, img.data.len())?;
+            let slot_resizer = &mut self.resizers[slot];
+            let stale = !matches!(slot_resizer, Some(r) if (r.in_w, r.in_h) == (img.width, img.height));
+            if stale {
+                *slot_resizer = Some(BicubicResizer::new(img.width, img.height, s, s));
+            }
+            let resizer = slot_resizer.as_ref().ok_or_else(|| PreprocessError::EmptyImage { what: what.to_string() })?;
+            let resized = &mut self.resized[slot];
+            resizer.resize_into(img, resized, &mut self.scratch).map_err(|e| rename(e, what))?;
+            let out = &mut self.normalized[slot * plane..(slot + 1) * plane];
+            normalize_chw(resized, s, self.mean, self.std, out).map_err(|e| rename(e, what))?;
+        }
+        Ok(&self.normalized)
+    }
+
+    /// Camera `slot`'s resized image (HWC u8, S x S) of the last [`CameraPreprocessor::prepare`].
+    pub fn resized(&self, slot: usize) -> &[u8] {
+        self.resized.get(slot).map(Vec::as_slice).unwrap_or(&[])
     }
 }
 
@@ -406,6 +448,7 @@ fn rename(e: PreprocessError, what: &str) -> PreprocessError {
         }
         PreprocessError::EmptyImage { .. } => PreprocessError::EmptyImage { what: what.into() },
         PreprocessError::SizeMismatch { expected, found, .. } => PreprocessError::SizeMismatch { what: what.into(), expected, found },
+        other @ PreprocessError::CameraCount { .. } => other,
     }
 }
 

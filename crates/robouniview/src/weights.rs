@@ -1,9 +1,10 @@
 //! Weight sources: a memory-mapped safetensors file read by the authors' tensor names, or a
 //! seeded synthetic initializer that builds paper-size weights without a file (benchmarks).
 //!
-//! Models first declare every tensor they need ([`TensorSpec`]); [`WeightSource::validate`]
-//! checks them all (present, shape, dtype, finite) and reports every problem at once, before
-//! anything is uploaded.
+//! A source knows nothing about the model: the stages say which tensors they read (name, shape,
+//! synthetic initialisation) where they read them (`model::loader`), and
+//! [`WeightSource::validate`] checks that whole list at once (present, shape, dtype, finite),
+//! reporting every problem, before anything is uploaded.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -11,10 +12,9 @@ use std::path::Path;
 use safetensors::tensor::{Dtype, Metadata};
 
 use crate::error::{Error, Result};
-use crate::model::config::ModelConfig;
 
-/// A tensor a model needs, and how its synthetic values should look.
-#[derive(Debug, Clone)]
+/// A tensor a model reads, and how its synthetic values should look.
+#[derive(Debug, Clone, PartialEq)]
 pub struct TensorSpec {
     pub name: String,
     pub shape: Vec<usize>,
@@ -39,19 +39,8 @@ impl TensorSpec {
         Self { name: name.into(), shape: shape.to_vec(), init }
     }
 
-    /// `{prefix}.weight` of an nn.Linear without bias, `[n, k]`.
-    pub fn weight(prefix: &str, n: usize, k: usize) -> Self {
-        Self::new(format!("{prefix}.weight"), &[n, k], Init::FanIn(k))
-    }
-
-    /// `{prefix}.weight` `[n, k]` and `{prefix}.bias` `[n]` of an nn.Linear.
-    pub fn linear(prefix: &str, n: usize, k: usize) -> [Self; 2] {
-        [Self::weight(prefix, n, k), Self::new(format!("{prefix}.bias"), &[n], Init::Small)]
-    }
-
-    /// `{prefix}.weight` and `{prefix}.bias` of an nn.LayerNorm over `d`.
-    pub fn layernorm(prefix: &str, d: usize) -> [Self; 2] {
-        [Self::new(format!("{prefix}.weight"), &[d], Init::One), Self::new(format!("{prefix}.bias"), &[d], Init::Small)]
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
     }
 }
 
@@ -62,15 +51,15 @@ pub trait WeightSource {
     fn load(&self, spec: &TensorSpec) -> Result<Vec<f32>>;
     /// Check every spec at once, before any upload.
     fn validate(&self, specs: &[TensorSpec]) -> Result<()>;
-    /// The tensor has been uploaded: its host copy may be dropped (memory-mapped pages).
+    /// The tensor has been uploaded (or copied to the host): its source pages may be dropped.
     fn release(&self, _spec: &TensorSpec) {}
-    /// Tensor names the source holds that no spec asked for (a file: candidates for a warning).
-    fn extra(&self, _specs: &[TensorSpec]) -> Vec<String> {
+    /// Every tensor name the source holds (a file; synthetic weights hold none until asked).
+    fn names(&self) -> Vec<String> {
         Vec::new()
     }
     /// Total bytes of the specs' tensors as stored (for progress reports).
     fn bytes(&self, specs: &[TensorSpec]) -> u64 {
-        specs.iter().map(|s| s.shape.iter().product::<usize>() as u64 * 4).sum()
+        specs.iter().map(|s| s.numel() as u64 * 4).sum()
     }
 }
 
@@ -105,16 +94,6 @@ impl SafetensorsFile {
 
     pub fn metadata(&self) -> HashMap<String, String> {
         self.meta.metadata().clone().unwrap_or_default()
-    }
-
-    /// The model configuration from the metadata key `robouniview.config`.
-    pub fn config(&self) -> Result<ModelConfig> {
-        let md = self.metadata();
-        let json = md.get("robouniview.config").ok_or_else(|| Error::Format {
-            path: self.path.clone(),
-            message: "metadata has no `robouniview.config` (see docs/weights.md)".into(),
-        })?;
-        ModelConfig::from_json(json).map_err(|e| Error::Format { path: self.path.clone(), message: e.to_string() })
     }
 
     pub fn names(&self) -> Vec<String> {
@@ -206,29 +185,6 @@ impl SafetensorsFile {
     }
 }
 
-/// Tensors a checkpoint carries that inference never reads (SPEC §2, §4, §10): not warned about.
-pub fn known_unused(name: &str) -> bool {
-    const UNUSED_SUFFIXES: &[&str] = &[
-        ".norm1.weight",
-        ".norm1.bias",
-        ".norm3.weight",
-        ".norm3.bias",
-        ".linear1.weight",
-        ".linear1.bias",
-        ".linear2.weight",
-        ".linear2.bias",
-    ];
-    name.starts_with("vision_encoder.visual.ln_post.")
-        || name == "vision_encoder.visual.proj"
-        || (name.starts_with("vision_encoder.") && !name.starts_with("vision_encoder.visual."))
-        || name.starts_with("uvformer.cam_level_embed")
-        || name.starts_with("uvformer.feat_level_embed")
-        || name.starts_with("uvformer.level_embed")
-        || (name.starts_with("uvformer.") && UNUSED_SUFFIXES.iter().any(|s| name.ends_with(s)))
-        || name.starts_with("lang_encoder.transformer.ln_f.")
-        || name.starts_with("lang_encoder.transformer.norm_f.")
-}
-
 impl WeightSource for SafetensorsFile {
     fn describe(&self) -> String {
         self.path.clone()
@@ -250,18 +206,8 @@ impl WeightSource for SafetensorsFile {
         let _ = spec;
     }
 
-    fn extra(&self, specs: &[TensorSpec]) -> Vec<String> {
-        let wanted: std::collections::HashSet<&str> = specs.iter().map(|s| s.name.as_str()).collect();
-        self.names()
-            .into_iter()
-            .filter(|n| {
-                !wanted.contains(n.as_str())
-                    && !known_unused(n)
-                    && !n.starts_with("input.")
-                    && !n.starts_with("expected.")
-                    && !n.starts_with("resize.")
-            })
-            .collect()
+    fn names(&self) -> Vec<String> {
+        SafetensorsFile::names(self)
     }
 
     fn bytes(&self, specs: &[TensorSpec]) -> u64 {
@@ -307,7 +253,7 @@ impl WeightSource for Synthetic {
     }
 
     fn load(&self, spec: &TensorSpec) -> Result<Vec<f32>> {
-        let n: usize = spec.shape.iter().product();
+        let n = spec.numel();
         let mut state = self.seed ^ fnv1a(&spec.name) | 1;
         // xorshift64*: fast enough to make a billion values in seconds.
         let mut next = || {

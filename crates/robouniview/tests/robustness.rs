@@ -117,7 +117,7 @@ fn extra_tensor_is_a_warning() {
         Ok(p) => p,
         Err(e) => panic!("an extra tensor only warns: {e}"),
     };
-    assert!(p.load_warnings.iter().any(|w| w.contains("something.unexpected")), "{:?}", p.load_warnings);
+    assert!(p.load_warnings().iter().any(|w| w.contains("something.unexpected")), "{:?}", p.load_warnings());
 }
 
 #[test]

@@ -9,6 +9,8 @@ use super::policy_head::PolicyConfig;
 use super::uvformer::UvFormerConfig;
 use crate::error::{Error, Result};
 use crate::ops::Activation;
+use crate::preprocess::CameraPreprocessor;
+use crate::weights::SafetensorsFile;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -52,6 +54,10 @@ impl VisionConfig {
     }
     pub fn head_dim(&self) -> usize {
         self.width / self.heads.max(1)
+    }
+    /// Resize + normalisation of `cameras` images into this encoder's input.
+    pub fn preprocessor(&self, cameras: usize) -> CameraPreprocessor {
+        CameraPreprocessor::new(cameras, self.image_size, self.mean, self.std)
     }
     pub fn activation(&self) -> Result<Activation> {
         match self.act.as_str() {
@@ -131,8 +137,10 @@ impl Default for CamerasConfig {
     }
 }
 
-/// The whole model. Sections after `vision` are optional so a file can hold only the stages it
-/// has (the ViT fixture has no UVFormer); [`ModelConfig::paper`] has them all.
+/// The whole model as the file describes it. Sections after `vision` are optional so a file can
+/// hold only the stages it has (the ViT fixture has no UVFormer); [`ModelConfig::paper`] has
+/// them all. Stages take the checked views [`MediaConfig`], [`LanguageConfig`] and
+/// [`FullConfig`], built once, which name every missing section.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
@@ -150,6 +158,9 @@ pub struct ModelConfig {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub policy: Option<PolicyConfig>,
 }
+
+const MEDIA_SECTIONS: [&str; 3] = ["uvformer", "petr", "perceiver"];
+const LANGUAGE_SECTIONS: [&str; 2] = ["decoder", "policy"];
 
 impl ModelConfig {
     pub fn paper() -> Self {
@@ -195,6 +206,55 @@ impl ModelConfig {
         }
     }
 
+    /// The configuration in a weight or fixture file's metadata (`robouniview.config`).
+    pub fn from_file(f: &SafetensorsFile) -> Result<Self> {
+        let md = f.metadata();
+        let json = md.get("robouniview.config").ok_or_else(|| Error::Format {
+            path: f.path().into(),
+            message: "metadata has no `robouniview.config` (see docs/weights.md)".into(),
+        })?;
+        Self::from_json(json).map_err(|e| Error::Format { path: f.path().into(), message: e.to_string() })
+    }
+
+    /// The vision half's sections, or an error naming the missing ones.
+    pub fn media(&self) -> Result<MediaConfig> {
+        match (&self.uvformer, &self.petr, &self.perceiver) {
+            (Some(u), Some(p), Some(r)) => {
+                Ok(MediaConfig { vision: self.vision.clone(), uvformer: u.clone(), petr: p.clone(), perceiver: r.clone() })
+            }
+            _ => Err(self.missing("the vision half", &MEDIA_SECTIONS)),
+        }
+    }
+
+    /// The language half's sections, or an error naming the missing ones.
+    pub fn language(&self) -> Result<LanguageConfig> {
+        match (&self.decoder, &self.policy) {
+            (Some(d), Some(p)) => Ok(LanguageConfig { media_width: self.vision.width, decoder: d.clone(), policy: p.clone() }),
+            _ => Err(self.missing("the language half", &LANGUAGE_SECTIONS)),
+        }
+    }
+
+    /// Every section a policy needs, or one error naming all that are missing.
+    pub fn full(&self) -> Result<FullConfig> {
+        match (self.media(), self.language()) {
+            (Ok(media), Ok(language)) => Ok(FullConfig { media, language }),
+            _ => Err(self.missing("a policy", &[&MEDIA_SECTIONS[..], &LANGUAGE_SECTIONS[..]].concat())),
+        }
+    }
+
+    /// An error naming the sections of `needed` the configuration lacks.
+    fn missing(&self, what: &str, needed: &[&str]) -> Error {
+        let present = |n: &str| match n {
+            "uvformer" => self.uvformer.is_some(),
+            "petr" => self.petr.is_some(),
+            "perceiver" => self.perceiver.is_some(),
+            "decoder" => self.decoder.is_some(),
+            _ => self.policy.is_some(),
+        };
+        let absent: Vec<String> = needed.iter().filter(|n| !present(n)).map(|n| format!("`{n}`")).collect();
+        Error::Config(format!("{what} needs the section(s) {}, which the configuration lacks (see docs/weights.md)", absent.join(", ")))
+    }
+
     pub fn from_json(s: &str) -> Result<Self> {
         let c: Self = serde_json::from_str(s).map_err(|e| Error::Config(format!("invalid JSON: {e}")))?;
         c.validate()?;
@@ -231,4 +291,36 @@ impl ModelConfig {
         }
         Ok(())
     }
+}
+
+/// The vision half's configuration: every section present.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MediaConfig {
+    pub vision: VisionConfig,
+    pub uvformer: UvFormerConfig,
+    pub petr: PetrConfig,
+    pub perceiver: PerceiverConfig,
+}
+
+impl MediaConfig {
+    /// Rows of the media: the unified view's queries, then the perceiver's latents.
+    pub fn media_rows(&self) -> usize {
+        self.uvformer.queries() + self.perceiver.latents
+    }
+}
+
+/// The language half's configuration: decoder and policy head, over media of `media_width`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LanguageConfig {
+    /// The width of the media tokens (`vision.width`).
+    pub media_width: usize,
+    pub decoder: DecoderConfig,
+    pub policy: PolicyConfig,
+}
+
+/// Everything a policy needs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FullConfig {
+    pub media: MediaConfig,
+    pub language: LanguageConfig,
 }

@@ -5,13 +5,12 @@
 //! The token embedding `wte` stays on the host: a prompt needs at most 32 of its rows, and the
 //! paper's 50280 x 2048 matrix (412 MB) exceeds the 128 MiB storage-binding limit of many adapters.
 
-use super::Loader;
+use super::loader::{Gpu, Kind, LinearParts, Scope};
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuTensor, PlanBuilder};
-use crate::ops::layernorm::LayerNormW;
 use crate::ops::matmul::MatView;
-use crate::ops::{self, Activation, AttentionShape, Linear};
-use crate::weights::{Init, TensorSpec};
+use crate::ops::{self, Activation, AttentionShape};
+use crate::weights::Init;
 
 /// Which hidden state the policy reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -68,6 +67,15 @@ impl DecoderConfig {
             HiddenLayers::FinalNorm => self.layers,
         }
     }
+    /// True for a tensor of a decoder layer this configuration does not run (the last one with
+    /// `before_last`): a checkpoint holds it, the load never reads it.
+    pub fn skips(&self, name: &str) -> bool {
+        ["lang_encoder.gated_cross_attn_layers.", "lang_encoder.transformer.blocks."].iter().any(|p| {
+            let layer = name.strip_prefix(p).and_then(|rest| rest.split('.').next()).and_then(|i| i.parse::<usize>().ok());
+            layer.is_some_and(|i| i >= self.used_layers())
+        })
+    }
+
     pub fn validate(&self) -> Result<()> {
         let ok = self.heads > 0
             && self.d_model.is_multiple_of(self.heads)
@@ -86,105 +94,99 @@ impl DecoderConfig {
     }
 }
 
-pub const WTE: &str = "lang_encoder.transformer.wte.weight";
-/// The final LayerNorm, `ln_f` in the `mosaic_gpt.py` shipped with MPT-1B.
-pub const NORM_F: &str = "lang_encoder.transformer.ln_f.weight";
-
-struct CrossAttn {
-    norm: LayerNormW,
-    to_q: Linear,
-    to_kv: Linear,
+/// OpenFlamingo's gated cross-attention layer (`lang_encoder.gated_cross_attn_layers.N`).
+struct CrossAttn<K: Kind> {
+    norm: K::Norm,
+    to_q: K::Linear,
+    to_kv: K::Linear,
     /// tanh(attn_gate) folded into the weights at load.
-    to_out: Linear,
-    ff_norm: LayerNormW,
-    ff_up: Linear,
+    to_out: K::Linear,
+    ff_norm: K::Norm,
+    ff_up: K::Linear,
     /// tanh(ff_gate) folded in.
-    ff_down: Linear,
+    ff_down: K::Linear,
 }
 
-struct Block {
-    ln_1: LayerNormW,
-    wqkv: Linear,
-    q_ln: LayerNormW,
-    k_ln: LayerNormW,
-    out_proj: Linear,
-    ln_2: LayerNormW,
-    mlp_up: Linear,
-    mlp_down: Linear,
+/// An MPT block (`lang_encoder.transformer.blocks.N`): no biases, weight-only LayerNorms.
+struct Block<K: Kind> {
+    ln_1: K::Norm,
+    wqkv: K::Linear,
+    q_ln: K::Norm,
+    k_ln: K::Norm,
+    out_proj: K::Linear,
+    ln_2: K::Norm,
+    mlp_up: K::Linear,
+    mlp_down: K::Linear,
 }
 
-/// A bias-free weight `[n, k]`; `name` is the full tensor name.
-fn w(name: String, n: usize, k: usize) -> TensorSpec {
-    TensorSpec::new(name, &[n, k], Init::FanIn(k))
+pub(crate) struct Weights<K: Kind> {
+    /// The token embedding `[vocab, d]`, kept on the host.
+    wte: K::Host,
+    cross: Vec<CrossAttn<K>>,
+    blocks: Vec<Block<K>>,
+    norm_f: Option<K::Norm>,
 }
 
-struct LayerSpecs {
-    x: Vec<TensorSpec>, // norm.w, norm.b, to_q, to_kv, to_out, attn_gate, ff.0.w, ff.0.b, ff.1, ff.3, ff_gate
-    b: Vec<TensorSpec>, // ln_1, Wqkv, q_ln, k_ln, out_proj, ln_2, mlp_up, mlp_down
-}
-
-fn layer_specs(c: &DecoderConfig, media_width: usize, i: usize) -> LayerSpecs {
-    let d = c.d_model;
+/// The decoder's tensors (`lang_encoder.*`) for media of `media_width`: the layers that run
+/// ([`DecoderConfig::used_layers`]; the unused last one is not read) and, for `final_norm`,
+/// `ln_f` (`norm_f` in llm-foundry).
+pub(crate) fn weights<K: Kind>(vb: &Scope<K>, c: &DecoderConfig, media_width: usize) -> Result<Weights<K>> {
+    c.validate()?;
+    let (d, eps) = (c.d_model, c.ln_eps);
     let inner = c.cross_heads * c.cross_dim_head;
     let ff = d * c.cross_ff_mult;
-    let x = |s: &str| format!("lang_encoder.gated_cross_attn_layers.{i}.{s}");
-    let b = |s: &str| format!("lang_encoder.transformer.blocks.{i}.{s}");
-    let gate = |n: String| TensorSpec::new(n, &[1], Init::Std(0.5));
-    LayerSpecs {
-        x: vec![
-            TensorSpec::new(x("attn.norm.weight"), &[d], Init::One),
-            TensorSpec::new(x("attn.norm.bias"), &[d], Init::Small),
-            w(x("attn.to_q.weight"), inner, d),
-            w(x("attn.to_kv.weight"), 2 * inner, media_width),
-            w(x("attn.to_out.weight"), d, inner),
-            gate(x("attn_gate")),
-            TensorSpec::new(x("ff.0.weight"), &[d], Init::One),
-            TensorSpec::new(x("ff.0.bias"), &[d], Init::Small),
-            w(x("ff.1.weight"), ff, d),
-            w(x("ff.3.weight"), d, ff),
-            gate(x("ff_gate")),
-        ],
-        b: vec![
-            TensorSpec::new(b("ln_1.weight"), &[d], Init::One),
-            w(b("attn.Wqkv.weight"), 3 * d, d),
-            TensorSpec::new(b("attn.q_ln.weight"), &[d], Init::One),
-            TensorSpec::new(b("attn.k_ln.weight"), &[d], Init::One),
-            w(b("attn.out_proj.weight"), d, d),
-            TensorSpec::new(b("ln_2.weight"), &[d], Init::One),
-            w(b("mlp.mlp_up.weight"), c.mlp_ratio * d, d),
-            w(b("mlp.mlp_down.weight"), d, c.mlp_ratio * d),
-        ],
-    }
-}
-
-pub fn wte_spec(c: &DecoderConfig) -> TensorSpec {
-    TensorSpec::new(WTE, &[c.vocab, c.d_model], Init::Std(0.02))
-}
-
-/// Every tensor the decoder reads (the unused last layer is not required).
-pub fn tensor_specs(c: &DecoderConfig, media_width: usize) -> Vec<TensorSpec> {
-    let mut v = vec![wte_spec(c)];
+    let lang = vb.pp("lang_encoder");
+    let mut cross = Vec::new();
+    let mut blocks = Vec::new();
     for i in 0..c.used_layers() {
-        let s = layer_specs(c, media_width, i);
-        v.extend(s.x);
-        v.extend(s.b);
+        let x = lang.pp("gated_cross_attn_layers").pp(i);
+        // The gates are constants at inference: tanh(gate) is folded into the output weights.
+        let gated = |leaf: &str, n: usize, k: usize, gate: &str| {
+            x.linear_parts(LinearParts::new(x.weight_spec(&format!("{leaf}.weight"), &[n, k])).tanh_gate(x.spec(
+                gate,
+                &[1],
+                Init::Std(0.5),
+            )))
+        };
+        cross.push(CrossAttn {
+            to_out: gated("attn.to_out", d, inner, "attn_gate")?,
+            ff_down: gated("ff.3", d, ff, "ff_gate")?,
+            norm: x.layernorm("attn.norm", d, eps)?,
+            to_q: x.linear_no_bias("attn.to_q", inner, d)?,
+            to_kv: x.linear_no_bias("attn.to_kv", 2 * inner, media_width)?,
+            ff_norm: x.layernorm("ff.0", d, eps)?,
+            ff_up: x.linear_no_bias("ff.1", ff, d)?,
+        });
+        let b = lang.pp("transformer.blocks").pp(i);
+        blocks.push(Block {
+            ln_1: b.layernorm_no_bias("ln_1", d, eps)?,
+            wqkv: b.linear_no_bias("attn.Wqkv", 3 * d, d)?,
+            q_ln: b.layernorm_no_bias("attn.q_ln", d, eps)?,
+            k_ln: b.layernorm_no_bias("attn.k_ln", d, eps)?,
+            out_proj: b.linear_no_bias("attn.out_proj", d, d)?,
+            ln_2: b.layernorm_no_bias("ln_2", d, eps)?,
+            mlp_up: b.linear_no_bias("mlp.mlp_up", c.mlp_ratio * d, d)?,
+            mlp_down: b.linear_no_bias("mlp.mlp_down", d, c.mlp_ratio * d)?,
+        });
     }
-    if c.hidden_layers == HiddenLayers::FinalNorm {
-        v.push(TensorSpec::new(NORM_F, &[c.d_model], Init::One));
-    }
-    v
+    let norm_f = match c.hidden_layers {
+        // `ln_f` in the `mosaic_gpt.py` shipped with MPT-1B.
+        HiddenLayers::FinalNorm => Some(lang.layernorm_no_bias("transformer.ln_f", d, eps)?),
+        HiddenLayers::BeforeLast => None,
+    };
+    Ok(Weights { cross, blocks, norm_f, wte: lang.host("transformer.wte.weight", &[c.vocab, d], Init::Std(0.02))? })
 }
 
-pub struct Decoder {
-    pub cfg: DecoderConfig,
+pub(crate) struct Decoder {
+    cfg: DecoderConfig,
     media_rows: usize,
-    /// Host copy of the token embedding.
-    wte: Vec<f32>,
-    cross: Vec<CrossAttn>,
-    blocks: Vec<Block>,
-    norm_f: Option<LayerNormW>,
+    w: Weights<Gpu>,
+    /// This step's prompt embeddings (host gather from `wte`).
+    embed: Vec<f32>,
+    /// The prompt length last written.
+    tokens: usize,
     /// Residual stream `[32, d]`; rows 0..T hold the prompt. After the plan: the hidden state.
-    pub x: GpuTensor,
+    x: GpuTensor,
     h: GpuTensor,
     q: GpuTensor,
     kv: GpuTensor,
@@ -194,57 +196,22 @@ pub struct Decoder {
     qn: GpuTensor,
     kn: GpuTensor,
     /// Output for the final-norm variant.
-    pub out: GpuTensor,
+    out: GpuTensor,
 }
 
 pub const MAX_TOKENS: usize = crate::tokenizer::MAX_TOKENS;
 
 impl Decoder {
-    pub fn load(ctx: &GpuContext, loader: &Loader, c: &DecoderConfig, media_width: usize, media_rows: usize) -> Result<Self> {
-        c.validate()?;
+    pub(crate) fn new(ctx: &GpuContext, w: Weights<Gpu>, c: &DecoderConfig, media_rows: usize) -> Result<Self> {
         let d = c.d_model;
-        let eps = c.ln_eps;
-        let mut cross = Vec::new();
-        let mut blocks = Vec::new();
-        for i in 0..c.used_layers() {
-            let s = layer_specs(c, media_width, i);
-            let gate = |spec: &TensorSpec| -> Result<f32> { Ok(loader.src.load(spec)?[0].tanh()) };
-            // The gates are constants at inference: fold tanh(gate) into the output weights.
-            let to_out = loader.linear_scaled(&s.x[4], None, gate(&s.x[5])?)?;
-            let ff_down = loader.linear_scaled(&s.x[9], None, gate(&s.x[10])?)?;
-            cross.push(CrossAttn {
-                norm: loader.layernorm(&s.x[0], Some(&s.x[1]), eps)?,
-                to_q: loader.linear(&s.x[2], None)?,
-                to_kv: loader.linear(&s.x[3], None)?,
-                to_out,
-                ff_norm: loader.layernorm(&s.x[6], Some(&s.x[7]), eps)?,
-                ff_up: loader.linear(&s.x[8], None)?,
-                ff_down,
-            });
-            blocks.push(Block {
-                ln_1: loader.layernorm(&s.b[0], None, eps)?,
-                wqkv: loader.linear(&s.b[1], None)?,
-                q_ln: loader.layernorm(&s.b[2], None, eps)?,
-                k_ln: loader.layernorm(&s.b[3], None, eps)?,
-                out_proj: loader.linear(&s.b[4], None)?,
-                ln_2: loader.layernorm(&s.b[5], None, eps)?,
-                mlp_up: loader.linear(&s.b[6], None)?,
-                mlp_down: loader.linear(&s.b[7], None)?,
-            });
-        }
-        let norm_f = match c.hidden_layers {
-            HiddenLayers::FinalNorm => Some(loader.layernorm(&TensorSpec::new(NORM_F, &[d], Init::One), None, eps)?),
-            HiddenLayers::BeforeLast => None,
-        };
         let inner = c.cross_heads * c.cross_dim_head;
         let t = MAX_TOKENS;
         Ok(Self {
             cfg: c.clone(),
             media_rows,
-            wte: loader.src.load(&wte_spec(c))?,
-            cross,
-            blocks,
-            norm_f,
+            w,
+            embed: Vec::with_capacity(t * d),
+            tokens: 0,
             x: ctx.tensor("decoder.x", &[t, d])?,
             h: ctx.tensor("decoder.h", &[t, d])?,
             q: ctx.tensor("decoder.q", &[t, inner])?,
@@ -258,10 +225,15 @@ impl Decoder {
         })
     }
 
-    /// Token embeddings of a prompt (host gather), ready for [`GpuContext::write`] into rows 0..T of `x`.
-    pub fn embed(&self, ids: &[u32], out: &mut Vec<f32>) -> Result<()> {
+    /// Write a prompt's token embeddings (a host gather from `wte`) into rows 0..T of the
+    /// residual stream. Checks the length (1..=32) and every id before writing anything.
+    pub(crate) fn write_prompt(&mut self, ctx: &GpuContext, ids: &[u32]) -> Result<()> {
+        let t = ids.len();
+        if t == 0 || t > MAX_TOKENS {
+            return Err(Error::BadInput { what: "prompt".into(), message: format!("{t} tokens (1..={MAX_TOKENS})") });
+        }
         let d = self.cfg.d_model;
-        out.clear();
+        self.embed.clear();
         for &id in ids {
             let r = id as usize;
             if r >= self.cfg.vocab {
@@ -270,14 +242,23 @@ impl Decoder {
                     message: format!("{id} is outside the vocabulary of {}", self.cfg.vocab),
                 });
             }
-            out.extend_from_slice(&self.wte[r * d..(r + 1) * d]);
+            self.embed.extend_from_slice(&self.w.wte[r * d..(r + 1) * d]);
         }
+        ctx.write_at(&self.x, 0, &self.embed)?;
+        self.tokens = t;
         Ok(())
     }
 
+    /// [`Probe::Hidden`](super::probe::Probe::Hidden): rows 0..T of the hidden state of the last prompt written.
+    pub(crate) fn read_hidden(&self, ctx: &GpuContext) -> Result<Vec<f32>> {
+        let mut v = ctx.read(self.hidden())?;
+        v.truncate(self.tokens * self.cfg.d_model);
+        Ok(v)
+    }
+
     /// The tensor holding the policy's hidden state after [`Decoder::record`].
-    pub fn hidden(&self) -> &GpuTensor {
-        if self.norm_f.is_some() {
+    pub(crate) fn hidden(&self) -> &GpuTensor {
+        if self.w.norm_f.is_some() {
             &self.out
         } else {
             &self.x
@@ -285,14 +266,14 @@ impl Decoder {
     }
 
     /// Every layer for a prompt of `t` tokens, attending to `media` (`media_rows` x media width).
-    pub fn record(&self, plan: &mut PlanBuilder, t: usize, media: &GpuTensor) -> Result<()> {
+    pub(crate) fn record(&self, plan: &mut PlanBuilder, t: usize, media: &GpuTensor) -> Result<()> {
         if t == 0 || t > MAX_TOKENS {
             return Err(Error::BadInput { what: "prompt".into(), message: format!("{t} tokens (1..={MAX_TOKENS})") });
         }
         let c = &self.cfg;
         let d = c.d_model;
         let inner = c.cross_heads * c.cross_dim_head;
-        for (xa, b) in self.cross.iter().zip(&self.blocks) {
+        for (xa, b) in self.w.cross.iter().zip(&self.w.blocks) {
             // Gated cross-attention: x += tanh(g) * to_out(attn(to_q(LN x), to_kv(media))).
             ops::layernorm(plan, self.x.mat(), t, &xa.norm, self.h.mat())?;
             ops::matmul(plan, self.h.mat(), t, &xa.to_q, self.q.mat(), Activation::None, false)?;
@@ -353,7 +334,7 @@ impl Decoder {
             ops::matmul(plan, self.h.mat(), t, &b.mlp_up, mlp_view, Activation::Gelu, false)?;
             ops::matmul(plan, mlp_view, t, &b.mlp_down, self.x.mat(), Activation::None, true)?;
         }
-        if let Some(n) = &self.norm_f {
+        if let Some(n) = &self.w.norm_f {
             ops::layernorm(plan, self.x.mat(), t, n, self.out.mat())?;
         }
         Ok(())

@@ -3,62 +3,75 @@
 //! decoder attends to. Owns the stages' buffers; per step only images and reference points
 //! are uploaded.
 
-use super::config::ModelConfig;
-use super::perceiver::Perceiver;
+use super::config::MediaConfig;
+use super::loader::{Gpu, HasWeights, Kind, Loader, Scope};
+use super::perceiver::{self, Perceiver};
+use super::petr;
+use super::probe::{Part, Probe, Stepwise};
 use super::reference_points::reference_points;
-use super::uvformer::{UvFormer, CAMERAS};
-use super::vit::Vit;
-use super::{petr, Loader};
+use super::uvformer::{self, UvFormer, CAMERAS};
+use super::vit::{self, Vit};
 use crate::camera::Camera;
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::gpu::{GpuContext, GpuTensor, PlanBuilder};
+use crate::ops::WeightStorage;
 use crate::ops::{self, matmul::MatView};
-use crate::weights::TensorSpec;
+use crate::weights::WeightSource;
+
+pub(crate) struct Weights<K: Kind> {
+    vit: vit::Weights<K>,
+    uvformer: uvformer::Weights<K>,
+    perceiver: perceiver::Weights<K>,
+    petr: petr::Weights<K>,
+}
+
+impl HasWeights for MediaConfig {
+    type Weights<K: Kind> = Weights<K>;
+    fn weights<K: Kind>(&self, vb: &Scope<K>) -> Result<Weights<K>> {
+        let d = self.vision.width;
+        Ok(Weights {
+            vit: self.vision.weights(vb)?,
+            uvformer: uvformer::weights(vb, &self.uvformer, d)?,
+            perceiver: perceiver::weights(vb, &self.perceiver, d)?,
+            petr: petr::weights(vb, &self.petr, d)?,
+        })
+    }
+}
 
 pub struct MediaEncoder {
-    pub vit: Vit,
-    pub uvformer: UvFormer,
-    pub perceiver: Perceiver,
+    vit: Vit,
+    uvformer: UvFormer,
+    perceiver: Perceiver,
     /// The PETR embedding `[G*G, D]`, a constant of the model.
-    pub petr_pe: GpuTensor,
-    pub gripper_tokens: GpuTensor,
+    petr_pe: GpuTensor,
+    gripper_tokens: GpuTensor,
     /// concat(unified view 400, gripper latents 64) `[464, D]`.
-    pub media: GpuTensor,
+    media: GpuTensor,
     points: Vec<f32>,
 }
 
-/// Every tensor the vision half reads.
-pub fn tensor_specs(cfg: &ModelConfig) -> Result<Vec<TensorSpec>> {
-    let (Some(u), Some(p), Some(r)) = (&cfg.uvformer, &cfg.petr, &cfg.perceiver) else {
-        return Err(Error::Config("the configuration lacks the uvformer, petr or perceiver section".into()));
-    };
-    let d = cfg.vision.width;
-    let mut v = super::vit::tensor_specs(&cfg.vision);
-    v.extend(super::uvformer::tensor_specs(u, d));
-    v.extend(petr::tensor_specs(p, d));
-    v.extend(super::perceiver::tensor_specs(r, d));
-    Ok(v)
-}
-
 impl MediaEncoder {
-    pub fn load(ctx: &GpuContext, loader: &Loader, cfg: &ModelConfig) -> Result<Self> {
-        let (Some(uc), Some(pc), Some(rc)) = (&cfg.uvformer, &cfg.petr, &cfg.perceiver) else {
-            return Err(Error::Config("the configuration lacks the uvformer, petr or perceiver section".into()));
-        };
+    /// The vision half alone, its tensors validated in `src` first (fixtures, benchmarks; a
+    /// policy loads it together with the language half).
+    pub fn load(ctx: &GpuContext, src: &dyn WeightSource, storage: WeightStorage, cfg: &MediaConfig) -> Result<Self> {
+        let w = Loader::load_validated(ctx, src, storage, cfg)?;
+        Self::new(ctx, w, cfg)
+    }
+
+    pub(crate) fn new(ctx: &GpuContext, w: Weights<Gpu>, cfg: &MediaConfig) -> Result<Self> {
         let vc = &cfg.vision;
         let (d, g) = (vc.width, vc.grid());
-        let vit = Vit::load(ctx, loader, vc, CAMERAS)?;
-        let uvformer = UvFormer::load(ctx, loader, uc, d, g)?;
-        let perceiver = Perceiver::load(ctx, loader, rc, d, g * g)?;
-        let petr_pe = petr::position_embedding(ctx, loader, pc, d, g)?;
-        let rows = uc.queries() + rc.latents;
+        let vit = Vit::new(ctx, w.vit, vc, CAMERAS)?;
+        let uvformer = UvFormer::new(ctx, w.uvformer, &cfg.uvformer, d, g)?;
+        let perceiver = Perceiver::new(ctx, w.perceiver, &cfg.perceiver, d, g * g)?;
+        let petr_pe = petr::position_embedding(ctx, w.petr, &cfg.petr, d, g)?;
         Ok(Self {
             vit,
             uvformer,
             perceiver,
             petr_pe,
             gripper_tokens: ctx.tensor("gripper_tokens", &[g * g, d])?,
-            media: ctx.tensor("media", &[rows, d])?,
+            media: ctx.tensor("media", &[cfg.media_rows(), d])?,
             points: Vec::new(),
         })
     }
@@ -67,15 +80,24 @@ impl MediaEncoder {
         self.media.rows()
     }
 
+    /// The media `[media_rows, D]` the language half reads.
+    pub(crate) fn media(&self) -> &GpuTensor {
+        &self.media
+    }
+
+    /// This step's images, normalized `[2, 3, S, S]` (static camera first).
+    pub fn write_images(&self, ctx: &GpuContext, normalized: &[f32]) -> Result<()> {
+        self.vit.write_images(ctx, normalized)
+    }
+
     /// Reference points for this step's calibrations (static, gripper); returns warnings the
     /// caller can read (a camera that sees none of the grid: its levels sample nothing, and
     /// valid_weight clamps to 1, so outputs stay finite).
     pub fn set_cameras(&mut self, ctx: &GpuContext, cams: [&Camera; CAMERAS]) -> Result<Vec<String>> {
-        let rp = reference_points(&self.uvformer.cfg.grid_config(), &cams);
+        let rp = reference_points(&self.uvformer.config().grid_config(), &cams);
         self.points.clear();
         self.points.extend(rp.points.iter().map(|v| *v as f32));
-        ctx.write(&self.uvformer.ref_points, &self.points)?;
-        ctx.write(&self.uvformer.valid_weight, &rp.valid_weight)?;
+        self.uvformer.write_reference_points(ctx, &self.points, &rp.valid_weight)?;
         let mut warnings = Vec::new();
         for (i, name) in ["static", "gripper"].iter().enumerate() {
             if rp.seen_per_camera[i] == 0 {
@@ -85,20 +107,52 @@ impl MediaEncoder {
         Ok(warnings)
     }
 
-    /// The three stages, each a named stage of the plan: vit, uvformer, gripper.
-    pub fn record(&self, plan: &mut PlanBuilder) -> Result<()> {
-        let vc = &self.vit.cfg;
+    /// Rows of the media and their width.
+    fn rows_width(&self) -> (usize, usize) {
+        (self.uvformer.config().queries(), self.vit.config().width)
+    }
+}
+
+impl Stepwise for MediaEncoder {
+    /// The ViT's parts, each UVFormer layer, its output, the gripper branch.
+    fn parts(&self) -> Vec<Part> {
+        let mut v = self.vit.parts();
+        v.extend((0..self.uvformer.layer_count()).map(Part::UvLayer));
+        v.extend([Part::UvOutput, Part::Gripper]);
+        v
+    }
+
+    fn record_part(&self, plan: &mut PlanBuilder, part: Part) -> Result<()> {
+        let vc = self.vit.config();
         let (d, t) = (vc.width, vc.tokens());
         let gg = vc.grid() * vc.grid();
-        plan.stage("vit");
-        self.vit.record(plan)?;
-        plan.stage("uvformer");
         let x = self.vit.tokens();
+        // Camera c's tokens start after its class token: rows 1.. (static), T+2.. (gripper).
         let cam_tokens = [MatView { t: x, offset: d, ld: d }, MatView { t: x, offset: (t + 2) * d, ld: d }];
-        self.uvformer.record(plan, cam_tokens, self.media.mat())?;
-        plan.stage("gripper");
-        ops::add_slices(plan, x, (t + 2) * d, &self.petr_pe, 0, gg * d, &self.gripper_tokens, 0, gg * d)?;
-        let q = self.uvformer.cfg.queries();
-        self.perceiver.record(plan, &self.gripper_tokens, MatView { t: &self.media, offset: q * d, ld: d })
+        match part {
+            Part::VitEmbed | Part::VitBlock(_) => self.vit.record_part(plan, part),
+            Part::UvLayer(i) => self.uvformer.record_layer(plan, i, cam_tokens),
+            Part::UvOutput => self.uvformer.record_output(plan, self.media.mat()),
+            Part::Gripper => {
+                ops::add_slices(plan, x, (t + 2) * d, &self.petr_pe, 0, gg * d, &self.gripper_tokens, 0, gg * d)?;
+                let q = self.uvformer.config().queries();
+                self.perceiver.record(plan, &self.gripper_tokens, MatView { t: &self.media, offset: q * d, ld: d })
+            }
+        }
+    }
+
+    /// Every probe of the vision half (see [`Probe`]).
+    fn probe(&self, ctx: &GpuContext, probe: Probe) -> Result<Vec<f32>> {
+        let (q, d) = self.rows_width();
+        match probe {
+            Probe::PatchEmbed | Probe::VitStream | Probe::VitTokens => self.vit.probe(ctx, probe),
+            Probe::UvLayer(_) | Probe::UvDivided | Probe::SinePos => self.uvformer.probe(ctx, probe),
+            Probe::UvTokens => Ok(ctx.read(&self.media)?[..q * d].to_vec()),
+            Probe::Perceiver => Ok(ctx.read(&self.media)?[q * d..].to_vec()),
+            Probe::Media => ctx.read(&self.media),
+            Probe::PetrPe => ctx.read(&self.petr_pe),
+            Probe::GripperTokens => ctx.read(&self.gripper_tokens),
+            Probe::Hidden | Probe::Pooled | Probe::Feature | Probe::LstmOut => Err(probe.absent("the vision half")),
+        }
     }
 }

@@ -2,13 +2,12 @@
 //! camera's tokens (keys/values over concat(media, latents)), with a feed-forward after each
 //! attention, and a final LayerNorm. Output rows go straight into the media buffer.
 
-use super::Loader;
+use super::loader::{Gpu, Kind, Scope};
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuTensor, PlanBuilder};
-use crate::ops::layernorm::LayerNormW;
 use crate::ops::matmul::MatView;
-use crate::ops::{self, Activation, AttentionShape, Linear};
-use crate::weights::{Init, TensorSpec};
+use crate::ops::{self, Activation, AttentionShape};
+use crate::weights::Init;
 
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -42,83 +41,59 @@ impl PerceiverConfig {
     }
 }
 
-pub const PREFIX: &str = "perceiver.";
-
-struct Layer {
-    norm_media: LayerNormW,
-    norm_latents: LayerNormW,
-    to_q: Linear,
-    to_kv: Linear,
-    to_out: Linear,
-    ff_norm: LayerNormW,
-    ff_up: Linear,
-    ff_down: Linear,
+/// One layer: `layers.i.0` is the attention, `layers.i.1` the feed-forward
+/// (`Sequential(LayerNorm, Linear, GELU, Linear)`, hence `.0`, `.1`, `.3`).
+struct Layer<K: Kind> {
+    norm_media: K::Norm,
+    norm_latents: K::Norm,
+    to_q: K::Linear,
+    to_kv: K::Linear,
+    to_out: K::Linear,
+    ff_norm: K::Norm,
+    ff_up: K::Linear,
+    ff_down: K::Linear,
 }
 
-fn ln(name: String, d: usize) -> [TensorSpec; 2] {
-    TensorSpec::layernorm(&name, d)
+pub(crate) struct Weights<K: Kind> {
+    latents: K::Tensor,
+    layers: Vec<Layer<K>>,
+    norm: K::Norm,
 }
 
-fn w(name: String, n: usize, k: usize) -> TensorSpec {
-    TensorSpec::weight(&name, n, k)
-}
-
-struct Specs {
-    latents: TensorSpec,
-    #[allow(clippy::type_complexity)]
-    layers: Vec<([TensorSpec; 2], [TensorSpec; 2], TensorSpec, TensorSpec, TensorSpec, [TensorSpec; 2], TensorSpec, TensorSpec)>,
-    norm: [TensorSpec; 2],
-}
-
-fn specs(c: &PerceiverConfig, d: usize) -> Specs {
+/// The perceiver's tensors (`perceiver.*`) for media of width `d`.
+pub(crate) fn weights<K: Kind>(vb: &Scope<K>, c: &PerceiverConfig, d: usize) -> Result<Weights<K>> {
+    c.validate()?;
     let inner = c.heads * c.dim_head;
     let ff = d * c.ff_mult;
-    let layers = (0..c.layers)
-        .map(|i| {
-            let a = |s: &str| format!("{PREFIX}layers.{i}.0.{s}");
-            let f = |s: &str| format!("{PREFIX}layers.{i}.1.{s}");
-            (
-                ln(a("norm_media"), d),
-                ln(a("norm_latents"), d),
-                w(a("to_q"), inner, d),
-                w(a("to_kv"), 2 * inner, d),
-                w(a("to_out"), d, inner),
-                ln(f("0"), d),
-                w(f("1"), ff, d),
-                w(f("3"), d, ff),
-            )
+    let vb = vb.pp("perceiver");
+    let layer = |i: usize| -> Result<Layer<K>> {
+        let a = vb.pp("layers").pp(i).pp(0);
+        let f = vb.pp("layers").pp(i).pp(1);
+        Ok(Layer {
+            norm_media: a.layernorm("norm_media", d, 1e-5)?,
+            norm_latents: a.layernorm("norm_latents", d, 1e-5)?,
+            to_q: a.linear_no_bias("to_q", inner, d)?,
+            to_kv: a.linear_no_bias("to_kv", 2 * inner, d)?,
+            to_out: a.linear_no_bias("to_out", d, inner)?,
+            ff_norm: f.layernorm("0", d, 1e-5)?,
+            ff_up: f.linear_no_bias("1", ff, d)?,
+            ff_down: f.linear_no_bias("3", d, ff)?,
         })
-        .collect();
-    Specs {
-        latents: TensorSpec::new(format!("{PREFIX}latents"), &[c.latents, d], Init::Std(1.0)),
-        layers,
-        norm: ln(format!("{PREFIX}norm"), d),
-    }
+    };
+    Ok(Weights {
+        layers: (0..c.layers).map(layer).collect::<Result<_>>()?,
+        latents: vb.tensor("latents", &[c.latents, d], Init::Std(1.0))?,
+        norm: vb.layernorm("norm", d, 1e-5)?,
+    })
 }
 
-pub fn tensor_specs(c: &PerceiverConfig, d: usize) -> Vec<TensorSpec> {
-    let s = specs(c, d);
-    let mut v = vec![s.latents];
-    for (a, b, q, kv, o, f0, f1, f3) in s.layers {
-        v.extend(a);
-        v.extend(b);
-        v.extend([q, kv, o]);
-        v.extend(f0);
-        v.extend([f1, f3]);
-    }
-    v.extend(s.norm);
-    v
-}
-
-pub struct Perceiver {
-    pub cfg: PerceiverConfig,
+pub(crate) struct Perceiver {
+    cfg: PerceiverConfig,
     width: usize,
     media_rows: usize,
-    latents_init: GpuTensor,
-    layers: Vec<Layer>,
-    norm: LayerNormW,
+    w: Weights<Gpu>,
     /// The latents being refined `[latents, D]`.
-    pub latents: GpuTensor,
+    latents: GpuTensor,
     /// concat(norm_media(x), norm_latents(latents)) `[media + latents, D]`.
     kv_in: GpuTensor,
     q: GpuTensor,
@@ -129,31 +104,14 @@ pub struct Perceiver {
 }
 
 impl Perceiver {
-    pub fn load(ctx: &GpuContext, loader: &Loader, c: &PerceiverConfig, width: usize, media_rows: usize) -> Result<Self> {
-        c.validate()?;
-        let s = specs(c, width);
-        let mut layers = Vec::new();
-        for (a, b, q, kv, o, f0, f1, f3) in &s.layers {
-            layers.push(Layer {
-                norm_media: loader.layernorm(&a[0], Some(&a[1]), 1e-5)?,
-                norm_latents: loader.layernorm(&b[0], Some(&b[1]), 1e-5)?,
-                to_q: loader.linear(q, None)?,
-                to_kv: loader.linear(kv, None)?,
-                to_out: loader.linear(o, None)?,
-                ff_norm: loader.layernorm(&f0[0], Some(&f0[1]), 1e-5)?,
-                ff_up: loader.linear(f1, None)?,
-                ff_down: loader.linear(f3, None)?,
-            });
-        }
+    pub(crate) fn new(ctx: &GpuContext, w: Weights<Gpu>, c: &PerceiverConfig, width: usize, media_rows: usize) -> Result<Self> {
         let inner = c.heads * c.dim_head;
         let n = c.latents;
         Ok(Self {
             cfg: c.clone(),
             width,
             media_rows,
-            latents_init: loader.tensor(&s.latents)?,
-            layers,
-            norm: loader.layernorm(&s.norm[0], Some(&s.norm[1]), 1e-5)?,
+            w,
             latents: ctx.tensor("perceiver.latents", &[n, width])?,
             kv_in: ctx.tensor("perceiver.kv_in", &[media_rows + n, width])?,
             q: ctx.tensor("perceiver.q", &[n, inner])?,
@@ -165,13 +123,13 @@ impl Perceiver {
     }
 
     /// Resample `media` (`media_rows` tokens) into `dst` (`latents` rows).
-    pub fn record(&self, plan: &mut PlanBuilder, media: &GpuTensor, dst: MatView) -> Result<()> {
+    pub(crate) fn record(&self, plan: &mut PlanBuilder, media: &GpuTensor, dst: MatView) -> Result<()> {
         let c = &self.cfg;
         let (n, m, d) = (c.latents, self.media_rows, self.width);
         let inner = c.heads * c.dim_head;
         // Latents start from the learned values every step.
-        ops::copy(plan, &self.latents_init, 0, &self.latents, 0, n * d)?;
-        for l in &self.layers {
+        ops::copy(plan, &self.w.latents, 0, &self.latents, 0, n * d)?;
+        for l in &self.w.layers {
             let lat_in = MatView { t: &self.kv_in, offset: m * d, ld: d };
             ops::layernorm(plan, media.mat(), m, &l.norm_media, self.kv_in.mat())?;
             ops::layernorm(plan, self.latents.mat(), n, &l.norm_latents, lat_in)?;
@@ -200,6 +158,6 @@ impl Perceiver {
             ops::matmul(plan, self.h.mat(), n, &l.ff_up, self.ff.mat(), Activation::Gelu, false)?;
             ops::matmul(plan, self.ff.mat(), n, &l.ff_down, self.latents.mat(), Activation::None, true)?;
         }
-        ops::layernorm(plan, self.latents.mat(), n, &self.norm, dst)
+        ops::layernorm(plan, self.latents.mat(), n, &self.w.norm, dst)
     }
 }

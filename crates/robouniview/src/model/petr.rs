@@ -6,34 +6,36 @@
 //! ReLU, 1x1 conv) plus `adapt_pos3d(sine_pos)`. Computed once at load.
 
 use super::config::PetrConfig;
+use super::loader::{Gpu, Kind, LinearParts, Scope};
 use super::uvformer::sine_position;
-use super::Loader;
 use crate::error::Result;
 use crate::gpu::{GpuContext, GpuTensor, PlanBuilder};
 use crate::ops::{self, Activation};
-use crate::weights::{Init, TensorSpec};
 
-pub const PREFIX: &str = "petr.";
-
-fn conv(name: &str, n: usize, k: usize) -> [TensorSpec; 2] {
-    [
-        TensorSpec::new(format!("{PREFIX}{name}.weight"), &[n, k, 1, 1], Init::FanIn(k)),
-        TensorSpec::new(format!("{PREFIX}{name}.bias"), &[n], Init::Small),
-    ]
+/// Two 1x1 convolutions with a ReLU between: `position_encoder` and `adapt_pos3d`.
+pub(crate) struct Weights<K: Kind> {
+    encoder_in: K::Linear,
+    encoder_out: K::Linear,
+    adapt_in: K::Linear,
+    adapt_out: K::Linear,
 }
 
-fn specs(c: &PetrConfig, width: usize) -> [[TensorSpec; 2]; 4] {
-    let ch = 3 * c.depths.len();
-    [
-        conv("position_encoder.0", c.hidden, ch),
-        conv("position_encoder.2", width, c.hidden),
-        conv("adapt_pos3d.0", width, width),
-        conv("adapt_pos3d.2", width, width),
-    ]
+/// A 1x1 convolution `leaf` (`weight` `[n, k, 1, 1]`, `bias` `[n]`): a Linear over channels.
+fn conv1x1<K: Kind>(vb: &Scope<K>, leaf: &str, n: usize, k: usize) -> Result<K::Linear> {
+    vb.linear_parts(
+        LinearParts::new(vb.weight_spec(&format!("{leaf}.weight"), &[n, k, 1, 1])).bias(vb.bias_spec(&format!("{leaf}.bias"), n)),
+    )
 }
 
-pub fn tensor_specs(c: &PetrConfig, width: usize) -> Vec<TensorSpec> {
-    specs(c, width).into_iter().flatten().collect()
+/// PETR's tensors (`petr.*`).
+pub(crate) fn weights<K: Kind>(vb: &Scope<K>, c: &PetrConfig, width: usize) -> Result<Weights<K>> {
+    let vb = vb.pp("petr");
+    Ok(Weights {
+        encoder_in: conv1x1(&vb, "position_encoder.0", c.hidden, 3 * c.depths.len())?,
+        encoder_out: conv1x1(&vb, "position_encoder.2", width, c.hidden)?,
+        adapt_in: conv1x1(&vb, "adapt_pos3d.0", width, width)?,
+        adapt_out: conv1x1(&vb, "adapt_pos3d.2", width, width)?,
+    })
 }
 
 /// PyTorch's bilinear source index (align_corners=False): (i0, i1, lambda).
@@ -84,23 +86,21 @@ pub fn petr_coords(c: &PetrConfig, grid: usize) -> Vec<f32> {
     out
 }
 
-/// Run the PETR MLPs once and return the embedding `[G*G, width]`.
-pub fn position_embedding(ctx: &GpuContext, loader: &Loader, c: &PetrConfig, width: usize, grid: usize) -> Result<GpuTensor> {
-    let s = specs(c, width);
+/// Run the PETR MLPs once and return the embedding `[G*G, width]` (the weights are dropped
+/// after: the embedding is all the model needs of them).
+pub(crate) fn position_embedding(ctx: &GpuContext, w: Weights<Gpu>, c: &PetrConfig, width: usize, grid: usize) -> Result<GpuTensor> {
     let gg = grid * grid;
     let ch = 3 * c.depths.len();
     let coords = ctx.upload("petr.coords", &[gg, ch], &petr_coords(c, grid))?;
     let sine = ctx.upload("petr.sine", &[gg, width], &sine_position(grid, grid, width))?;
-    let lin = |p: &[TensorSpec; 2]| loader.linear(&p[0], Some(&p[1]));
-    let (pe0, pe2, ad0, ad2) = (lin(&s[0])?, lin(&s[1])?, lin(&s[2])?, lin(&s[3])?);
     let hidden = ctx.tensor("petr.hidden", &[gg, c.hidden])?;
     let hidden2 = ctx.tensor("petr.hidden2", &[gg, width])?;
     let pe = ctx.tensor("petr.pe", &[gg, width])?;
     let mut plan = PlanBuilder::new(ctx);
-    ops::matmul(&mut plan, coords.mat(), gg, &pe0, hidden.mat(), Activation::Relu, false)?;
-    ops::matmul(&mut plan, hidden.mat(), gg, &pe2, pe.mat(), Activation::None, false)?;
-    ops::matmul(&mut plan, sine.mat(), gg, &ad0, hidden2.mat(), Activation::Relu, false)?;
-    ops::matmul(&mut plan, hidden2.mat(), gg, &ad2, pe.mat(), Activation::None, true)?;
+    ops::matmul(&mut plan, coords.mat(), gg, &w.encoder_in, hidden.mat(), Activation::Relu, false)?;
+    ops::matmul(&mut plan, hidden.mat(), gg, &w.encoder_out, pe.mat(), Activation::None, false)?;
+    ops::matmul(&mut plan, sine.mat(), gg, &w.adapt_in, hidden2.mat(), Activation::Relu, false)?;
+    ops::matmul(&mut plan, hidden2.mat(), gg, &w.adapt_out, pe.mat(), Activation::None, true)?;
     plan.finish()?.run(ctx)?;
     Ok(pe)
 }

@@ -2,12 +2,13 @@
 //! into a 12-step history; a 4-layer LSTM over the most recent min(t, 12) features from a zero
 //! state; MLP heads for the 6 arm actions (tanh) and the gripper (sigmoid, thresholded at 0.5).
 
-use super::Loader;
+use super::loader::{Gpu, Kind, LinearParts, Scope};
+use super::probe::Probe;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuTensor, PlanBuilder};
 use crate::ops::matmul::MatView;
 use crate::ops::{self, Activation, Linear};
-use crate::weights::{Init, TensorSpec};
+use crate::weights::Init;
 
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -34,85 +35,74 @@ impl PolicyConfig {
     }
 }
 
-pub const PREFIX: &str = "lm_head.";
 pub const ARM_DIMS: usize = 6;
 
-fn lin(name: String, n: usize, k: usize) -> [TensorSpec; 2] {
-    TensorSpec::linear(&name, n, k)
+/// Length of CALVIN's `robot_obs`: tcp position (3), euler angles (3), gripper width, 7 joint
+/// angles, gripper action (+1 open / -1 closed). The head reads `obs[0..6]` (arm) and `obs[14]`.
+pub const ROBOT_OBS_LEN: usize = 15;
+
+struct LstmLayer<K: Kind> {
+    /// `weight_ih` with the bias `bias_ih + bias_hh`.
+    w_ih: K::Linear,
+    w_hh: K::Linear,
 }
 
-struct Specs {
-    rnn: Vec<[TensorSpec; 4]>, // weight_ih, weight_hh, bias_ih, bias_hh
-    actions: Vec<[TensorSpec; 2]>,
-    gripper: Vec<[TensorSpec; 2]>,
-    arm: [TensorSpec; 2],
-    grip_embed: TensorSpec,
-    state: [TensorSpec; 2],
+pub(crate) struct Weights<K: Kind> {
+    lstm: Vec<LstmLayer<K>>,
+    actions: Vec<K::Linear>,
+    gripper: Vec<K::Linear>,
+    arm: K::Linear,
+    /// embed_gripper_state `[2, d]`, on the host: the row is chosen per step.
+    grip_embed: K::Host,
+    state: K::Linear,
 }
 
-fn specs(c: &PolicyConfig, d: usize) -> Specs {
+/// The head's tensors (`lm_head.*`) over features of width `d`.
+pub(crate) fn weights<K: Kind>(vb: &Scope<K>, c: &PolicyConfig, d: usize) -> Result<Weights<K>> {
+    c.validate()?;
     let h = c.lstm_hidden;
-    let rnn = (0..c.lstm_layers)
-        .map(|l| {
-            let n = |s: &str| format!("{PREFIX}rnn.{s}_l{l}");
-            let input = if l == 0 { d } else { h };
-            [
-                TensorSpec::new(n("weight_ih"), &[4 * h, input], Init::FanIn(h)),
-                TensorSpec::new(n("weight_hh"), &[4 * h, h], Init::FanIn(h)),
-                TensorSpec::new(n("bias_ih"), &[4 * h], Init::Small),
-                TensorSpec::new(n("bias_hh"), &[4 * h], Init::Small),
-            ]
-        })
-        .collect();
-    let mlp = |head: &str, out: usize| {
+    let head = vb.pp("lm_head");
+    // torch.nn.LSTM: `rnn.{weight_ih,weight_hh,bias_ih,bias_hh}_l{layer}`, gate rows i, f, g, o.
+    let rnn = head.pp("rnn");
+    let lstm_layer = |l: usize| -> Result<LstmLayer<K>> {
+        let input = if l == 0 { d } else { h };
+        let bias = |which: &str| rnn.spec(&format!("bias_{which}_l{l}"), &[4 * h], Init::Small);
+        let w_ih =
+            LinearParts::new(rnn.spec(&format!("weight_ih_l{l}"), &[4 * h, input], Init::FanIn(h))).bias(bias("ih")).bias(bias("hh"));
+        let w_hh = LinearParts::new(rnn.spec(&format!("weight_hh_l{l}"), &[4 * h, h], Init::FanIn(h)));
+        Ok(LstmLayer { w_ih: rnn.linear_parts(w_ih)?, w_hh: rnn.linear_parts(w_hh)? })
+    };
+    // MLPTanhHead / MLPSigmoidHead: Linear, ReLU, ..., Linear at `mlp.{0,2,4,...}`.
+    let mlp = |name: &str, out: usize| -> Result<Vec<K::Linear>> {
         let mut widths = vec![h];
         widths.extend(&c.mlp);
         widths.push(out);
-        (0..widths.len() - 1).map(|i| lin(format!("{PREFIX}{head}.mlp.{}", 2 * i), widths[i + 1], widths[i])).collect::<Vec<_>>()
+        let m = head.pp(name).pp("mlp");
+        widths.windows(2).enumerate().map(|(i, w)| m.linear(&(2 * i).to_string(), w[1], w[0])).collect()
     };
-    Specs {
-        rnn,
-        actions: mlp("actions", ARM_DIMS),
-        gripper: mlp("gripper", 1),
-        arm: lin(format!("{PREFIX}embed_arm_state.0"), d, ARM_DIMS),
-        grip_embed: TensorSpec::new(format!("{PREFIX}embed_gripper_state.0.weight"), &[2, d], Init::Std(1.0)),
-        state: lin(format!("{PREFIX}embed_state"), d, 2 * d),
-    }
+    Ok(Weights {
+        lstm: (0..c.lstm_layers).map(lstm_layer).collect::<Result<_>>()?,
+        actions: mlp("actions", ARM_DIMS)?,
+        gripper: mlp("gripper", 1)?,
+        arm: head.linear("embed_arm_state.0", d, ARM_DIMS)?,
+        grip_embed: head.host("embed_gripper_state.0.weight", &[2, d], Init::Std(1.0))?,
+        state: head.linear("embed_state", d, 2 * d)?,
+    })
 }
 
-pub fn tensor_specs(c: &PolicyConfig, d: usize) -> Vec<TensorSpec> {
-    let s = specs(c, d);
-    let mut v: Vec<TensorSpec> = s.rnn.into_iter().flatten().collect();
-    v.extend(s.actions.into_iter().flatten());
-    v.extend(s.gripper.into_iter().flatten());
-    v.extend(s.arm);
-    v.push(s.grip_embed);
-    v.extend(s.state);
-    v
-}
-
-struct LstmLayer {
-    w_ih: Linear, // bias = bias_ih + bias_hh
-    w_hh: Linear,
-}
-
-pub struct PolicyHead {
-    pub cfg: PolicyConfig,
+pub(crate) struct PolicyHead {
+    cfg: PolicyConfig,
     d: usize,
-    lstm: Vec<LstmLayer>,
-    actions: Vec<Linear>,
-    gripper: Vec<Linear>,
-    arm: Linear,
-    /// Host copy of embed_gripper_state (2 x d): the row is chosen per step on the host.
-    grip_embed: Vec<f32>,
-    state: Linear,
-    /// Per step: [arm obs (6, padded to 8)] and [relu(arm) | relu(gripper embedding)].
-    pub arm_obs: GpuTensor,
-    pub state_in: GpuTensor,
+    w: Weights<Gpu>,
+    /// This step's gripper embedding row (host scratch).
+    grip: Vec<f32>,
+    /// Per step: [arm obs (6)] and [relu(arm) | relu(gripper embedding)].
+    arm_obs: GpuTensor,
+    state_in: GpuTensor,
     /// pooled + state embedding: the LSTM input of this step.
-    pub feature: GpuTensor,
-    /// The max-pooled hidden state (before the state embedding), kept for verification.
-    pub pooled: GpuTensor,
+    feature: GpuTensor,
+    /// The max-pooled hidden state (before the state embedding).
+    pooled: GpuTensor,
     history: GpuTensor,
     shift: GpuTensor,
     pre: GpuTensor,
@@ -121,36 +111,20 @@ pub struct PolicyHead {
     mlp_a: GpuTensor,
     mlp_b: GpuTensor,
     /// [6 actions (tanh), gripper probability, unused].
-    pub out: GpuTensor,
+    out: GpuTensor,
     /// The LSTM output of this step (last layer, newest position).
-    pub lstm_out: GpuTensor,
+    lstm_out: GpuTensor,
 }
 
 impl PolicyHead {
-    pub fn load(ctx: &GpuContext, loader: &Loader, c: &PolicyConfig, d: usize) -> Result<Self> {
-        c.validate()?;
-        let s = specs(c, d);
+    pub(crate) fn new(ctx: &GpuContext, w: Weights<Gpu>, c: &PolicyConfig, d: usize) -> Result<Self> {
         let h = c.lstm_hidden;
-        let mut lstm = Vec::new();
-        for l in &s.rnn {
-            let b_ih = loader.src.load(&l[2])?;
-            let b_hh = loader.src.load(&l[3])?;
-            let bias: Vec<f32> = b_ih.iter().zip(&b_hh).map(|(a, b)| a + b).collect();
-            let mut w_ih = loader.linear(&l[0], None)?;
-            w_ih.bias = Some(ctx.upload(&l[2].name, &[4 * h], &bias)?);
-            lstm.push(LstmLayer { w_ih, w_hh: loader.linear(&l[1], None)? });
-        }
-        let mlp = |specs: &[[TensorSpec; 2]]| specs.iter().map(|p| loader.linear(&p[0], Some(&p[1]))).collect::<Result<Vec<_>>>();
         let widest = c.mlp.iter().copied().max().unwrap_or(1);
         Ok(Self {
             cfg: c.clone(),
             d,
-            lstm,
-            actions: mlp(&s.actions)?,
-            gripper: mlp(&s.gripper)?,
-            arm: loader.linear(&s.arm[0], Some(&s.arm[1]))?,
-            grip_embed: loader.src.load(&s.grip_embed)?,
-            state: loader.linear(&s.state[0], Some(&s.state[1]))?,
+            w,
+            grip: Vec::with_capacity(d),
             arm_obs: ctx.tensor("policy.arm_obs", &[1, ARM_DIMS])?,
             state_in: ctx.tensor("policy.state_in", &[1, 2 * d])?,
             feature: ctx.tensor("policy.feature", &[1, d])?,
@@ -167,27 +141,72 @@ impl PolicyHead {
         })
     }
 
-    /// Host half of the state embedding: relu(embed_gripper_state[(obs14 + 1) / 2]) written into
+    pub(crate) fn window(&self) -> usize {
+        self.cfg.window
+    }
+
+    /// The head's output `[6 actions (tanh), gripper probability, unused]`.
+    pub(crate) fn output(&self) -> &GpuTensor {
+        &self.out
+    }
+
+    /// This step's robot state (CALVIN `robot_obs`, [`ROBOT_OBS_LEN`] finite values): the arm
+    /// part into `embed_arm_state`'s input, the gripper embedding row into the second half of
+    /// `embed_state`'s input. Checked before anything is written.
+    pub(crate) fn write_state(&mut self, ctx: &GpuContext, robot_obs: &[f32]) -> Result<()> {
+        if robot_obs.len() != ROBOT_OBS_LEN {
+            return Err(Error::BadInput {
+                what: "robot state".into(),
+                message: format!("has {} values, expected {ROBOT_OBS_LEN}", robot_obs.len()),
+            });
+        }
+        if let Some(i) = robot_obs.iter().position(|v| !v.is_finite()) {
+            return Err(Error::BadInput { what: "robot state".into(), message: format!("value {i} is {}", robot_obs[i]) });
+        }
+        ctx.write(&self.arm_obs, &robot_obs[..ARM_DIMS])?;
+        self.gripper_embedding(robot_obs[ROBOT_OBS_LEN - 1]);
+        ctx.write_at(&self.state_in, self.d, &self.grip)
+    }
+
+    /// [`Probe::Pooled`], [`Probe::Feature`], [`Probe::LstmOut`].
+    pub(crate) fn probe(&self, ctx: &GpuContext, probe: Probe) -> Result<Vec<f32>> {
+        match probe {
+            Probe::Pooled => ctx.read(&self.pooled),
+            Probe::Feature => ctx.read(&self.feature),
+            Probe::LstmOut => ctx.read(&self.lstm_out),
+            other => Err(other.absent("the policy head")),
+        }
+    }
+
+    /// Host half of the state embedding: relu(embed_gripper_state[(obs14 + 1) / 2]) into
     /// `grip` (d values). The index is `((obs[14] + 1) / 2)` cast to an integer (toward zero), as
     /// the authors do, clamped to {0, 1}.
-    pub fn gripper_embedding(&self, gripper_obs: f32, grip: &mut Vec<f32>) {
+    fn gripper_embedding(&mut self, gripper_obs: f32) {
         let idx = (((gripper_obs + 1.0) / 2.0) as i64).clamp(0, 1) as usize;
-        grip.clear();
-        grip.extend(self.grip_embed[idx * self.d..(idx + 1) * self.d].iter().map(|v| v.max(0.0)));
+        self.grip.clear();
+        self.grip.extend(self.w.grip_embed[idx * self.d..(idx + 1) * self.d].iter().map(|v| v.max(0.0)));
     }
 
     /// Pool the decoder's `t` hidden rows and add the state embedding into `feature`.
-    pub fn record_feature(&self, plan: &mut PlanBuilder, hidden: &GpuTensor, t: usize) -> Result<()> {
+    pub(crate) fn record_feature(&self, plan: &mut PlanBuilder, hidden: &GpuTensor, t: usize) -> Result<()> {
         let d = self.d;
         ops::max_rows(plan, hidden, t, &self.pooled)?;
         ops::copy(plan, &self.pooled, 0, &self.feature, 0, d)?;
-        ops::matmul(plan, self.arm_obs.mat(), 1, &self.arm, MatView { t: &self.state_in, offset: 0, ld: 2 * d }, Activation::Relu, false)?;
-        ops::matmul(plan, self.state_in.mat(), 1, &self.state, self.feature.mat(), Activation::None, true)
+        ops::matmul(
+            plan,
+            self.arm_obs.mat(),
+            1,
+            &self.w.arm,
+            MatView { t: &self.state_in, offset: 0, ld: 2 * d },
+            Activation::Relu,
+            false,
+        )?;
+        ops::matmul(plan, self.state_in.mat(), 1, &self.w.state, self.feature.mat(), Activation::None, true)
     }
 
     /// Store this step's feature as history entry `n - 1` (after dropping the oldest when
     /// `shift`), run the LSTM over entries 0..n from a zero state, and the MLP heads.
-    pub fn record_step(&self, plan: &mut PlanBuilder, n: usize, shift: bool) -> Result<()> {
+    pub(crate) fn record_step(&self, plan: &mut PlanBuilder, n: usize, shift: bool) -> Result<()> {
         let c = &self.cfg;
         let (d, h, w) = (self.d, c.lstm_hidden, c.window);
         if n == 0 || n > w || (shift && n != w) {
@@ -199,7 +218,7 @@ impl PolicyHead {
         }
         ops::copy(plan, &self.feature, 0, &self.history, (n - 1) * d, d)?;
         let mut input = &self.history;
-        for (li, layer) in self.lstm.iter().enumerate() {
+        for (li, layer) in self.w.lstm.iter().enumerate() {
             let hout = &self.hout[li % 2];
             ops::matmul(plan, input.mat(), n, &layer.w_ih, self.pre.mat(), Activation::None, false)?;
             for t in 0..n {
@@ -213,8 +232,8 @@ impl PolicyHead {
             input = hout;
         }
         ops::copy(plan, input, (n - 1) * h, &self.lstm_out, 0, h)?;
-        self.record_mlp(plan, &self.actions, Activation::Tanh, 0)?;
-        self.record_mlp(plan, &self.gripper, Activation::Sigmoid, ARM_DIMS)
+        self.record_mlp(plan, &self.w.actions, Activation::Tanh, 0)?;
+        self.record_mlp(plan, &self.w.gripper, Activation::Sigmoid, ARM_DIMS)
     }
 
     fn record_mlp(&self, plan: &mut PlanBuilder, layers: &[Linear], last_act: Activation, out_offset: usize) -> Result<()> {

@@ -3,15 +3,15 @@
 //! step from the calibration, `reference_points.rs`). Output: `alignment_layer(tgt / valid_weight
 //! + sine_pos)`, 400 tokens, written into the first rows of the media buffer.
 
+use super::loader::{Gpu, Kind, Scope};
+use super::probe::Probe;
 use super::reference_points::GridConfig;
-use super::Loader;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuTensor, PlanBuilder};
 use crate::ops::deform::DeformShape;
-use crate::ops::layernorm::LayerNormW;
 use crate::ops::matmul::MatView;
-use crate::ops::{self, Activation, Linear};
-use crate::weights::{Init, TensorSpec};
+use crate::ops::{self, Activation};
+use crate::weights::Init;
 
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -82,70 +82,64 @@ pub fn sine_position(h: usize, w: usize, width: usize) -> Vec<f32> {
     out
 }
 
-struct Layer {
-    q_proj: Linear,
-    k_proj: Linear,
-    v_proj: Linear,
-    out_proj: Linear,
-    norm2: LayerNormW,
-    sampling_offsets: Linear,
-    attention_weights: Linear,
-    value_proj: Linear,
-    output_proj: Linear,
+struct Layer<K: Kind> {
+    q_proj: K::Linear,
+    k_proj: K::Linear,
+    v_proj: K::Linear,
+    out_proj: K::Linear,
+    norm2: K::Norm,
+    sampling_offsets: K::Linear,
+    attention_weights: K::Linear,
+    value_proj: K::Linear,
+    output_proj: K::Linear,
 }
 
-fn lin(name: &str, n: usize, k: usize) -> [TensorSpec; 2] {
-    TensorSpec::linear(name, n, k)
+pub(crate) struct Weights<K: Kind> {
+    /// `[Q, 2C]`: columns 0..C are `query_pos`, C..2C the initial `tgt` (split at load).
+    query_embed: K::Host,
+    layers: Vec<Layer<K>>,
+    alignment: K::Linear,
 }
 
-pub const PREFIX: &str = "uvformer.";
-
-fn layer_specs(c: &UvFormerConfig, width: usize, i: usize) -> Vec<[TensorSpec; 2]> {
-    let levels = c.z_anchors * CAMERAS;
-    let p = |s: &str| format!("{PREFIX}decoder.layers.{i}.{s}");
-    let hlp = c.heads * levels * c.points;
-    vec![
-        lin(&p("self_attn.q_proj"), width, width),
-        lin(&p("self_attn.k_proj"), width, width),
-        lin(&p("self_attn.v_proj"), width, width),
-        lin(&p("self_attn.out_proj"), width, width),
-        TensorSpec::layernorm(&p("norm2"), width),
-        lin(&p("cross_attn.sampling_offsets"), hlp * 2, width),
-        lin(&p("cross_attn.attention_weights"), hlp, width),
-        lin(&p("cross_attn.value_proj"), width, width),
-        lin(&p("cross_attn.output_proj"), width, width),
-    ]
+/// The UVFormer's tensors (`uvformer.*`, and `alignment_layer` at the top level). The unused
+/// `norm1`, `norm3`, `linear1`, `linear2` and level embeddings are not read.
+pub(crate) fn weights<K: Kind>(vb: &Scope<K>, c: &UvFormerConfig, width: usize) -> Result<Weights<K>> {
+    c.validate(width)?;
+    let hlp = c.heads * c.z_anchors * CAMERAS * c.points;
+    let uv = vb.pp("uvformer");
+    let layer = |i: usize| -> Result<Layer<K>> {
+        let l = uv.pp("decoder.layers").pp(i);
+        Ok(Layer {
+            q_proj: l.linear("self_attn.q_proj", width, width)?,
+            k_proj: l.linear("self_attn.k_proj", width, width)?,
+            v_proj: l.linear("self_attn.v_proj", width, width)?,
+            out_proj: l.linear("self_attn.out_proj", width, width)?,
+            norm2: l.layernorm("norm2", width, 1e-5)?,
+            sampling_offsets: l.linear("cross_attn.sampling_offsets", hlp * 2, width)?,
+            attention_weights: l.linear("cross_attn.attention_weights", hlp, width)?,
+            value_proj: l.linear("cross_attn.value_proj", width, width)?,
+            output_proj: l.linear("cross_attn.output_proj", width, width)?,
+        })
+    };
+    Ok(Weights {
+        query_embed: uv.host("query_embed.weight", &[c.queries(), 2 * width], Init::Std(1.0))?,
+        layers: (0..c.layers).map(layer).collect::<Result<_>>()?,
+        alignment: vb.linear("alignment_layer", width, width)?,
+    })
 }
 
-fn query_spec(c: &UvFormerConfig, width: usize) -> TensorSpec {
-    TensorSpec::new(format!("{PREFIX}query_embed.weight"), &[c.queries(), 2 * width], Init::Std(1.0))
-}
-
-fn alignment_spec(width: usize) -> [TensorSpec; 2] {
-    lin("alignment_layer", width, width)
-}
-
-pub fn tensor_specs(c: &UvFormerConfig, width: usize) -> Vec<TensorSpec> {
-    let mut v = vec![query_spec(c, width)];
-    for i in 0..c.layers {
-        v.extend(layer_specs(c, width, i).into_iter().flatten());
-    }
-    v.extend(alignment_spec(width));
-    v
-}
-
-pub struct UvFormer {
-    pub cfg: UvFormerConfig,
+pub(crate) struct UvFormer {
+    cfg: UvFormerConfig,
     width: usize,
     grid: usize,
     query_pos: GpuTensor,
     tgt_init: GpuTensor,
-    layers: Vec<Layer>,
-    alignment: Linear,
+    layers: Vec<Layer<Gpu>>,
+    alignment: ops::Linear,
     sine_pos: GpuTensor,
     /// Per step: reference points `[Q, L, 2]` and valid counts `[Q]`.
-    pub ref_points: GpuTensor,
-    pub valid_weight: GpuTensor,
+    ref_points: GpuTensor,
+    valid_weight: GpuTensor,
     qk_in: GpuTensor,
     q: GpuTensor,
     k: GpuTensor,
@@ -160,39 +154,21 @@ pub struct UvFormer {
     /// Layer outputs, alternating; `out(i)` is layer i's.
     outs: [GpuTensor; 2],
     /// After the division by valid_weight: `[Q, C]`.
-    pub tgt_out: GpuTensor,
+    tgt_out: GpuTensor,
     with_pos: GpuTensor,
 }
 
 impl UvFormer {
     /// `grid`: side of each camera's ViT token map; `width`: the ViT width (= UVFormer width).
-    pub fn load(ctx: &GpuContext, loader: &Loader, c: &UvFormerConfig, width: usize, grid: usize) -> Result<Self> {
-        c.validate(width)?;
+    pub(crate) fn new(ctx: &GpuContext, w: Weights<Gpu>, c: &UvFormerConfig, width: usize, grid: usize) -> Result<Self> {
         let qn = c.queries();
-        let qe = loader.src.load(&query_spec(c, width))?;
         let mut pos = Vec::with_capacity(qn * width);
         let mut tgt = Vec::with_capacity(qn * width);
-        for row in qe.chunks(2 * width) {
+        for row in w.query_embed.chunks(2 * width) {
             pos.extend_from_slice(&row[..width]);
             tgt.extend_from_slice(&row[width..]);
         }
-        let mut layers = Vec::new();
-        for i in 0..c.layers {
-            let s = layer_specs(c, width, i);
-            let l = |j: usize| loader.linear(&s[j][0], Some(&s[j][1]));
-            layers.push(Layer {
-                q_proj: l(0)?,
-                k_proj: l(1)?,
-                v_proj: l(2)?,
-                out_proj: l(3)?,
-                norm2: loader.layernorm(&s[4][0], Some(&s[4][1]), 1e-5)?,
-                sampling_offsets: l(5)?,
-                attention_weights: l(6)?,
-                value_proj: l(7)?,
-                output_proj: l(8)?,
-            });
-        }
-        let a = alignment_spec(width);
+        drop(w.query_embed);
         let levels = c.z_anchors * CAMERAS;
         let hlp = c.heads * levels * c.points;
         let t = |name: &str, shape: &[usize]| ctx.tensor(name, shape);
@@ -202,8 +178,8 @@ impl UvFormer {
             grid,
             query_pos: ctx.upload("uvformer.query_pos", &[qn, width], &pos)?,
             tgt_init: ctx.upload("uvformer.tgt", &[qn, width], &tgt)?,
-            layers,
-            alignment: loader.linear(&a[0], Some(&a[1]))?,
+            layers: w.layers,
+            alignment: w.alignment,
             sine_pos: ctx.upload("uvformer.sine_pos", &[qn, width], &sine_position(c.grid[0], c.grid[1], width))?,
             ref_points: t("uvformer.ref_points", &[qn, levels, 2])?,
             valid_weight: t("uvformer.valid_weight", &[qn])?,
@@ -224,15 +200,29 @@ impl UvFormer {
         })
     }
 
+    pub(crate) fn config(&self) -> &UvFormerConfig {
+        &self.cfg
+    }
+
+    pub(crate) fn layer_count(&self) -> usize {
+        self.layers.len()
+    }
+
+    /// This step's reference points `[Q, L, 2]` and valid counts `[Q]`.
+    pub(crate) fn write_reference_points(&self, ctx: &GpuContext, points: &[f32], valid_weight: &[f32]) -> Result<()> {
+        ctx.write(&self.ref_points, points)?;
+        ctx.write(&self.valid_weight, valid_weight)
+    }
+
     /// Layer i's output tensor (valid after recording layer i).
-    pub fn layer_output(&self, i: usize) -> &GpuTensor {
+    fn layer_output(&self, i: usize) -> &GpuTensor {
         &self.outs[i % 2]
     }
 
     /// One decoder layer. `cam_tokens[c]`: camera c's G*G ViT tokens as a matrix view.
-    pub fn record_layer(&self, plan: &mut PlanBuilder, i: usize, cam_tokens: [MatView; CAMERAS]) -> Result<()> {
+    pub(crate) fn record_layer(&self, plan: &mut PlanBuilder, i: usize, cam_tokens: [MatView; CAMERAS]) -> Result<()> {
         let c = &self.cfg;
-        let l = &self.layers[i];
+        let l = self.layers.get(i).ok_or_else(|| Error::shape("uvformer", format!("layer {i} of {}", self.layers.len())))?;
         let qn = c.queries();
         let tgt_in = if i == 0 { &self.tgt_init } else { &self.outs[(i - 1) % 2] };
         let out = &self.outs[i % 2];
@@ -262,21 +252,20 @@ impl UvFormer {
     }
 
     /// Division by valid_weight, sine position, alignment layer into `dst` (400 rows).
-    pub fn record_output(&self, plan: &mut PlanBuilder, dst: MatView) -> Result<()> {
-        let last = self.layer_output(self.layers.len() - 1);
+    pub(crate) fn record_output(&self, plan: &mut PlanBuilder, dst: MatView) -> Result<()> {
+        let last = self.layer_output(self.layers.len().saturating_sub(1));
         ops::scale_rows(plan, last, &self.valid_weight, &self.tgt_out)?;
         ops::add(plan, &self.tgt_out, &self.sine_pos, &self.with_pos)?;
         ops::matmul(plan, self.with_pos.mat(), self.cfg.queries(), &self.alignment, dst, Activation::None, false)
     }
 
-    pub fn record(&self, plan: &mut PlanBuilder, cam_tokens: [MatView; CAMERAS], dst: MatView) -> Result<()> {
-        for i in 0..self.layers.len() {
-            self.record_layer(plan, i, cam_tokens)?;
+    /// [`Probe::UvLayer`], [`Probe::UvDivided`], [`Probe::SinePos`].
+    pub(crate) fn probe(&self, ctx: &GpuContext, probe: Probe) -> Result<Vec<f32>> {
+        match probe {
+            Probe::UvLayer(i) if i < self.layers.len() => ctx.read(self.layer_output(i)),
+            Probe::UvDivided => ctx.read(&self.tgt_out),
+            Probe::SinePos => ctx.read(&self.sine_pos),
+            other => Err(other.absent("the UVFormer")),
         }
-        self.record_output(plan, dst)
-    }
-
-    pub fn sine_pos(&self) -> &GpuTensor {
-        &self.sine_pos
     }
 }

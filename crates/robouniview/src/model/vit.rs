@@ -1,94 +1,78 @@
 //! CLIP ViT-L/14 vision encoder (SPEC §2), both cameras batched in one pass.
 //!
 //! Output: the last block's tokens before `ln_post`; camera b's token t (0-based, class token
-//! excluded) is row `b*(T+1) + 1 + t` of [`Vit::tokens`].
+//! excluded) is row `b*(T+1) + 1 + t` of the residual stream ([`Probe::VitStream`]).
 
 use super::config::VisionConfig;
-use super::Loader;
-use crate::error::Result;
+use super::loader::{Gpu, HasWeights, Kind, LinearParts, Loader, Scope};
+use super::probe::{Part, Probe, Stepwise};
+use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuTensor, PlanBuilder};
-use crate::ops::layernorm::LayerNormW;
-use crate::ops::{self, AttentionShape, Linear};
-use crate::weights::{Init, TensorSpec};
+use crate::ops::WeightStorage;
+use crate::ops::{self, AttentionShape};
+use crate::weights::{Init, WeightSource};
 
-pub const PREFIX: &str = "vision_encoder.visual.";
-
-struct Block {
-    ln_1: LayerNormW,
-    in_proj: Linear,
-    out_proj: Linear,
-    ln_2: LayerNormW,
-    c_fc: Linear,
-    c_proj: Linear,
+struct Block<K: Kind> {
+    ln_1: K::Norm,
+    in_proj: K::Linear,
+    out_proj: K::Linear,
+    ln_2: K::Norm,
+    c_fc: K::Linear,
+    c_proj: K::Linear,
 }
 
-struct Specs {
-    conv1: TensorSpec,
-    class_embedding: TensorSpec,
-    positional_embedding: TensorSpec,
-    ln_pre: [TensorSpec; 2],
-    blocks: Vec<[TensorSpec; 12]>,
+pub(crate) struct Weights<K: Kind> {
+    conv1: K::Linear,
+    class_embedding: K::Tensor,
+    positional_embedding: K::Tensor,
+    ln_pre: K::Norm,
+    blocks: Vec<Block<K>>,
 }
 
-fn specs(c: &VisionConfig) -> Specs {
-    let d = c.width;
-    let p = c.patch_size;
-    let n = |s: &str| format!("{PREFIX}{s}");
-    let blocks = (0..c.layers)
-        .map(|i| {
-            let b = |s: &str| format!("{PREFIX}transformer.resblocks.{i}.{s}");
-            [
-                TensorSpec::new(b("ln_1.weight"), &[d], Init::One),
-                TensorSpec::new(b("ln_1.bias"), &[d], Init::Small),
-                TensorSpec::new(b("attn.in_proj_weight"), &[3 * d, d], Init::FanIn(d)),
-                TensorSpec::new(b("attn.in_proj_bias"), &[3 * d], Init::Small),
-                TensorSpec::new(b("attn.out_proj.weight"), &[d, d], Init::FanIn(d)),
-                TensorSpec::new(b("attn.out_proj.bias"), &[d], Init::Small),
-                TensorSpec::new(b("ln_2.weight"), &[d], Init::One),
-                TensorSpec::new(b("ln_2.bias"), &[d], Init::Small),
-                TensorSpec::new(b("mlp.c_fc.weight"), &[c.mlp_dim, d], Init::FanIn(d)),
-                TensorSpec::new(b("mlp.c_fc.bias"), &[c.mlp_dim], Init::Small),
-                TensorSpec::new(b("mlp.c_proj.weight"), &[d, c.mlp_dim], Init::FanIn(c.mlp_dim)),
-                TensorSpec::new(b("mlp.c_proj.bias"), &[d], Init::Small),
-            ]
+/// open_clip's `VisionTransformer` under `vision_encoder.visual`.
+impl HasWeights for VisionConfig {
+    type Weights<K: Kind> = Weights<K>;
+    fn weights<K: Kind>(&self, vb: &Scope<K>) -> Result<Weights<K>> {
+        let c = self;
+        c.validate()?;
+        let (d, p, eps) = (c.width, c.patch_size, c.ln_eps);
+        let vb = vb.pp("vision_encoder.visual");
+        let block = |i: usize| -> Result<Block<K>> {
+            let b = vb.pp("transformer.resblocks").pp(i);
+            // nn.MultiheadAttention keeps q, k, v in one `in_proj_weight` / `in_proj_bias`.
+            let in_proj = LinearParts::new(b.weight_spec("attn.in_proj_weight", &[3 * d, d])).bias(b.bias_spec("attn.in_proj_bias", 3 * d));
+            Ok(Block {
+                ln_1: b.layernorm("ln_1", d, eps)?,
+                in_proj: b.linear_parts(in_proj)?,
+                out_proj: b.linear("attn.out_proj", d, d)?,
+                ln_2: b.layernorm("ln_2", d, eps)?,
+                c_fc: b.linear("mlp.c_fc", c.mlp_dim, d)?,
+                c_proj: b.linear("mlp.c_proj", d, c.mlp_dim)?,
+            })
+        };
+        Ok(Weights {
+            blocks: (0..c.layers).map(block).collect::<Result<_>>()?,
+            // The patch conv (stride = kernel = p, no bias) is a Linear over flattened patches.
+            conv1: vb.linear_parts(LinearParts::new(vb.weight_spec("conv1.weight", &[d, 3, p, p])))?,
+            class_embedding: vb.tensor("class_embedding", &[d], Init::Std(0.5))?,
+            positional_embedding: vb.tensor("positional_embedding", &[c.tokens() + 1, d], Init::Std(0.5))?,
+            ln_pre: vb.layernorm("ln_pre", d, eps)?,
         })
-        .collect();
-    Specs {
-        conv1: TensorSpec::new(n("conv1.weight"), &[d, 3, p, p], Init::FanIn(3 * p * p)),
-        class_embedding: TensorSpec::new(n("class_embedding"), &[d], Init::Std(0.5)),
-        positional_embedding: TensorSpec::new(n("positional_embedding"), &[c.tokens() + 1, d], Init::Std(0.5)),
-        ln_pre: [TensorSpec::new(n("ln_pre.weight"), &[d], Init::One), TensorSpec::new(n("ln_pre.bias"), &[d], Init::Small)],
-        blocks,
     }
-}
-
-/// Every tensor the vision encoder reads.
-pub fn tensor_specs(c: &VisionConfig) -> Vec<TensorSpec> {
-    let s = specs(c);
-    let mut v = vec![s.conv1, s.class_embedding, s.positional_embedding];
-    v.extend(s.ln_pre);
-    for b in s.blocks {
-        v.extend(b);
-    }
-    v
 }
 
 /// The vision encoder with its weights and activation buffers for a fixed batch.
 pub struct Vit {
-    pub cfg: VisionConfig,
-    pub batch: usize,
-    conv1: Linear,
-    class_embedding: GpuTensor,
-    positional_embedding: GpuTensor,
-    ln_pre: LayerNormW,
-    blocks: Vec<Block>,
-    /// Normalized images [B, 3, S, S]: written by the caller each step.
-    pub images: GpuTensor,
+    cfg: VisionConfig,
+    batch: usize,
+    w: Weights<Gpu>,
+    /// Normalized images [B, 3, S, S]: written each step ([`Vit::write_images`]).
+    images: GpuTensor,
     cols: GpuTensor,
     /// Patch embeddings [B*T, D] (conv1 output).
-    pub patches: GpuTensor,
+    patches: GpuTensor,
     /// The residual stream [B*(T+1), D]: after the last block, the output tokens.
-    pub x: GpuTensor,
+    x: GpuTensor,
     h: GpuTensor,
     qkv: GpuTensor,
     attn: GpuTensor,
@@ -96,31 +80,20 @@ pub struct Vit {
 }
 
 impl Vit {
-    pub fn load(ctx: &GpuContext, loader: &Loader, cfg: &VisionConfig, batch: usize) -> Result<Self> {
-        cfg.validate()?;
-        let s = specs(cfg);
-        let eps = cfg.ln_eps;
-        let mut blocks = Vec::with_capacity(cfg.layers);
-        for b in &s.blocks {
-            blocks.push(Block {
-                ln_1: loader.layernorm(&b[0], Some(&b[1]), eps)?,
-                in_proj: loader.linear(&b[2], Some(&b[3]))?,
-                out_proj: loader.linear(&b[4], Some(&b[5]))?,
-                ln_2: loader.layernorm(&b[6], Some(&b[7]), eps)?,
-                c_fc: loader.linear(&b[8], Some(&b[9]))?,
-                c_proj: loader.linear(&b[10], Some(&b[11]))?,
-            });
-        }
+    /// The encoder alone for `batch` images, its tensors validated in `src` first (vision-only
+    /// fixtures and benchmarks; a policy loads it as part of the vision half).
+    pub fn load(ctx: &GpuContext, src: &dyn WeightSource, storage: WeightStorage, cfg: &VisionConfig, batch: usize) -> Result<Self> {
+        let w = Loader::load_validated(ctx, src, storage, cfg)?;
+        Self::new(ctx, w, cfg, batch)
+    }
+
+    pub(crate) fn new(ctx: &GpuContext, w: Weights<Gpu>, cfg: &VisionConfig, batch: usize) -> Result<Self> {
         let (d, t, sz) = (cfg.width, cfg.tokens(), cfg.image_size);
         let rows = batch * (t + 1);
         Ok(Self {
             cfg: cfg.clone(),
             batch,
-            conv1: loader.linear(&s.conv1, None)?,
-            class_embedding: loader.tensor(&s.class_embedding)?,
-            positional_embedding: loader.tensor(&s.positional_embedding)?,
-            ln_pre: loader.layernorm(&s.ln_pre[0], Some(&s.ln_pre[1]), eps)?,
-            blocks,
+            w,
             images: ctx.tensor("vit.images", &[batch, 3, sz, sz])?,
             cols: ctx.tensor("vit.cols", &[batch * t, 3 * cfg.patch_size * cfg.patch_size])?,
             patches: ctx.tensor("vit.patches", &[batch * t, d])?,
@@ -132,24 +105,40 @@ impl Vit {
         })
     }
 
+    pub fn config(&self) -> &VisionConfig {
+        &self.cfg
+    }
+
+    /// This step's images, normalized `[B, 3, S, S]` (what
+    /// [`CameraPreprocessor::prepare`](crate::preprocess::CameraPreprocessor::prepare) returns).
+    pub fn write_images(&self, ctx: &GpuContext, normalized: &[f32]) -> Result<()> {
+        if normalized.len() != self.images.numel() {
+            return Err(Error::BadInput {
+                what: "normalized images".into(),
+                message: format!("{} values, expected {:?} = {}", normalized.len(), self.images.shape, self.images.numel()),
+            });
+        }
+        ctx.write(&self.images, normalized)
+    }
+
     pub fn rows(&self) -> usize {
         self.batch * (self.cfg.tokens() + 1)
     }
 
     /// Patch embedding, class token, positions and `ln_pre` (result in `x`).
-    pub fn record_embed(&self, plan: &mut PlanBuilder) -> Result<()> {
+    fn record_embed(&self, plan: &mut PlanBuilder) -> Result<()> {
         let c = &self.cfg;
         let t = c.tokens();
         ops::patchify(plan, &self.images, self.batch, c.image_size, c.patch_size, &self.cols)?;
-        ops::matmul(plan, self.cols.mat(), self.batch * t, &self.conv1, self.patches.mat(), ops::Activation::None, false)?;
-        ops::vit_embed(plan, &self.patches, &self.class_embedding, &self.positional_embedding, self.batch, &self.h)?;
-        ops::layernorm(plan, self.h.mat(), self.rows(), &self.ln_pre, self.x.mat())
+        ops::matmul(plan, self.cols.mat(), self.batch * t, &self.w.conv1, self.patches.mat(), ops::Activation::None, false)?;
+        ops::vit_embed(plan, &self.patches, &self.w.class_embedding, &self.w.positional_embedding, self.batch, &self.h)?;
+        ops::layernorm(plan, self.h.mat(), self.rows(), &self.w.ln_pre, self.x.mat())
     }
 
     /// One pre-LN residual block: `x += attn(ln_1 x)`, `x += mlp(ln_2 x)`.
-    pub fn record_block(&self, plan: &mut PlanBuilder, i: usize) -> Result<()> {
+    fn record_block(&self, plan: &mut PlanBuilder, i: usize) -> Result<()> {
         let c = &self.cfg;
-        let b = &self.blocks[i];
+        let b = self.w.blocks.get(i).ok_or_else(|| Error::shape("vit", format!("block {i} of {}", self.w.blocks.len())))?;
         let rows = self.rows();
         let act = c.activation()?;
         ops::layernorm(plan, self.x.mat(), rows, &b.ln_1, self.h.mat())?;
@@ -162,17 +151,36 @@ impl Vit {
         ops::matmul(plan, self.mlp.mat(), rows, &b.c_proj, self.x.mat(), ops::Activation::None, true)
     }
 
-    /// The whole encoder.
-    pub fn record(&self, plan: &mut PlanBuilder) -> Result<()> {
-        self.record_embed(plan)?;
-        for i in 0..self.blocks.len() {
-            self.record_block(plan, i)?;
-        }
-        Ok(())
+    /// The residual stream; see the module doc for where each camera's tokens are.
+    pub(crate) fn tokens(&self) -> &GpuTensor {
+        &self.x
+    }
+}
+
+impl Stepwise for Vit {
+    fn parts(&self) -> Vec<Part> {
+        std::iter::once(Part::VitEmbed).chain((0..self.w.blocks.len()).map(Part::VitBlock)).collect()
     }
 
-    /// The residual stream; see the module doc for where each camera's tokens are.
-    pub fn tokens(&self) -> &GpuTensor {
-        &self.x
+    fn record_part(&self, plan: &mut PlanBuilder, part: Part) -> Result<()> {
+        match part {
+            Part::VitEmbed => self.record_embed(plan),
+            Part::VitBlock(i) => self.record_block(plan, i),
+            other => Err(Error::shape("vit", format!("{other:?} is not a part of the ViT"))),
+        }
+    }
+
+    /// [`Probe::PatchEmbed`], [`Probe::VitStream`], [`Probe::VitTokens`].
+    fn probe(&self, ctx: &GpuContext, probe: Probe) -> Result<Vec<f32>> {
+        match probe {
+            Probe::PatchEmbed => ctx.read(&self.patches),
+            Probe::VitStream => ctx.read(&self.x),
+            Probe::VitTokens => {
+                let (d, t) = (self.cfg.width, self.cfg.tokens());
+                let x = ctx.read(&self.x)?;
+                Ok((0..self.batch).flat_map(|b| x[(b * (t + 1) + 1) * d..(b + 1) * (t + 1) * d].iter().copied()).collect())
+            }
+            other => Err(other.absent("the ViT")),
+        }
     }
 }
