@@ -117,7 +117,10 @@ fn extra_tensor_is_a_warning() {
         Ok(p) => p,
         Err(e) => panic!("an extra tensor only warns: {e}"),
     };
-    assert!(p.load_warnings().iter().any(|w| w.contains("something.unexpected")), "{:?}", p.load_warnings());
+    // Only that one: the tensors of the checkpoint's unused modules and of the decoder layer
+    // `before_last` does not run are expected to go unread.
+    assert_eq!(p.load_warnings().len(), 1, "{:?}", p.load_warnings());
+    assert!(p.load_warnings()[0].contains("something.unexpected"), "{:?}", p.load_warnings());
 }
 
 #[test]
@@ -135,4 +138,35 @@ fn configuration_that_contradicts_the_tensors() {
     meta.insert("robouniview.config".into(), "not json".into());
     let e = load_err(&write("notjson.safetensors", &t, meta));
     assert!(e.contains("invalid JSON"), "{e}");
+}
+
+#[test]
+fn misspelt_tensor_is_named_both_ways() {
+    let (mut t, meta) = read();
+    let right = "vision_encoder.visual.transformer.resblocks.0.attn.in_proj_weight";
+    let wrong = "vision_encoder.visual.transformer.resblocks.0.attn.in_proj.weight";
+    let x = t.iter_mut().find(|x| x.name == right).unwrap();
+    x.name = wrong.into();
+    let e = load_err(&write("misspelt.safetensors", &t, meta));
+    assert!(e.contains(&format!("missing tensor `{right}`")), "{e}");
+    assert!(e.contains(&format!("`{wrong}`, which no stage reads")), "{e}");
+}
+
+#[test]
+fn swapped_tensor_names_are_reported() {
+    // Two tensors of different shapes under each other's names: both named, with both shapes.
+    // (Two tensors of the same shape swapped cannot be told apart by a file's names and shapes.)
+    let (mut t, meta) = read();
+    let (a, b) = ("lm_head.rnn.weight_ih_l0", "lm_head.rnn.weight_hh_l0");
+    for x in t.iter_mut() {
+        if x.name == a {
+            x.name = b.into();
+        } else if x.name == b {
+            x.name = a.into();
+        }
+    }
+    let e = load_err(&write("swapped.safetensors", &t, meta));
+    assert!(e.contains(&format!("tensor `{a}` has shape [128, 32], expected [128, 64]")), "{e}");
+    assert!(e.contains(&format!("tensor `{b}` has shape [128, 64], expected [128, 32]")), "{e}");
+    assert!(e.contains("2 problems"), "{e}");
 }
