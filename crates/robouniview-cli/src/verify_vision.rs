@@ -1,4 +1,4 @@
-//! `verify` for the images and the ViT (SPEC §1–§2): the runtime's preprocessing of the
+//! `verify` for the images and the ViT (docs/model.md §1–§2): the runtime's preprocessing of the
 //! fixture's camera images, then every ViT stage, part by part.
 
 use crate::report::{check_probe, expect_f32, StageReport};

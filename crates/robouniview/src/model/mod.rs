@@ -69,7 +69,7 @@ pub(crate) fn unused(src: &dyn WeightSource, specs: &[TensorSpec], skipped: impl
         .collect()
 }
 
-/// Tensors a checkpoint carries that inference never reads (SPEC §2, §4, §10): not warned about.
+/// Tensors a checkpoint carries that inference never reads (docs/model.md §2, §4, §10): not warned about.
 pub fn known_unused(name: &str) -> bool {
     const UNUSED_SUFFIXES: &[&str] = &[
         ".norm1.weight",
