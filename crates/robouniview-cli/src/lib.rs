@@ -8,3 +8,5 @@ pub mod soak;
 pub mod verify;
 pub mod verify_episode;
 pub mod verify_media;
+pub mod view;
+pub mod view_occupancy;

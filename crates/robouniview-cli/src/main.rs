@@ -117,6 +117,33 @@ enum Cmd {
         #[command(flatten)]
         device: DeviceArgs,
     },
+    /// One PNG of what the policy sees at a recorded step: each camera image with the projected
+    /// workspace grid, a top-down map of which camera sees which grid cell, the cameras over the
+    /// workspace, and (weights with the occupancy decoder) the predicted occupancy.
+    View {
+        /// A recorded episode (`docs/fixtures.md`): images and calibrations per step.
+        #[arg(long)]
+        episode: String,
+        #[arg(long, default_value_t = 0)]
+        step: usize,
+        /// Output PNG.
+        #[arg(long, default_value = "view.png")]
+        out: String,
+        /// Weights: their configuration chooses the grid; with the occupancy decoder, the step
+        /// runs through the policy and the prediction is drawn.
+        #[arg(long)]
+        weights: Option<String>,
+        /// tokenizer.json (default: the one in the weight file's metadata).
+        #[arg(long)]
+        tokenizer: Option<String>,
+        /// Calibrations and images only; no model is loaded (check a new camera first).
+        #[arg(long)]
+        calib_only: bool,
+        #[command(flatten)]
+        storage: StorageArgs,
+        #[command(flatten)]
+        device: DeviceArgs,
+    },
     /// Per-stage latency on synthetic paper-size weights (default), or matmul GFLOP/s.
     Bench {
         /// paper, tiny, or a weight file.
@@ -323,6 +350,40 @@ fn run_episode(weights: &str, tokenizer: Option<&str>, episode: &str, storage: W
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
+fn view(
+    episode: &str,
+    step: usize,
+    out: &str,
+    weights: Option<&str>,
+    tokenizer: Option<&str>,
+    calib_only: bool,
+    storage: WeightStorage,
+    device: &DeviceArgs,
+) -> Result<()> {
+    use robouniview_cli::view::{render, write_png, ViewRequest};
+    let options = PolicyOptions { gpu: device.options()?, weight_storage: storage, ..Default::default() };
+    let report = render(&ViewRequest { episode, step, weights, tokenizer, calib_only, options })?;
+    for (role, c) in &report.coverage {
+        let cells = c.heights_per_cell.iter().filter(|&&n| n > 0).count();
+        println!(
+            "{role} camera: sees {} of {} grid points ({} outside the image, {} behind it), {cells} of {} cells",
+            c.seen,
+            c.points,
+            c.outside,
+            c.behind,
+            c.heights_per_cell.len()
+        );
+    }
+    match &report.occupancy {
+        Some(o) => println!("occupancy: {} x {} x {} voxels", o.x, o.y, o.z),
+        None => println!("occupancy: not drawn ({})", report.note),
+    }
+    write_png(out, &report.canvas)?;
+    println!("wrote {out} ({} x {})", report.canvas.width, report.canvas.height);
+    Ok(())
+}
+
 fn soak(steps: usize, every: usize, weights: Option<&str>, device: &DeviceArgs) -> Result<bool> {
     use robouniview_cli::soak;
     let gpu = device.options()?;
@@ -391,6 +452,9 @@ fn main() -> ExitCode {
         Cmd::Soak { steps, every, weights, device } => soak(*steps, *every, weights.as_deref(), device),
         Cmd::Run { weights, tokenizer, episode, storage, device } => {
             run_episode(weights, tokenizer.as_deref(), episode, storage.storage(), device).map(|_| true)
+        }
+        Cmd::View { episode, step, out, weights, tokenizer, calib_only, storage, device } => {
+            view(episode, *step, out, weights.as_deref(), tokenizer.as_deref(), *calib_only, storage.storage(), device).map(|_| true)
         }
         Cmd::Bench { model, stage, steps, warmup, matmul, seed, json, profile, storage, device } => {
             run_bench(model, stage, *steps, *warmup, matmul.as_deref(), *seed, *json, *profile, storage.storage(), device).map(|_| true)

@@ -22,6 +22,7 @@ pub mod ops;
 pub mod policy;
 pub mod preprocess;
 pub mod tokenizer;
+pub mod view;
 pub mod weights;
 
 pub use error::{Error, Result};

@@ -2,6 +2,7 @@
 pub mod config;
 pub mod decoder;
 pub mod media;
+pub mod occupancy;
 pub mod perceiver;
 pub mod petr;
 pub mod policy_head;
