@@ -8,5 +8,6 @@ pub mod soak;
 pub mod verify;
 pub mod verify_episode;
 pub mod verify_media;
+pub mod verify_occupancy;
 pub mod view;
 pub mod view_occupancy;

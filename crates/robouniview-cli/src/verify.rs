@@ -188,6 +188,9 @@ pub fn verify_file_with(ctx: &GpuContext, path: &str, storage: WeightStorage) ->
     if f.contains("input.step.0.media") {
         reports.extend(crate::verify_episode::verify_decoder(ctx, &f, storage)?);
     }
+    if f.contains(crate::verify_occupancy::INPUT) {
+        reports.extend(crate::verify_occupancy::verify_occupancy(ctx, &f)?);
+    }
     if reports.is_empty() {
         return Err(Error::Format { path: path.into(), message: "no stage to verify (see docs/fixtures.md)".into() });
     }

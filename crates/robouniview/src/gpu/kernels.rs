@@ -39,6 +39,10 @@ kernel!(MAX_ROWS, "max_rows", false);
 kernel!(COSFORMER_FEATS, "cosformer_feats", false);
 kernel!(COSFORMER_NORM, "cosformer_norm", false);
 kernel!(MS_DEFORM_ATTN, "ms_deform_attn", false);
+kernel!(CONV3D, "conv3d", false);
+kernel!(MAX_POOL3D, "max_pool3d", false);
+kernel!(UPSAMPLE_TRILINEAR, "upsample_trilinear", false);
+kernel!(TRANSPOSE, "transpose", false);
 
 /// Every kernel, for tools that compile them all up front.
 pub const ALL: &[&KernelSource] = &[
@@ -61,6 +65,10 @@ pub const ALL: &[&KernelSource] = &[
     &COSFORMER_FEATS,
     &COSFORMER_NORM,
     &MS_DEFORM_ATTN,
+    &CONV3D,
+    &MAX_POOL3D,
+    &UPSAMPLE_TRILINEAR,
+    &TRANSPOSE,
 ];
 
 impl KernelSource {

@@ -6,6 +6,7 @@ pub mod deform;
 pub mod elementwise;
 pub mod layernorm;
 pub mod matmul;
+pub mod volume;
 
 pub use attention::{attention, attention_kv, attention_with, AttentionShape, AttentionVariant};
 pub use elementwise::{add, add_slices, copy, lstm_cell, max_rows, patchify, scale_rows, vit_embed};
