@@ -197,6 +197,76 @@ def engine_specs(cfg: dict) -> dict:
     return s
 
 
+# The occupancy decoder of the pre-training (the authors' occ_head.py; docs/occupancy.md). Optional:
+# written when one source holds all of it, under the authors' names, sized from its tensors as the
+# engine's ``OccupancyConfig::from_file`` sizes it. BatchNorm's num_batches_tracked is not read.
+OCC_PREFIXES = ("Upsample2d_3d.", "occ_decoder.")
+OCC_PROBE = "Upsample2d_3d.Up2d_3d.0.weight"
+
+
+def occupancy_specs(cin: int, c: int, z: int, out: int) -> dict:
+    """name -> shape of every decoder tensor (the Rust ``occupancy::tensor_specs``)."""
+    u, d = "Upsample2d_3d.", "occ_decoder."
+    layers = [(u + "Up2d_3d.0", u + "Up2d_3d.1", [c * z, cin, 1, 1])]
+    for mod, convs in ((u + "Conv3d_1", [(0, c, c), (3, c, c)]),
+                       (u + "Conv3d_2", [(0, c, 2 * c), (3, 2 * c, 2 * c), (6, 2 * c, c)]),
+                       (u + "Conv3d_3", [(0, c, c), (3, c, c)]),
+                       (d + "Conv3d_1", [(0, c, c), (3, c, c)]),
+                       (d + "Conv3d_2", [(0, c, c // 2), (3, c // 2, c // 2)]),
+                       (d + "Conv3d_3", [(0, c // 2, c // 4)])):
+        for i, ci, co in convs:
+            layers.append((f"{mod}.{i}", f"{mod}.{i + 1}", [co, ci, 3, 3, 3]))
+    layers.append((d + "Conv3d_3.3", None, [out, c // 4, 1, 1, 1]))
+    s = {}
+    for conv, bn, shape in layers:
+        s[conv + ".weight"] = shape
+        if bn:
+            for part in ("weight", "bias", "running_mean", "running_var"):
+                s[f"{bn}.{part}"] = [shape[0]]
+    return s
+
+
+def occupancy_tensors(sources: list, cfg: dict) -> tuple:
+    """(name -> tensor to write, report lines). All from the highest-precedence source that holds
+    the decoder's first weight: its BatchNorm statistics belong to its parameters (a fine-tune
+    keeps only the buffers of this frozen module)."""
+    src = next((s for s in sources if OCC_PROBE in s.tensors), None)
+    if src is None:
+        return {}, ["occupancy decoder: not in the inputs (optional; the pre-training checkpoint holds it)"]
+    t = src.tensors
+    try:
+        cz, cin = t[OCC_PROBE].shape[:2]
+        c = t["Upsample2d_3d.Conv3d_1.0.weight"].shape[0]
+        out = t["occ_decoder.Conv3d_3.3.weight"].shape[0]
+    except (KeyError, ValueError) as e:
+        return {}, [f"WARNING: occupancy decoder in the {src.role} is incomplete ({e}): not written"]
+    problems = []
+    if c < 4 or c % 4 or cz % c or (cz // c) % 2 or cin != cfg["vision"]["width"]:
+        problems.append(f"sizes in {cin}, channels {c}, {cz} = channels x z (z even, channels a multiple of 4, "
+                        f"in = vision width {cfg['vision']['width']})")
+    specs = occupancy_specs(cin, c, cz // max(c, 1), out) if not problems else {}
+    for n, shape in specs.items():
+        if n not in t:
+            problems.append(f"{n}: missing")
+        elif list(t[n].shape) != shape or not t[n].is_floating_point():
+            problems.append(f"{n}: {list(t[n].shape)} {t[n].dtype}, expected {shape}")
+        elif not bool(torch.isfinite(t[n]).all()):
+            problems.append(f"{n}: non-finite")
+    if problems:
+        return {}, [f"WARNING: occupancy decoder in the {src.role} not written ({len(problems)} problems):"] + \
+            [f"  {p}" for p in compress(problems)[:8]]
+    lines = [f"occupancy decoder: {len(specs)} tensors from the {src.role} (in {cin}, channels {c}, z {cz // c}, "
+             f"out {out}), written"]
+    for s in sources:
+        if s is src:
+            continue
+        differ = [n for n in specs if n in s.tensors and not same(s.tensors[n], t[n])]
+        if differ:
+            lines.append(f"  the {s.role}'s copies of {len(differ)} decoder tensors differ (the {src.role}'s are written "
+                         "with the parameters they belong to): " + ", ".join(compress(differ)[:4]))
+    return {n: t[n] for n in specs}, lines
+
+
 def unused_reason(name: str, cfg: dict):
     """Why a tensor the engine does not read is expected in the authors' files, or None."""
     if name.startswith("vision_encoder.visual."):
@@ -767,6 +837,8 @@ def convert(args) -> int:
               "(resize_token_embeddings(len(tokenizer)))")
         merged[wte] = merged[wte][:vocab]
 
+    occ, occ_lines = occupancy_tensors(sources, cfg)
+
     # ---- compare with what the engine needs -----------------------------------------------
     missing = [n for n in specs if n not in merged]
     # A unit a source holds only in part is an incomplete file, not a frozen module: its other
@@ -793,7 +865,7 @@ def convert(args) -> int:
             overflow.append(f"{n}: max |x| {float(t.abs().max()):.3g} > 65504 ({winner[n].role})")
     unused, extra = {}, []
     for n in sorted(merged):
-        if n in specs:
+        if n in specs or n in occ:
             continue
         why = unused_reason(n, cfg)
         if why:
@@ -803,6 +875,8 @@ def convert(args) -> int:
 
     print(f"required by the engine: {len(specs)} tensors, "
           f"{sum(t.numel() for n, t in merged.items() if n in specs) / 1e6:.1f} M values")
+    for line in occ_lines:
+        print(line)
     print(f"missing ({len(missing) + len(incomplete)}):")
     for line in compress(missing) + incomplete:
         print(f"  {line}")
@@ -831,6 +905,8 @@ def convert(args) -> int:
 
     # ---- write ---------------------------------------------------------------------------
     out = {n: merged[n] for n in specs}
+    out.update(occ)
+    out = {n: out[n] for n in sorted(out)}
     parts = [f"{s.role}: {s.label}" for s in sources] + [f"tokenizer: {tok_label}"]
     metadata = {
         "robouniview.format": "weights",

@@ -5,14 +5,21 @@
 // Weights are stored [cin * k^3, cout_pad] (tap-major, cout_pad = cout rounded up to 8) so one
 // tap is two vec4 of output channels. Each invocation computes 8 output channels at 4
 // consecutive w: per (ci, kd, kh) it reads k + 3 input values and 2k weight vectors for 32k
-// multiply-adds, with no workgroup memory (fast on CPU adapters, fine on GPUs).
+// multiply-adds, with no workgroup memory (fast on CPU adapters, fine on GPUs). The kernel size
+// is the pipeline constant K, so each size gets its own unrolled pipeline.
 struct Params { cin: u32, cout: u32, cout_pad: u32, d: u32, h: u32, w: u32, k: u32, flags: u32 }
+// The kernel size, a pipeline constant (1 or 3, equal to p.k) so the taps unroll.
+override K: u32 = 3u;
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read> wt: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read> res: array<f32>;
 @group(0) @binding(5) var<storage, read_write> y: array<f32>;
+
+fn ld(row: u32, ww: i32) -> f32 {
+    return select(0.0, x[row + u32(clamp(ww, 0, i32(p.w) - 1))], ww >= 0 && ww < i32(p.w));
+}
 
 fn store(co: u32, base: u32, ow: u32, v: f32) {
     if (co >= p.cout || ow >= p.w) { return; }
@@ -48,7 +55,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let od = r % p.d;
     let cb = r / p.d;
     let w0 = wb * 4u;
-    let pad = i32(p.k / 2u);
+    let pad = i32(K / 2u);
     let plane = p.h * p.w;
     let vol = p.d * plane;
     let row_vec = p.cout_pad / 4u;
@@ -56,34 +63,44 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     var a1l = vec4<f32>(0.0); var a1h = vec4<f32>(0.0);
     var a2l = vec4<f32>(0.0); var a2h = vec4<f32>(0.0);
     var a3l = vec4<f32>(0.0); var a3h = vec4<f32>(0.0);
-    var xs: array<f32, 6>;
     for (var ci = 0u; ci < p.cin; ci = ci + 1u) {
-        for (var kd = 0u; kd < p.k; kd = kd + 1u) {
+        for (var kd = 0u; kd < K; kd = kd + 1u) {
             let zd = i32(od + kd) - pad;
             if (zd < 0 || zd >= i32(p.d)) { continue; }
-            for (var kh = 0u; kh < p.k; kh = kh + 1u) {
+            for (var kh = 0u; kh < K; kh = kh + 1u) {
                 let zh = i32(oh + kh) - pad;
                 if (zh < 0 || zh >= i32(p.h)) { continue; }
                 let row = ci * vol + u32(zd) * plane + u32(zh) * p.w;
-                // xs[t] = x at w0 - pad + t (zero outside the row); the index stays in the row.
-                for (var t = 0u; t < p.k + 3u; t = t + 1u) {
-                    let ww = i32(w0 + t) - pad;
-                    let inside = ww >= 0 && ww < i32(p.w);
-                    xs[t] = select(0.0, x[row + u32(clamp(ww, 0, i32(p.w) - 1))], inside);
-                }
-                let tap = ((ci * p.k + kd) * p.k + kh) * p.k;
-                for (var kw = 0u; kw < p.k; kw = kw + 1u) {
-                    let wi = (tap + kw) * row_vec + cb * 2u;
-                    let wl = wt[wi];
-                    let wh = wt[wi + 1u];
-                    let x0 = xs[kw];
-                    let x1 = xs[kw + 1u];
-                    let x2 = xs[kw + 2u];
-                    let x3 = xs[kw + 3u];
-                    a0l = fma(vec4<f32>(x0), wl, a0l); a0h = fma(vec4<f32>(x0), wh, a0h);
-                    a1l = fma(vec4<f32>(x1), wl, a1l); a1h = fma(vec4<f32>(x1), wh, a1h);
-                    a2l = fma(vec4<f32>(x2), wl, a2l); a2h = fma(vec4<f32>(x2), wh, a2h);
-                    a3l = fma(vec4<f32>(x3), wl, a3l); a3h = fma(vec4<f32>(x3), wh, a3h);
+                let wi = ((ci * K + kd) * K + kh) * K * row_vec + cb * 2u;
+                if (K == 3u) {
+                    // x at w0 - 1 .. w0 + 4, zero outside the row (the index stays in the row).
+                    let x0 = ld(row, i32(w0) - 1);
+                    let x1 = ld(row, i32(w0));
+                    let x2 = ld(row, i32(w0) + 1);
+                    let x3 = ld(row, i32(w0) + 2);
+                    let x4 = ld(row, i32(w0) + 3);
+                    let x5 = ld(row, i32(w0) + 4);
+                    let u0l = wt[wi]; let u0h = wt[wi + 1u];
+                    let u1l = wt[wi + row_vec]; let u1h = wt[wi + row_vec + 1u];
+                    let u2l = wt[wi + 2u * row_vec]; let u2h = wt[wi + 2u * row_vec + 1u];
+                    a0l = fma(vec4(x0), u0l, fma(vec4(x1), u1l, fma(vec4(x2), u2l, a0l)));
+                    a0h = fma(vec4(x0), u0h, fma(vec4(x1), u1h, fma(vec4(x2), u2h, a0h)));
+                    a1l = fma(vec4(x1), u0l, fma(vec4(x2), u1l, fma(vec4(x3), u2l, a1l)));
+                    a1h = fma(vec4(x1), u0h, fma(vec4(x2), u1h, fma(vec4(x3), u2h, a1h)));
+                    a2l = fma(vec4(x2), u0l, fma(vec4(x3), u1l, fma(vec4(x4), u2l, a2l)));
+                    a2h = fma(vec4(x2), u0h, fma(vec4(x3), u1h, fma(vec4(x4), u2h, a2h)));
+                    a3l = fma(vec4(x3), u0l, fma(vec4(x4), u1l, fma(vec4(x5), u2l, a3l)));
+                    a3h = fma(vec4(x3), u0h, fma(vec4(x4), u1h, fma(vec4(x5), u2h, a3h)));
+                } else {
+                    let x0 = ld(row, i32(w0));
+                    let x1 = ld(row, i32(w0) + 1);
+                    let x2 = ld(row, i32(w0) + 2);
+                    let x3 = ld(row, i32(w0) + 3);
+                    let ul = wt[wi]; let uh = wt[wi + 1u];
+                    a0l = fma(vec4(x0), ul, a0l); a0h = fma(vec4(x0), uh, a0h);
+                    a1l = fma(vec4(x1), ul, a1l); a1h = fma(vec4(x1), uh, a1h);
+                    a2l = fma(vec4(x2), ul, a2l); a2h = fma(vec4(x2), uh, a2h);
+                    a3l = fma(vec4(x3), ul, a3l); a3h = fma(vec4(x3), uh, a3h);
                 }
             }
         }

@@ -133,6 +133,10 @@ enum Cmd {
         /// runs through the policy and the prediction is drawn.
         #[arg(long)]
         weights: Option<String>,
+        /// The occupancy decoder's tensors, when the weights do not hold them (for example a
+        /// converted pre-training checkpoint).
+        #[arg(long)]
+        occupancy_weights: Option<String>,
         /// tokenizer.json (default: the one in the weight file's metadata).
         #[arg(long)]
         tokenizer: Option<String>,
@@ -350,20 +354,9 @@ fn run_episode(weights: &str, tokenizer: Option<&str>, episode: &str, storage: W
     Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
-fn view(
-    episode: &str,
-    step: usize,
-    out: &str,
-    weights: Option<&str>,
-    tokenizer: Option<&str>,
-    calib_only: bool,
-    storage: WeightStorage,
-    device: &DeviceArgs,
-) -> Result<()> {
-    use robouniview_cli::view::{render, write_png, ViewRequest};
-    let options = PolicyOptions { gpu: device.options()?, weight_storage: storage, ..Default::default() };
-    let report = render(&ViewRequest { episode, step, weights, tokenizer, calib_only, options })?;
+fn view(req: robouniview_cli::view::ViewRequest, out: &str) -> Result<()> {
+    use robouniview_cli::view::{render, write_png};
+    let report = render(&req)?;
     for (role, c) in &report.coverage {
         let cells = c.heights_per_cell.iter().filter(|&&n| n > 0).count();
         println!(
@@ -376,7 +369,7 @@ fn view(
         );
     }
     match &report.occupancy {
-        Some(o) => println!("occupancy: {} x {} x {} voxels", o.x, o.y, o.z),
+        Some(o) => println!("occupancy: {} x {} x {} voxels; {}", o.x, o.y, o.z, report.note),
         None => println!("occupancy: not drawn ({})", report.note),
     }
     write_png(out, &report.canvas)?;
@@ -453,8 +446,19 @@ fn main() -> ExitCode {
         Cmd::Run { weights, tokenizer, episode, storage, device } => {
             run_episode(weights, tokenizer.as_deref(), episode, storage.storage(), device).map(|_| true)
         }
-        Cmd::View { episode, step, out, weights, tokenizer, calib_only, storage, device } => {
-            view(episode, *step, out, weights.as_deref(), tokenizer.as_deref(), *calib_only, storage.storage(), device).map(|_| true)
+        Cmd::View { episode, step, out, weights, occupancy_weights, tokenizer, calib_only, storage, device } => {
+            device.options().and_then(|gpu| {
+                let req = robouniview_cli::view::ViewRequest {
+                    episode,
+                    step: *step,
+                    weights: weights.as_deref(),
+                    occupancy_weights: occupancy_weights.as_deref(),
+                    tokenizer: tokenizer.as_deref(),
+                    calib_only: *calib_only,
+                    options: PolicyOptions { gpu, weight_storage: storage.storage(), ..Default::default() },
+                };
+                view(req, out).map(|_| true)
+            })
         }
         Cmd::Bench { model, stage, steps, warmup, matmul, seed, json, profile, storage, device } => {
             run_bench(model, stage, *steps, *warmup, matmul.as_deref(), *seed, *json, *profile, storage.storage(), device).map(|_| true)

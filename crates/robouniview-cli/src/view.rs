@@ -19,6 +19,8 @@ pub struct ViewRequest<'a> {
     pub episode: &'a str,
     pub step: usize,
     pub weights: Option<&'a str>,
+    /// The occupancy decoder's file when `weights` does not hold it.
+    pub occupancy_weights: Option<&'a str>,
     pub tokenizer: Option<&'a str>,
     /// Calibrations and images only: no model is loaded, even when `weights` is given (its
     /// configuration still chooses the grid).
@@ -58,7 +60,14 @@ fn occupancy(req: &ViewRequest) -> Result<(Option<Occupancy>, String)> {
     if req.calib_only {
         return Ok((None, "--calib-only: no model was loaded (calibrations and images only)".into()));
     }
-    crate::view_occupancy::predict(w, req.tokenizer, req.episode, req.step, &req.options)
+    crate::view_occupancy::predict(&crate::view_occupancy::OccupancyRequest {
+        weights: w,
+        occupancy_weights: req.occupancy_weights,
+        tokenizer: req.tokenizer,
+        episode: req.episode,
+        step: req.step,
+        options: &req.options,
+    })
 }
 
 pub fn render(req: &ViewRequest) -> Result<ViewReport> {
@@ -71,11 +80,20 @@ pub fn render(req: &ViewRequest) -> Result<ViewReport> {
     }
     let st = ep.step(req.step)?;
     let g = grid(req.weights)?;
+    if req.occupancy_weights.is_some() && req.weights.is_none() {
+        return Err(Error::BadInput {
+            what: "--occupancy-weights".into(),
+            message: "needs --weights (the model whose unified view it decodes)".into(),
+        });
+    }
     let (occ, note) = occupancy(req)?;
     let weights = match (req.weights, req.calib_only) {
         (None, _) => "no weights".to_string(),
         (Some(_), true) => "calibration only".to_string(),
-        (Some(w), false) => format!("weights {}", file_name(w)),
+        (Some(w), false) => match req.occupancy_weights {
+            Some(o) => format!("weights {}, occupancy {}", file_name(w), file_name(o)),
+            None => format!("weights {}", file_name(w)),
+        },
     };
     let title = format!("robouniview view: {}, step {} of {}; {weights}", file_name(req.episode), req.step, ep.steps);
     let cams = [

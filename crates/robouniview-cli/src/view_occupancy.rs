@@ -1,16 +1,60 @@
-//! The occupancy decoder's prediction for one recorded step (`robouniview view` with weights).
+//! The occupancy decoder's prediction for one recorded step (`robouniview view` with weights):
+//! the step runs through the policy, then the decoder runs on that step's unified view (the
+//! UVFormer output before the alignment layer).
 
-use robouniview::error::Result;
-use robouniview::model::occupancy::Occupancy;
-use robouniview::policy::PolicyOptions;
+use std::time::Instant;
 
-/// Runs the step through the policy and the decoder, when the weights hold it.
-pub fn predict(
-    _weights: &str,
-    _tokenizer: Option<&str>,
-    _episode: &str,
-    _step: usize,
-    _options: &PolicyOptions,
-) -> Result<(Option<Occupancy>, String)> {
-    Ok((None, "these weights hold no occupancy decoder".into()))
+use robouniview::error::{Error, Result};
+use robouniview::model::occupancy::{Occupancy, OccupancyConfig, OccupancyHead};
+use robouniview::model::Loader;
+use robouniview::policy::{Policy, PolicyOptions};
+use robouniview::weights::SafetensorsFile;
+
+use crate::episode::Episode;
+
+/// Where the decoder's tensors are and which step to run.
+pub struct OccupancyRequest<'a> {
+    pub weights: &'a str,
+    /// A file holding the decoder when `weights` does not (a converted pre-training checkpoint).
+    pub occupancy_weights: Option<&'a str>,
+    pub tokenizer: Option<&'a str>,
+    pub episode: &'a str,
+    pub step: usize,
+    pub options: &'a PolicyOptions,
+}
+
+/// The prediction and a line saying what ran, or None and why not.
+pub fn predict(req: &OccupancyRequest) -> Result<(Option<Occupancy>, String)> {
+    let occ_path = req.occupancy_weights.unwrap_or(req.weights);
+    let occ_file = SafetensorsFile::open(occ_path)?;
+    let cfg = SafetensorsFile::open(req.weights)?.config()?;
+    let (Some(uv), width) = (cfg.uvformer.as_ref(), cfg.vision.width) else {
+        return Err(Error::Config(format!("{}: the configuration has no uvformer section", req.weights)));
+    };
+    let Some(occ_cfg) = OccupancyConfig::from_file(&occ_file, &uv.grid_config())? else {
+        return Ok((
+            None,
+            format!(
+                "{occ_path} holds no occupancy decoder (Upsample2d_3d.*, occ_decoder.*): convert the pre-training checkpoint \
+                 with it, or pass --occupancy-weights"
+            ),
+        ));
+    };
+    if occ_cfg.in_channels != width {
+        return Err(Error::Config(format!(
+            "{occ_path}: the occupancy decoder takes {}-wide tokens but the model's unified view is {width} wide",
+            occ_cfg.in_channels
+        )));
+    }
+    let ep = Episode::open(req.episode)?;
+    let st = ep.step(req.step)?;
+    let mut policy = Policy::load(req.weights, req.tokenizer, req.options)?;
+    policy.step(&st.observation()?)?;
+    let ctx = &policy.ctx;
+    let head = OccupancyHead::load(ctx, &Loader::new(ctx, &occ_file), &occ_cfg)?;
+    let t = Instant::now();
+    let occ = head.run(ctx, &policy.media.uvformer.tgt_out)?;
+    let ms = t.elapsed().as_secs_f64() * 1e3;
+    let occupied = occ.data[..occ.z * occ.x * occ.y].iter().filter(|v| **v > 0.0).count();
+    Ok((Some(occ), format!("decoder from {occ_path}: {occupied} voxels occupied, {ms:.0} ms (first run compiles its kernels)")))
 }

@@ -42,6 +42,7 @@ fn calib_only_view_of_the_tiny_episode_is_a_png_of_the_documented_size() {
         episode: &repo_path("tests/fixtures/episode_tiny.safetensors"),
         step: 3,
         weights: None,
+        occupancy_weights: None,
         tokenizer: None,
         calib_only: true,
         options: Default::default(),
@@ -60,10 +61,28 @@ fn a_step_past_the_episode_is_an_error_that_names_it() {
         episode: &repo_path("tests/fixtures/episode_tiny.safetensors"),
         step: 1000,
         weights: None,
+        occupancy_weights: None,
         tokenizer: None,
         calib_only: true,
         options: Default::default(),
     };
     let err = robouniview_cli::view::render(&req).err().expect("an error").to_string();
     assert!(err.contains("--step") && err.contains("1000"), "{err}");
+}
+
+#[test]
+fn with_the_occupancy_decoder_the_prediction_is_drawn() {
+    let dir = std::env::temp_dir().join(format!("robouniview-view-occ-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("a temp dir");
+    let out = dir.join("view.png").display().to_string();
+    let weights = repo_path("tests/fixtures/policy_tiny.safetensors");
+    let occ = repo_path("tests/fixtures/occupancy_tiny.safetensors");
+    let stdout = run_view(&["--step", "10", "--weights", &weights, "--occupancy-weights", &occ], &out);
+    assert!(stdout.contains("occupancy: 80 x 80 x 16 voxels"), "{stdout}");
+    let (w, h, _) = decode(&out);
+    assert_eq!((w, h), (1620, 1140));
+    // The policy's weights alone hold no decoder: the panels say so instead.
+    let stdout = run_view(&["--step", "10", "--weights", &weights], &out);
+    assert!(stdout.contains("occupancy: not drawn") && stdout.contains("holds no occupancy decoder"), "{stdout}");
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -217,19 +217,21 @@ impl OccupancyHead {
         cfg.validate()?;
         let specs = tensor_specs(cfg);
         loader.src.validate(&specs)?;
+        // Load by the specs themselves: a synthetic source draws each tensor by its kind.
+        let load = |name: String| -> Result<Vec<f32>> {
+            let spec = specs.iter().find(|s| s.name == name).ok_or(Error::MissingTensor { name })?;
+            loader.src.load(spec)
+        };
         let mut convs = Vec::new();
         for (name, bn, cin, cout, k, relu) in cfg.layers() {
-            let spec = |s: &str, shape: &[usize]| TensorSpec::new(s, shape, Init::Small);
-            let wshape = specs.iter().find(|s| s.name == format!("{name}.weight")).map(|s| s.shape.clone()).unwrap_or_default();
-            let w = loader.src.load(&spec(&format!("{name}.weight"), &wshape))?;
+            let w = load(format!("{name}.weight"))?;
             let bn_values = match &bn {
-                Some(b) => {
-                    let mut p = Vec::new();
-                    for part in ["weight", "bias", "running_mean", "running_var"] {
-                        p.push(loader.src.load(&spec(&format!("{b}.{part}"), &[cout]))?);
-                    }
-                    Some(p)
-                }
+                Some(b) => Some(
+                    ["weight", "bias", "running_mean", "running_var"]
+                        .iter()
+                        .map(|part| load(format!("{b}.{part}")))
+                        .collect::<Result<Vec<_>>>()?,
+                ),
                 None => None,
             };
             let bn_ref =

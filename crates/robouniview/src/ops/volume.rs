@@ -124,7 +124,7 @@ pub fn conv3d(plan: &mut PlanBuilder, x: &GpuTensor, conv: &Conv3d, relu: bool, 
         ));
     }
     let ctx = plan.ctx();
-    let kernel = ctx.kernel(&kernels::CONV3D, &[])?;
+    let kernel = ctx.kernel(&kernels::CONV3D, &[("K", conv.k as f64)])?;
     let flags = u32::from(relu) | (u32::from(residual.is_some()) << 1);
     let params = P8 { v: [cin as u32, conv.cout as u32, conv.cout_pad() as u32, d as u32, h as u32, w as u32, conv.k as u32, flags] };
     let n = conv.cout_pad() / CONV_COUT_BLOCK * d * h * w.div_ceil(4);

@@ -639,10 +639,16 @@ fn overview_panel(c: &mut Canvas, x0: i64, y0: i64, g: &GridConfig, cams: &[View
 fn occupancy_top_panel(c: &mut Canvas, x0: i64, y0: i64, o: &Occupancy) {
     panel_frame(c, x0, y0, "predicted occupancy, from above");
     c.text(x0 + 14, y0 + 34, "each column: its highest occupied voxel (logit > 0) in the", 1, DIM);
-    c.text(x0 + 14, y0 + 44, "predicted colour, darker = lower; black: nothing occupied", 1, DIM);
+    c.text(x0 + 14, y0 + 44, "predicted colour, darker = lower; checkered: nothing occupied", 1, DIM);
     let r = &o.range;
     let f = MapFrame::new(x0 + 74, y0 + 66, 400, r[0], r[3], r[1], r[4]);
-    c.fill_rect(f.px as i64, f.py as i64, f.size as i64, f.size as i64, BLACK);
+    // Empty columns: a faint checkerboard, told apart from voxels predicted black.
+    for yy in 0..f.size as i64 {
+        for xx in 0..f.size as i64 {
+            let col = if (xx / 8 + yy / 8) % 2 == 0 { [34, 34, 40] } else { [44, 44, 52] };
+            c.put(f.px as i64 + xx, f.py as i64 + yy, col);
+        }
+    }
     let d = o.voxel_size();
     let mut occupied = 0usize;
     for x in 0..o.x {
@@ -673,7 +679,7 @@ fn occupancy_top_panel(c: &mut Canvas, x0: i64, y0: i64, o: &Occupancy) {
 fn occupancy_oblique_panel(c: &mut Canvas, x0: i64, y0: i64, o: &Occupancy) {
     panel_frame(c, x0, y0, "predicted occupancy, oblique");
     c.text(x0 + 14, y0 + 34, "occupied voxels in their predicted colour, seen from the", 1, DIM);
-    c.text(x0 + 14, y0 + 44, "-x, -y side, 30 deg above; lit from the top", 1, DIM);
+    c.text(x0 + 14, y0 + 44, "-x, -y side, 30 deg above; brighter = higher", 1, DIM);
     let r = &o.range;
     // Orthographic view: azimuth 40 deg from the x axis, elevation 30 deg.
     let (az, el) = (40f64.to_radians(), 30f64.to_radians());
@@ -690,7 +696,7 @@ fn occupancy_oblique_panel(c: &mut Canvas, x0: i64, y0: i64, o: &Occupancy) {
             dot(q, right).abs().max(dot(q, up).abs())
         })
         .fold(1e-6, f64::max);
-    let (cx, cy, half) = ((x0 + PANEL / 2) as f64, (y0 + 66 + 210) as f64, 200.0);
+    let (cx, cy, half) = ((x0 + PANEL / 2) as f64, (y0 + 66 + 210) as f64, 175.0);
     let s = half / extent;
     let screen = |p: V3| {
         let q = [p[0] - centre[0], p[1] - centre[1], p[2] - centre[2]];
@@ -721,27 +727,40 @@ fn occupancy_oblique_panel(c: &mut Canvas, x0: i64, y0: i64, o: &Occupancy) {
     }
     voxels.sort_by(|a, b| a.0.total_cmp(&b.0));
     let side = (d[0].max(d[1]) * s * 1.25).max(1.5);
+    // Each voxel a square with a lighter rim, so dark predicted colours still show their shape.
+    let n = side.ceil() as i64;
     for (_, x, y, col) in &voxels {
         let (ax, ay) = ((x - side / 2.0).round() as i64, (y - side / 2.0).round() as i64);
-        c.fill_rect(ax, ay, side.ceil() as i64, side.ceil() as i64, *col);
+        c.fill_rect(ax, ay, n, n, mix(*col, [210, 210, 210], 0.3));
+        c.fill_rect(ax + 1, ay + 1, n - 2, n - 2, *col);
     }
     for e in edges.iter().filter(|e| depth_of(e) >= mid_depth) {
         let (a, b) = (screen(e.0), screen(e.1));
         c.line((a.0, a.1), (b.0, b.1), 1.0, [200, 200, 200]);
     }
-    // Axis names at the ends of the box edges through the (x_min, y_min, z_min) corner.
+    // Axis names beside the middles of the three edges through the (x_min, y_min, z_min)
+    // corner, pushed away from the box's centre on screen.
     let origin = [r[0], r[1], r[2]];
+    let mid_screen = screen(centre);
+    // The height goes beside the vertical edge at the leftmost bottom corner, clear of the others.
+    let left = [[r[0], r[1], r[2]], [r[3], r[1], r[2]], [r[0], r[4], r[2]], [r[3], r[4], r[2]]]
+        .into_iter()
+        .min_by(|a, b| screen(*a).0.total_cmp(&screen(*b).0))
+        .unwrap_or(origin);
     for (k, name) in ["x", "y", "z"].iter().enumerate() {
-        let mut tip = origin;
+        let base = if k == 2 { left } else { origin };
+        let mut tip = base;
         tip[k] = [r[3], r[4], r[5]][k];
-        let (a, b) = (screen(origin), screen(tip));
-        let (ux, uy) = (b.0 - a.0, b.1 - a.1);
-        let n = (ux * ux + uy * uy).sqrt().max(1e-9);
-        let label = format!("{name} {:.2}..{:.2}", [r[0], r[1], r[2]][k], [r[3], r[4], r[5]][k]);
-        let (lx, ly) = (b.0 + ux / n * 14.0, b.1 + uy / n * 14.0);
+        let (a, b) = (screen(base), screen(tip));
+        let m = ((a.0 + b.0) / 2.0, (a.1 + b.1) / 2.0);
+        let (ox, oy) = if k == 2 { (-1.0, 0.0) } else { (m.0 - mid_screen.0, m.1 - mid_screen.1) };
+        let n = (ox * ox + oy * oy).sqrt().max(1e-9);
+        let label = format!("{name} {:.2}..{:.2} m", [r[0], r[1], r[2]][k], [r[3], r[4], r[5]][k]);
         let lw = text_width(&label, 1) as f64;
-        let lx = if ux < 0.0 { lx - lw } else { lx };
-        c.text_outlined(lx as i64, ly as i64 - 3, &label, 1, TEXT, BLACK);
+        let (lx, ly) = (m.0 + ox / n * 16.0, m.1 + oy / n * 16.0);
+        let lx = if ox < 0.0 { lx - lw } else { lx };
+        let lx = (lx as i64).clamp(x0 + 12, x0 + PANEL - 12 - lw as i64);
+        c.text_outlined(lx, ly as i64 - 3, &label, 1, TEXT, BLACK);
     }
     c.reset_clip();
     let s = format!("{} occupied voxels of {}", voxels.len(), o.x * o.y * o.z);
