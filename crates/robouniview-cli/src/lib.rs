@@ -10,4 +10,7 @@ pub mod synthetic;
 pub mod verify;
 pub mod verify_episode;
 pub mod verify_media;
+pub mod verify_occupancy;
 pub mod verify_vision;
+pub mod view;
+pub mod view_occupancy;

@@ -17,6 +17,7 @@ use crate::model::decoder::{HiddenLayers, MAX_TOKENS};
 use crate::model::language::PolicyCore;
 use crate::model::loader::{self, Loader};
 use crate::model::media::MediaEncoder;
+use crate::model::occupancy::{self, Occupancy, OccupancyConfig, OccupancyHead};
 use crate::model::policy_head::ARM_DIMS;
 pub use crate::model::policy_head::ROBOT_OBS_LEN;
 use crate::model::probe::{Probe, Stepwise};
@@ -103,6 +104,9 @@ pub struct Policy {
     load_ms: f64,
     load_warnings: Vec<String>,
     timings: StepTimings,
+    occupancy: Option<OccupancyHead>,
+    /// A step has run since the load (the unified view holds something).
+    stepped: bool,
 }
 
 impl Policy {
@@ -118,7 +122,37 @@ impl Policy {
                 None => return Err(Error::BadInput { what: "tokenizer".into(), message: format!("none given and {weights} embeds none") }),
             },
         };
-        Self::from_source(&file, cfg, tokenizer, options)
+        let grid = cfg.uvformer.as_ref().map(|u| u.grid_config());
+        let mut policy = Self::from_source(&file, cfg, tokenizer, options)?;
+        // The occupancy decoder of the pre-training, when the file carries it (docs/occupancy.md).
+        if let Some(grid) = grid {
+            if let Some(occ) = OccupancyConfig::from_file(&file, &grid)? {
+                policy.attach_occupancy(&file, &occ)?;
+            }
+        }
+        Ok(policy)
+    }
+
+    /// Load the occupancy decoder from `src` (the policy's own file, or another one holding the
+    /// decoder's tensors under the authors' names); [`Policy::occupancy`] then runs it.
+    pub fn attach_occupancy(&mut self, src: &dyn WeightSource, cfg: &OccupancyConfig) -> Result<()> {
+        let names: Vec<String> = occupancy::tensor_specs(cfg)?.into_iter().map(|s| format!("`{}`", s.name)).collect();
+        self.load_warnings.retain(|w| !names.iter().any(|n| w.ends_with(n.as_str())));
+        self.occupancy = Some(OccupancyHead::load(&self.ctx, src, cfg)?);
+        Ok(())
+    }
+
+    /// The occupancy decoder's prediction from the last step's unified view, on demand (off the
+    /// control step's path); `None` when no decoder is loaded.
+    pub fn occupancy(&self) -> Result<Option<Occupancy>> {
+        let Some(head) = &self.occupancy else { return Ok(None) };
+        if !self.stepped {
+            return Err(Error::BadInput {
+                what: "occupancy".into(),
+                message: "needs a step first: it decodes the last step's unified view".into(),
+            });
+        }
+        head.run(&self.ctx, self.media.unified_view()).map(Some)
     }
 
     /// Build from any weight source (a file, or synthetic weights for benchmarks).
@@ -165,7 +199,20 @@ impl Policy {
         let pre = cfg.vision.preprocessor(2);
         ctx.wait(None)?;
         let load_ms = start.elapsed().as_secs_f64() * 1e3;
-        Ok(Self { ctx, cfg, media, core, media_plan, tokenizer, pre, load_ms, load_warnings, timings: StepTimings::default() })
+        Ok(Self {
+            ctx,
+            cfg,
+            media,
+            core,
+            media_plan,
+            tokenizer,
+            pre,
+            load_ms,
+            load_warnings,
+            timings: StepTimings::default(),
+            occupancy: None,
+            stepped: false,
+        })
     }
 
     /// The configuration the policy runs (the file's, with the options applied).
@@ -260,6 +307,7 @@ impl Policy {
         self.media_plan.encode(&mut encoder);
         self.core.encode(&mut encoder, plans);
         self.ctx.queue.submit([encoder.finish()]);
+        self.stepped = true;
         let out = self.core.finish(&self.ctx)?;
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         let t4 = Instant::now();

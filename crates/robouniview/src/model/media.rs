@@ -81,6 +81,12 @@ impl MediaEncoder {
     }
 
     /// The media `[media_rows, D]` the language half reads.
+    /// The unified view `[X*Y, D]` of the last run: the UVFormer's output divided by
+    /// valid_weight, before the alignment layer (what the occupancy decoder reads).
+    pub(crate) fn unified_view(&self) -> &GpuTensor {
+        self.uvformer.unified_view()
+    }
+
     pub(crate) fn media(&self) -> &GpuTensor {
         &self.media
     }

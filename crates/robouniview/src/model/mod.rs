@@ -6,6 +6,7 @@ pub mod decoder;
 pub mod language;
 pub(crate) mod loader;
 pub mod media;
+pub mod occupancy;
 pub mod perceiver;
 pub mod petr;
 pub mod policy_head;

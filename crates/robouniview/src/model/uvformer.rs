@@ -159,6 +159,12 @@ pub(crate) struct UvFormer {
 }
 
 impl UvFormer {
+    /// `tgt / valid_weight` `[X*Y, D]` of the last run (before the sine positions and the
+    /// alignment layer).
+    pub(crate) fn unified_view(&self) -> &GpuTensor {
+        &self.tgt_out
+    }
+
     /// `grid`: side of each camera's ViT token map; `width`: the ViT width (= UVFormer width).
     pub(crate) fn new(ctx: &GpuContext, w: Weights<Gpu>, c: &UvFormerConfig, width: usize, grid: usize) -> Result<Self> {
         let qn = c.queries();

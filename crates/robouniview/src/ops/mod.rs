@@ -6,6 +6,7 @@ pub mod deform;
 pub mod elementwise;
 pub mod layernorm;
 pub mod matmul;
+pub mod volume;
 
 // The grammar of `params.rs`, which `build.rs` reads with macros of its own: the enum and the
 // constants as written, and each Params struct as a `#[repr(C)]` Pod with its field table.

@@ -176,4 +176,48 @@ kernel_params! {
         pub grid: u32,
         pub value_rows_per_cam: u32,
     }
+
+    /// `conv3d`: flags bit 0: ReLU; bit 1: a residual is added. `k` is the cube's edge (odd).
+    pub struct Conv3dParams {
+        pub cin: u32,
+        pub cout: u32,
+        pub cout_pad: u32,
+        pub d: u32,
+        pub h: u32,
+        pub w: u32,
+        pub k: u32,
+        pub flags: u32,
+    }
+
+    /// `max_pool3d`: [c, d, h, w] -> [c, od, oh, ow].
+    pub struct MaxPool3dParams {
+        pub c: u32,
+        pub d: u32,
+        pub h: u32,
+        pub w: u32,
+        pub od: u32,
+        pub oh: u32,
+        pub ow: u32,
+        pub _p0: u32,
+    }
+
+    /// `upsample_trilinear`: [c, d, h, w] -> [c, od, oh, ow]; flags bit 0: a skip is added.
+    pub struct UpsampleTrilinearParams {
+        pub c: u32,
+        pub d: u32,
+        pub h: u32,
+        pub w: u32,
+        pub od: u32,
+        pub oh: u32,
+        pub ow: u32,
+        pub flags: u32,
+    }
+
+    /// `transpose`: y = x^T for x viewed as [rows, cols].
+    pub struct TransposeParams {
+        pub rows: u32,
+        pub cols: u32,
+        pub _p0: u32,
+        pub _p1: u32,
+    }
 }
