@@ -33,3 +33,4 @@ cargo build --release --locked
 ./target/release/robouniview info
 ./target/release/robouniview verify --weights tests/fixtures/policy_tiny.safetensors tests/fixtures/*.safetensors
 cargo test --workspace --release --locked
+bash scripts/test-python.sh

@@ -1,0 +1,80 @@
+"""Shared fixtures of the Python tests: the committed tiny policy, its recorded episode, and the
+episode replay (what `robouniview verify` does with an episode fixture, through the Python API)."""
+
+import os
+import pathlib
+
+import numpy as np
+import pytest
+from safetensors.numpy import load_file
+
+import robouniview
+
+# Vulkan loaders warn when this is unset; a private mode-700 folder silences them.
+if not os.environ.get("XDG_RUNTIME_DIR") or not os.path.isdir(os.environ["XDG_RUNTIME_DIR"]):
+    _xdg = pathlib.Path(os.environ.get("TMPDIR", "/tmp")) / f"robouniview-xdg-{os.getuid()}"
+    _xdg.mkdir(mode=0o700, exist_ok=True)
+    os.environ["XDG_RUNTIME_DIR"] = str(_xdg)
+
+REPO = pathlib.Path(__file__).resolve().parents[3]
+FIXTURES = REPO / "tests" / "fixtures"
+WEIGHTS = FIXTURES / "policy_tiny.safetensors"
+EPISODE = FIXTURES / "episode_tiny.safetensors"
+TOKENIZER = REPO / "weights" / "tokenizer_tiny.json"
+
+# The float tolerance of `robouniview verify` with f32 weights: max|got - want| / max|want| per
+# step (the worst step counts), see docs/fixtures.md.
+REL_TOL = 1e-4
+
+
+def rel_err(got, want) -> float:
+    got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
+    return float(np.max(np.abs(got - want)) / max(float(np.max(np.abs(want))), 1e-30))
+
+
+@pytest.fixture(scope="session")
+def policy() -> robouniview.Policy:
+    """One loaded tiny policy for the whole session (a load compiles every pipeline); every
+    test that steps it starts with reset()."""
+    return robouniview.Policy(WEIGHTS)
+
+
+@pytest.fixture(scope="session")
+def episode() -> dict:
+    return load_file(str(EPISODE))
+
+
+class RecordedStep:
+    def __init__(self, ep: dict, s: int):
+        k = lambda x: ep[f"input.step.{s}.{x}"]  # noqa: E731
+        self.rgb_static = k("rgb_static")
+        self.rgb_gripper = k("rgb_gripper")
+        h, w = self.rgb_static.shape[:2]
+        self.calib_static = robouniview.Camera(k("calib.static.extrinsic"), k("calib.static.intrinsic"), w, h)
+        h, w = self.rgb_gripper.shape[:2]
+        self.calib_gripper = robouniview.Camera(k("calib.gripper.extrinsic"), k("calib.gripper.intrinsic"), w, h)
+        self.robot_obs = k("robot_obs")
+        self.instruction = bytes(k("instruction")).decode("utf-8")
+        self.reset = f"input.step.{s}.reset" in ep and int(k("reset")[0]) == 1
+        self.expected_action = ep[f"expected.step.{s}.action"]
+        self.expected_gripper_prob = float(ep[f"expected.step.{s}.gripper_prob"][0])
+
+
+def recorded_steps(ep: dict) -> list:
+    return [RecordedStep(ep, s) for s in range(int(ep["input.steps"][0]))]
+
+
+def synthetic_inputs(seed: int = 0):
+    """Images of CALVIN's sizes, CALVIN's static camera and an example gripper pose, a robot
+    state with the gripper open."""
+    rs = np.random.RandomState(seed)
+    obs = np.full(15, 0.1, np.float32)
+    obs[14] = -1.0
+    return dict(
+        rgb_static=rs.randint(0, 256, (200, 200, 3), dtype=np.uint8),
+        rgb_gripper=rs.randint(0, 256, (84, 84, 3), dtype=np.uint8),
+        calib_static=robouniview.Camera.calvin_static(),
+        calib_gripper=robouniview.Camera.example_gripper(),
+        robot_obs=obs,
+        instruction="open the drawer",
+    )
