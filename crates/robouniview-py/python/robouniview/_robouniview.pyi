@@ -147,6 +147,9 @@ class Policy:
         - robot_obs: CALVIN robot_obs, float32 or float64 [15] (the model reads 0-5 and 14).
         - instruction: the language instruction (surrounding whitespace is stripped).
 
+        Contiguous images are read while the GIL is released: do not write to them from another
+        thread during the step. Concurrent steps on one Policy run one after the other.
+
         Raises ValueError naming the camera, the tensor or the field for bad input (TypeError for
         an argument of the wrong kind), DeviceLost / OutOfMemory for device faults. A step that
         fails does not advance the history."""
