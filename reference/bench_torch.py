@@ -8,7 +8,7 @@
     python reference/bench_torch.py --model tiny --check-episode
 
 Times, in PyTorch on the CPU (fp32, ``torch.no_grad``, random init, no pretrained weights), the
-stages the Rust engine reports (``robouniview bench``; ``src/bench.rs``, ``src/policy.rs``),
+stages the Rust engine reports (``robouniview bench``; ``crates/robouniview-cli/src/bench.rs``, ``crates/robouniview/src/policy.rs``),
 built from the reference modules in ``robouniview_ref/`` (the authors' code, ported) and
 open_clip's ``VisionTransformer``:
 
