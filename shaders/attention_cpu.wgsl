@@ -13,7 +13,8 @@
 // - One workgroup is one subgroup of 8 lanes and owns 8 * QPL queries of one (batch, head): lane
 //   l owns queries first + l + 8g (g < QPL), keeps their scaled q rows and output accumulators
 //   in registers and runs its own online softmax, so no cross-lane reduction is needed. Every
-//   K/V row loaded serves 8 * QPL queries.
+//   K/V row loaded serves 8 * QPL queries, and the host makes the tiles as large as QPL allows
+//   (257 queries: 3 tiles of 88), since each tile loads every K/V row once.
 // - Keys go in blocks of 8: 8 scores per query, one max / rescale per block. Keys past the end
 //   of the block's range read the last row and get probability 0.
 // - Scores are kept in base 2 (q pre-multiplied by scale * log2 e, exp2).
@@ -23,12 +24,13 @@
 //   g >= QPL and the second half of a 128-wide head are compiled out through the override
 //   constants; their guards nest (`if (QPL > 1u) { .. if (QPL > 2u) { .. } }`) so that each
 //   line of work is one basic block. No workgroup memory, no barriers.
-// Measured (ViT-L 2 x 16 x 257 x 64, one lavapipe thread): ~20 ms, of which K/V loads ~11%;
-// the rest is arithmetic (lavapipe lowers fma to mul + add) and LLVM's spills of the per-lane
-// state. 6 to 16 queries per lane all time within 3%; reordering the unrolled arithmetic (dot
-// products as scalar chains, p*v per column or per key, tree sums) changes nothing, since LLVM
-// reschedules each basic block as a whole; splitting phase 2 with one-pass loops (new basic
-// blocks) is 40% slower.
+// Measured (ViT-L 2 x 16 x 257 x 64, one lavapipe thread on a shared 2-core Xeon): ~30 ms CPU.
+// A sampling profile of the compiled code puts ~40% of the time in the arithmetic (the
+// disassembly shows fma lowered to vmulps + vaddps), ~33% in the per-lane load loops of the K/V
+// rows and ~20% in moves of the spilled per-lane state. Tried and within this machine's noise
+// (+-10%): 4 to 16 queries per lane, 16-key blocks, dot products in other orders, keys read
+// with lane-uniform addresses (no faster path in lavapipe: 16 loads per row instead of one,
+// 1.5x slower); splitting phase 2 with one-pass loops (new basic blocks) is 40% slower.
 #params AttentionParams
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> qbuf: array<vec4<u64>>;
@@ -37,9 +39,9 @@
 @group(0) @binding(4) var<storage, read> key_mask: array<f32>;  // [batch, seq_k] or a dummy
 @group(0) @binding(5) var<storage, read_write> obuf: array<vec4<u64>>;
 
-// Queries per lane, 1..8 (a workgroup owns 8 * QPL queries).
+// Queries per lane, 1..12 (a workgroup owns 8 * QPL queries).
 override QPL: u32 = 8u;
-#define QPL_MAX 8
+#define QPL_MAX 12
 // head_dim 128 (two 64-float halves per row); else 64.
 override HD128: bool = false;
 // A key mask is bound (flags bit 0).

@@ -14,7 +14,8 @@
 // - One workgroup is one subgroup of 8 lanes and owns 8 * QPL queries of one (batch, head): lane
 //   l owns queries first + l + 8g (g < QPL), keeps their scaled q rows and output accumulators
 //   in registers and runs its own online softmax, so no cross-lane reduction is needed. Every
-//   K/V row loaded serves 8 * QPL queries.
+//   K/V row loaded serves 8 * QPL queries, and the host makes the tiles as large as QPL allows
+//   (257 queries: 3 tiles of 88), since each tile loads every K/V row once.
 // - Keys go in blocks of 8: 8 scores per query, one max / rescale per block. Keys past the end
 //   of the block's range read the last row and get probability 0.
 // - Scores are kept in base 2 (q pre-multiplied by scale * log2 e, exp2).
@@ -24,12 +25,13 @@
 //   g >= QPL and the second half of a 128-wide head are compiled out through the override
 //   constants; their guards nest (`if (QPL > 1u) { .. if (QPL > 2u) { .. } }`) so that each
 //   line of work is one basic block. No workgroup memory, no barriers.
-// Measured (ViT-L 2 x 16 x 257 x 64, one lavapipe thread): ~20 ms, of which K/V loads ~11%;
-// the rest is arithmetic (lavapipe lowers fma to mul + add) and LLVM's spills of the per-lane
-// state. 6 to 16 queries per lane all time within 3%; reordering the unrolled arithmetic (dot
-// products as scalar chains, p*v per column or per key, tree sums) changes nothing, since LLVM
-// reschedules each basic block as a whole; splitting phase 2 with one-pass loops (new basic
-// blocks) is 40% slower.
+// Measured (ViT-L 2 x 16 x 257 x 64, one lavapipe thread on a shared 2-core Xeon): ~30 ms CPU.
+// A sampling profile of the compiled code puts ~40% of the time in the arithmetic (the
+// disassembly shows fma lowered to vmulps + vaddps), ~33% in the per-lane load loops of the K/V
+// rows and ~20% in moves of the spilled per-lane state. Tried and within this machine's noise
+// (+-10%): 4 to 16 queries per lane, 16-key blocks, dot products in other orders, keys read
+// with lane-uniform addresses (no faster path in lavapipe: 16 loads per row instead of one,
+// 1.5x slower); splitting phase 2 with one-pass loops (new basic blocks) is 40% slower.
 // Params: robouniview::ops::params::AttentionParams (written from the Rust struct)
 struct Params {
     batch: u32, heads: u32, seq_q: u32, seq_k: u32,
@@ -45,7 +47,7 @@ struct Params {
 @group(0) @binding(4) var<storage, read> key_mask: array<f32>;  // [batch, seq_k] or a dummy
 @group(0) @binding(5) var<storage, read_write> obuf: array<vec4<u64>>;
 
-// Queries per lane, 1..8 (a workgroup owns 8 * QPL queries).
+// Queries per lane, 1..12 (a workgroup owns 8 * QPL queries).
 override QPL: u32 = 8u;
 // head_dim 128 (two 64-float halves per row); else 64.
 override HD128: bool = false;
@@ -107,6 +109,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     let i5 = min(first + lane + 40u, sq - 1u);
     let i6 = min(first + lane + 48u, sq - 1u);
     let i7 = min(first + lane + 56u, sq - 1u);
+    let i8 = min(first + lane + 64u, sq - 1u);
+    let i9 = min(first + lane + 72u, sq - 1u);
+    let i10 = min(first + lane + 80u, sq - 1u);
+    let i11 = min(first + lane + 88u, sq - 1u);
     var lim0 = sk;
     var lim1 = sk;
     var lim2 = sk;
@@ -115,6 +121,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     var lim5 = sk;
     var lim6 = sk;
     var lim7 = sk;
+    var lim8 = sk;
+    var lim9 = sk;
+    var lim10 = sk;
+    var lim11 = sk;
     if (causal) {
         lim0 = u32(clamp(i32(i0) + 1 + i32(sk) - i32(sq), 0, i32(sk)));
         lim1 = u32(clamp(i32(i1) + 1 + i32(sk) - i32(sq), 0, i32(sk)));
@@ -124,6 +134,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         lim5 = u32(clamp(i32(i5) + 1 + i32(sk) - i32(sq), 0, i32(sk)));
         lim6 = u32(clamp(i32(i6) + 1 + i32(sk) - i32(sq), 0, i32(sk)));
         lim7 = u32(clamp(i32(i7) + 1 + i32(sk) - i32(sq), 0, i32(sk)));
+        lim8 = u32(clamp(i32(i8) + 1 + i32(sk) - i32(sq), 0, i32(sk)));
+        lim9 = u32(clamp(i32(i9) + 1 + i32(sk) - i32(sq), 0, i32(sk)));
+        lim10 = u32(clamp(i32(i10) + 1 + i32(sk) - i32(sq), 0, i32(sk)));
+        lim11 = u32(clamp(i32(i11) + 1 + i32(sk) - i32(sq), 0, i32(sk)));
     }
     var q0: array<vec4<f32>, 32>;
     var q1: array<vec4<f32>, 32>;
@@ -133,6 +147,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     var q5: array<vec4<f32>, 32>;
     var q6: array<vec4<f32>, 32>;
     var q7: array<vec4<f32>, 32>;
+    var q8: array<vec4<f32>, 32>;
+    var q9: array<vec4<f32>, 32>;
+    var q10: array<vec4<f32>, 32>;
+    var q11: array<vec4<f32>, 32>;
     {
         let e = p.q_offset4 / 2u + (b * sq + i0) * qst + h * d8;
         let r0 = unpack8(qbuf[e + 0u]); q0[0] = r0[0] * sc; q0[1] = r0[1] * sc;
@@ -301,6 +319,90 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         let r15 = unpack8(qbuf[e + 15u]); q7[30] = r15[0] * sc; q7[31] = r15[1] * sc;
         }
     }
+    if (QPL > 8u) {
+        let e = p.q_offset4 / 2u + (b * sq + i8) * qst + h * d8;
+        let r0 = unpack8(qbuf[e + 0u]); q8[0] = r0[0] * sc; q8[1] = r0[1] * sc;
+        let r1 = unpack8(qbuf[e + 1u]); q8[2] = r1[0] * sc; q8[3] = r1[1] * sc;
+        let r2 = unpack8(qbuf[e + 2u]); q8[4] = r2[0] * sc; q8[5] = r2[1] * sc;
+        let r3 = unpack8(qbuf[e + 3u]); q8[6] = r3[0] * sc; q8[7] = r3[1] * sc;
+        let r4 = unpack8(qbuf[e + 4u]); q8[8] = r4[0] * sc; q8[9] = r4[1] * sc;
+        let r5 = unpack8(qbuf[e + 5u]); q8[10] = r5[0] * sc; q8[11] = r5[1] * sc;
+        let r6 = unpack8(qbuf[e + 6u]); q8[12] = r6[0] * sc; q8[13] = r6[1] * sc;
+        let r7 = unpack8(qbuf[e + 7u]); q8[14] = r7[0] * sc; q8[15] = r7[1] * sc;
+        if (HD128) {
+        let r8 = unpack8(qbuf[e + 8u]); q8[16] = r8[0] * sc; q8[17] = r8[1] * sc;
+        let r9 = unpack8(qbuf[e + 9u]); q8[18] = r9[0] * sc; q8[19] = r9[1] * sc;
+        let r10 = unpack8(qbuf[e + 10u]); q8[20] = r10[0] * sc; q8[21] = r10[1] * sc;
+        let r11 = unpack8(qbuf[e + 11u]); q8[22] = r11[0] * sc; q8[23] = r11[1] * sc;
+        let r12 = unpack8(qbuf[e + 12u]); q8[24] = r12[0] * sc; q8[25] = r12[1] * sc;
+        let r13 = unpack8(qbuf[e + 13u]); q8[26] = r13[0] * sc; q8[27] = r13[1] * sc;
+        let r14 = unpack8(qbuf[e + 14u]); q8[28] = r14[0] * sc; q8[29] = r14[1] * sc;
+        let r15 = unpack8(qbuf[e + 15u]); q8[30] = r15[0] * sc; q8[31] = r15[1] * sc;
+        }
+    }
+    if (QPL > 9u) {
+        let e = p.q_offset4 / 2u + (b * sq + i9) * qst + h * d8;
+        let r0 = unpack8(qbuf[e + 0u]); q9[0] = r0[0] * sc; q9[1] = r0[1] * sc;
+        let r1 = unpack8(qbuf[e + 1u]); q9[2] = r1[0] * sc; q9[3] = r1[1] * sc;
+        let r2 = unpack8(qbuf[e + 2u]); q9[4] = r2[0] * sc; q9[5] = r2[1] * sc;
+        let r3 = unpack8(qbuf[e + 3u]); q9[6] = r3[0] * sc; q9[7] = r3[1] * sc;
+        let r4 = unpack8(qbuf[e + 4u]); q9[8] = r4[0] * sc; q9[9] = r4[1] * sc;
+        let r5 = unpack8(qbuf[e + 5u]); q9[10] = r5[0] * sc; q9[11] = r5[1] * sc;
+        let r6 = unpack8(qbuf[e + 6u]); q9[12] = r6[0] * sc; q9[13] = r6[1] * sc;
+        let r7 = unpack8(qbuf[e + 7u]); q9[14] = r7[0] * sc; q9[15] = r7[1] * sc;
+        if (HD128) {
+        let r8 = unpack8(qbuf[e + 8u]); q9[16] = r8[0] * sc; q9[17] = r8[1] * sc;
+        let r9 = unpack8(qbuf[e + 9u]); q9[18] = r9[0] * sc; q9[19] = r9[1] * sc;
+        let r10 = unpack8(qbuf[e + 10u]); q9[20] = r10[0] * sc; q9[21] = r10[1] * sc;
+        let r11 = unpack8(qbuf[e + 11u]); q9[22] = r11[0] * sc; q9[23] = r11[1] * sc;
+        let r12 = unpack8(qbuf[e + 12u]); q9[24] = r12[0] * sc; q9[25] = r12[1] * sc;
+        let r13 = unpack8(qbuf[e + 13u]); q9[26] = r13[0] * sc; q9[27] = r13[1] * sc;
+        let r14 = unpack8(qbuf[e + 14u]); q9[28] = r14[0] * sc; q9[29] = r14[1] * sc;
+        let r15 = unpack8(qbuf[e + 15u]); q9[30] = r15[0] * sc; q9[31] = r15[1] * sc;
+        }
+    }
+    if (QPL > 10u) {
+        let e = p.q_offset4 / 2u + (b * sq + i10) * qst + h * d8;
+        let r0 = unpack8(qbuf[e + 0u]); q10[0] = r0[0] * sc; q10[1] = r0[1] * sc;
+        let r1 = unpack8(qbuf[e + 1u]); q10[2] = r1[0] * sc; q10[3] = r1[1] * sc;
+        let r2 = unpack8(qbuf[e + 2u]); q10[4] = r2[0] * sc; q10[5] = r2[1] * sc;
+        let r3 = unpack8(qbuf[e + 3u]); q10[6] = r3[0] * sc; q10[7] = r3[1] * sc;
+        let r4 = unpack8(qbuf[e + 4u]); q10[8] = r4[0] * sc; q10[9] = r4[1] * sc;
+        let r5 = unpack8(qbuf[e + 5u]); q10[10] = r5[0] * sc; q10[11] = r5[1] * sc;
+        let r6 = unpack8(qbuf[e + 6u]); q10[12] = r6[0] * sc; q10[13] = r6[1] * sc;
+        let r7 = unpack8(qbuf[e + 7u]); q10[14] = r7[0] * sc; q10[15] = r7[1] * sc;
+        if (HD128) {
+        let r8 = unpack8(qbuf[e + 8u]); q10[16] = r8[0] * sc; q10[17] = r8[1] * sc;
+        let r9 = unpack8(qbuf[e + 9u]); q10[18] = r9[0] * sc; q10[19] = r9[1] * sc;
+        let r10 = unpack8(qbuf[e + 10u]); q10[20] = r10[0] * sc; q10[21] = r10[1] * sc;
+        let r11 = unpack8(qbuf[e + 11u]); q10[22] = r11[0] * sc; q10[23] = r11[1] * sc;
+        let r12 = unpack8(qbuf[e + 12u]); q10[24] = r12[0] * sc; q10[25] = r12[1] * sc;
+        let r13 = unpack8(qbuf[e + 13u]); q10[26] = r13[0] * sc; q10[27] = r13[1] * sc;
+        let r14 = unpack8(qbuf[e + 14u]); q10[28] = r14[0] * sc; q10[29] = r14[1] * sc;
+        let r15 = unpack8(qbuf[e + 15u]); q10[30] = r15[0] * sc; q10[31] = r15[1] * sc;
+        }
+    }
+    if (QPL > 11u) {
+        let e = p.q_offset4 / 2u + (b * sq + i11) * qst + h * d8;
+        let r0 = unpack8(qbuf[e + 0u]); q11[0] = r0[0] * sc; q11[1] = r0[1] * sc;
+        let r1 = unpack8(qbuf[e + 1u]); q11[2] = r1[0] * sc; q11[3] = r1[1] * sc;
+        let r2 = unpack8(qbuf[e + 2u]); q11[4] = r2[0] * sc; q11[5] = r2[1] * sc;
+        let r3 = unpack8(qbuf[e + 3u]); q11[6] = r3[0] * sc; q11[7] = r3[1] * sc;
+        let r4 = unpack8(qbuf[e + 4u]); q11[8] = r4[0] * sc; q11[9] = r4[1] * sc;
+        let r5 = unpack8(qbuf[e + 5u]); q11[10] = r5[0] * sc; q11[11] = r5[1] * sc;
+        let r6 = unpack8(qbuf[e + 6u]); q11[12] = r6[0] * sc; q11[13] = r6[1] * sc;
+        let r7 = unpack8(qbuf[e + 7u]); q11[14] = r7[0] * sc; q11[15] = r7[1] * sc;
+        if (HD128) {
+        let r8 = unpack8(qbuf[e + 8u]); q11[16] = r8[0] * sc; q11[17] = r8[1] * sc;
+        let r9 = unpack8(qbuf[e + 9u]); q11[18] = r9[0] * sc; q11[19] = r9[1] * sc;
+        let r10 = unpack8(qbuf[e + 10u]); q11[20] = r10[0] * sc; q11[21] = r10[1] * sc;
+        let r11 = unpack8(qbuf[e + 11u]); q11[22] = r11[0] * sc; q11[23] = r11[1] * sc;
+        let r12 = unpack8(qbuf[e + 12u]); q11[24] = r12[0] * sc; q11[25] = r12[1] * sc;
+        let r13 = unpack8(qbuf[e + 13u]); q11[26] = r13[0] * sc; q11[27] = r13[1] * sc;
+        let r14 = unpack8(qbuf[e + 14u]); q11[28] = r14[0] * sc; q11[29] = r14[1] * sc;
+        let r15 = unpack8(qbuf[e + 15u]); q11[30] = r15[0] * sc; q11[31] = r15[1] * sc;
+        }
+    }
     var a0: array<vec4<f32>, 32>;
     var a1: array<vec4<f32>, 32>;
     var a2: array<vec4<f32>, 32>;
@@ -309,6 +411,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     var a5: array<vec4<f32>, 32>;
     var a6: array<vec4<f32>, 32>;
     var a7: array<vec4<f32>, 32>;
+    var a8: array<vec4<f32>, 32>;
+    var a9: array<vec4<f32>, 32>;
+    var a10: array<vec4<f32>, 32>;
+    var a11: array<vec4<f32>, 32>;
     var m0 = NEG;
     var m1 = NEG;
     var m2 = NEG;
@@ -317,6 +423,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     var m5 = NEG;
     var m6 = NEG;
     var m7 = NEG;
+    var m8 = NEG;
+    var m9 = NEG;
+    var m10 = NEG;
+    var m11 = NEG;
     var l0 = 0.0;
     var l1 = 0.0;
     var l2 = 0.0;
@@ -325,6 +435,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     var l5 = 0.0;
     var l6 = 0.0;
     var l7 = 0.0;
+    var l8 = 0.0;
+    var l9 = 0.0;
+    var l10 = 0.0;
+    var l11 = 0.0;
 
     for (var j0 = 0u; j0 < nk; j0 += 8u) {
         // Phase 1: the scores of keys j0 + t (t < 8) for every query, sl (t < 4) and sh.
@@ -336,6 +450,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         var sl5 = vec4<f32>(); var sh5 = vec4<f32>();
         var sl6 = vec4<f32>(); var sh6 = vec4<f32>();
         var sl7 = vec4<f32>(); var sh7 = vec4<f32>();
+        var sl8 = vec4<f32>(); var sh8 = vec4<f32>();
+        var sl9 = vec4<f32>(); var sh9 = vec4<f32>();
+        var sl10 = vec4<f32>(); var sh10 = vec4<f32>();
+        var sl11 = vec4<f32>(); var sh11 = vec4<f32>();
         {  // key j0 + 0
             let e = kb + min(j0 + 0u, last) * kst;
             let k0 = unpack8(kbuf[e]);
@@ -349,6 +467,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             var d5 = vec4<f32>();
             var d6 = vec4<f32>();
             var d7 = vec4<f32>();
+            var d8 = vec4<f32>();
+            var d9 = vec4<f32>();
+            var d10 = vec4<f32>();
+            var d11 = vec4<f32>();
             // vec4 c of the key row: lane c % 16 / 2 holds it, in half c % 2 of its 8 floats.
             { let kv = subgroupBroadcast(k0[0], 0u);
                 d0 = fma(q0[0], kv, d0);
@@ -366,6 +488,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[0], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[0], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[0], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[0], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[0], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[0], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -390,6 +524,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[1], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[1], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[1], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[1], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[1], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[1], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -414,6 +560,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[2], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[2], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[2], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[2], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[2], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[2], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -438,6 +596,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[3], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[3], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[3], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[3], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[3], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[3], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -462,6 +632,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[4], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[4], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[4], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[4], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[4], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[4], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -486,6 +668,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[5], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[5], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[5], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[5], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[5], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[5], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -510,6 +704,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[6], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[6], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[6], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[6], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[6], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[6], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -534,6 +740,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[7], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[7], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[7], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[7], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[7], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[7], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -558,6 +776,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[8], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[8], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[8], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[8], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[8], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[8], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -582,6 +812,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[9], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[9], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[9], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[9], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[9], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[9], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -606,6 +848,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[10], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[10], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[10], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[10], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[10], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[10], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -630,6 +884,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[11], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[11], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[11], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[11], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[11], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[11], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -654,6 +920,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[12], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[12], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[12], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[12], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[12], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[12], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -678,6 +956,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[13], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[13], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[13], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[13], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[13], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[13], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -702,6 +992,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[14], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[14], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[14], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[14], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[14], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[14], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -726,6 +1028,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[15], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[15], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[15], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[15], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[15], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[15], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -751,6 +1065,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[16], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[16], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[16], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[16], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[16], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[16], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -775,6 +1101,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[17], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[17], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[17], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[17], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[17], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[17], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -799,6 +1137,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[18], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[18], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[18], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[18], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[18], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[18], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -823,6 +1173,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[19], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[19], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[19], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[19], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[19], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[19], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -847,6 +1209,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[20], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[20], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[20], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[20], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[20], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[20], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -871,6 +1245,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[21], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[21], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[21], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[21], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[21], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[21], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -895,6 +1281,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[22], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[22], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[22], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[22], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[22], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[22], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -919,6 +1317,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[23], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[23], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[23], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[23], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[23], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[23], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -943,6 +1353,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[24], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[24], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[24], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[24], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[24], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[24], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -967,6 +1389,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[25], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[25], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[25], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[25], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[25], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[25], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -991,6 +1425,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[26], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[26], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[26], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[26], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[26], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[26], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1015,6 +1461,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[27], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[27], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[27], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[27], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[27], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[27], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1039,6 +1497,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[28], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[28], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[28], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[28], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[28], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[28], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1063,6 +1533,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[29], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[29], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[29], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[29], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[29], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[29], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1087,6 +1569,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[30], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[30], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[30], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[30], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[30], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[30], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1111,6 +1605,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[31], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[31], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[31], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[31], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[31], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[31], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1135,6 +1641,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             sl6.x = hsum(d6);
             if (QPL > 7u) {
             sl7.x = hsum(d7);
+            if (QPL > 8u) {
+            sl8.x = hsum(d8);
+            if (QPL > 9u) {
+            sl9.x = hsum(d9);
+            if (QPL > 10u) {
+            sl10.x = hsum(d10);
+            if (QPL > 11u) {
+            sl11.x = hsum(d11);
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -1156,6 +1674,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             var d5 = vec4<f32>();
             var d6 = vec4<f32>();
             var d7 = vec4<f32>();
+            var d8 = vec4<f32>();
+            var d9 = vec4<f32>();
+            var d10 = vec4<f32>();
+            var d11 = vec4<f32>();
             // vec4 c of the key row: lane c % 16 / 2 holds it, in half c % 2 of its 8 floats.
             { let kv = subgroupBroadcast(k0[0], 0u);
                 d0 = fma(q0[0], kv, d0);
@@ -1173,6 +1695,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[0], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[0], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[0], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[0], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[0], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[0], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1197,6 +1731,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[1], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[1], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[1], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[1], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[1], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[1], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1221,6 +1767,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[2], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[2], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[2], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[2], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[2], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[2], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1245,6 +1803,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[3], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[3], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[3], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[3], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[3], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[3], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1269,6 +1839,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[4], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[4], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[4], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[4], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[4], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[4], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1293,6 +1875,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[5], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[5], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[5], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[5], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[5], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[5], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1317,6 +1911,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[6], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[6], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[6], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[6], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[6], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[6], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1341,6 +1947,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[7], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[7], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[7], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[7], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[7], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[7], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1365,6 +1983,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[8], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[8], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[8], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[8], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[8], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[8], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1389,6 +2019,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[9], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[9], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[9], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[9], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[9], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[9], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1413,6 +2055,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[10], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[10], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[10], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[10], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[10], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[10], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1437,6 +2091,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[11], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[11], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[11], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[11], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[11], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[11], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1461,6 +2127,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[12], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[12], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[12], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[12], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[12], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[12], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1485,6 +2163,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[13], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[13], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[13], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[13], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[13], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[13], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1509,6 +2199,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[14], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[14], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[14], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[14], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[14], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[14], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1533,6 +2235,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[15], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[15], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[15], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[15], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[15], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[15], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1558,6 +2272,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[16], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[16], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[16], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[16], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[16], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[16], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1582,6 +2308,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[17], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[17], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[17], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[17], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[17], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[17], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1606,6 +2344,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[18], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[18], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[18], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[18], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[18], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[18], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1630,6 +2380,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[19], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[19], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[19], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[19], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[19], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[19], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1654,6 +2416,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[20], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[20], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[20], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[20], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[20], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[20], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1678,6 +2452,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[21], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[21], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[21], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[21], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[21], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[21], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1702,6 +2488,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[22], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[22], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[22], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[22], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[22], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[22], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1726,6 +2524,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[23], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[23], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[23], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[23], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[23], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[23], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1750,6 +2560,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[24], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[24], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[24], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[24], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[24], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[24], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1774,6 +2596,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[25], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[25], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[25], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[25], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[25], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[25], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1798,6 +2632,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[26], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[26], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[26], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[26], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[26], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[26], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1822,6 +2668,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[27], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[27], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[27], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[27], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[27], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[27], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1846,6 +2704,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[28], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[28], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[28], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[28], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[28], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[28], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1870,6 +2740,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[29], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[29], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[29], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[29], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[29], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[29], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1894,6 +2776,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[30], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[30], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[30], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[30], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[30], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[30], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1918,6 +2812,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[31], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[31], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[31], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[31], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[31], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[31], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -1942,6 +2848,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             sl6.y = hsum(d6);
             if (QPL > 7u) {
             sl7.y = hsum(d7);
+            if (QPL > 8u) {
+            sl8.y = hsum(d8);
+            if (QPL > 9u) {
+            sl9.y = hsum(d9);
+            if (QPL > 10u) {
+            sl10.y = hsum(d10);
+            if (QPL > 11u) {
+            sl11.y = hsum(d11);
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -1963,6 +2881,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             var d5 = vec4<f32>();
             var d6 = vec4<f32>();
             var d7 = vec4<f32>();
+            var d8 = vec4<f32>();
+            var d9 = vec4<f32>();
+            var d10 = vec4<f32>();
+            var d11 = vec4<f32>();
             // vec4 c of the key row: lane c % 16 / 2 holds it, in half c % 2 of its 8 floats.
             { let kv = subgroupBroadcast(k0[0], 0u);
                 d0 = fma(q0[0], kv, d0);
@@ -1980,6 +2902,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[0], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[0], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[0], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[0], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[0], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[0], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2004,6 +2938,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[1], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[1], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[1], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[1], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[1], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[1], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2028,6 +2974,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[2], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[2], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[2], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[2], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[2], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[2], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2052,6 +3010,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[3], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[3], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[3], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[3], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[3], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[3], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2076,6 +3046,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[4], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[4], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[4], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[4], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[4], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[4], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2100,6 +3082,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[5], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[5], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[5], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[5], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[5], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[5], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2124,6 +3118,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[6], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[6], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[6], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[6], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[6], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[6], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2148,6 +3154,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[7], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[7], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[7], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[7], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[7], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[7], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2172,6 +3190,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[8], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[8], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[8], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[8], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[8], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[8], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2196,6 +3226,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[9], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[9], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[9], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[9], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[9], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[9], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2220,6 +3262,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[10], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[10], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[10], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[10], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[10], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[10], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2244,6 +3298,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[11], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[11], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[11], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[11], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[11], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[11], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2268,6 +3334,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[12], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[12], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[12], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[12], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[12], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[12], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2292,6 +3370,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[13], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[13], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[13], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[13], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[13], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[13], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2316,6 +3406,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[14], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[14], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[14], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[14], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[14], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[14], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2340,6 +3442,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[15], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[15], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[15], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[15], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[15], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[15], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2365,6 +3479,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[16], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[16], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[16], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[16], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[16], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[16], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2389,6 +3515,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[17], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[17], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[17], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[17], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[17], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[17], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2413,6 +3551,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[18], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[18], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[18], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[18], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[18], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[18], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2437,6 +3587,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[19], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[19], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[19], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[19], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[19], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[19], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2461,6 +3623,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[20], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[20], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[20], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[20], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[20], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[20], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2485,6 +3659,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[21], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[21], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[21], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[21], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[21], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[21], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2509,6 +3695,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[22], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[22], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[22], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[22], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[22], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[22], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2533,6 +3731,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[23], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[23], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[23], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[23], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[23], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[23], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2557,6 +3767,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[24], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[24], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[24], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[24], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[24], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[24], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2581,6 +3803,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[25], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[25], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[25], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[25], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[25], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[25], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2605,6 +3839,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[26], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[26], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[26], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[26], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[26], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[26], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2629,6 +3875,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[27], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[27], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[27], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[27], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[27], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[27], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2653,6 +3911,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[28], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[28], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[28], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[28], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[28], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[28], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2677,6 +3947,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[29], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[29], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[29], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[29], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[29], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[29], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2701,6 +3983,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[30], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[30], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[30], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[30], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[30], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[30], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2725,6 +4019,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[31], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[31], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[31], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[31], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[31], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[31], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2749,6 +4055,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             sl6.z = hsum(d6);
             if (QPL > 7u) {
             sl7.z = hsum(d7);
+            if (QPL > 8u) {
+            sl8.z = hsum(d8);
+            if (QPL > 9u) {
+            sl9.z = hsum(d9);
+            if (QPL > 10u) {
+            sl10.z = hsum(d10);
+            if (QPL > 11u) {
+            sl11.z = hsum(d11);
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -2770,6 +4088,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             var d5 = vec4<f32>();
             var d6 = vec4<f32>();
             var d7 = vec4<f32>();
+            var d8 = vec4<f32>();
+            var d9 = vec4<f32>();
+            var d10 = vec4<f32>();
+            var d11 = vec4<f32>();
             // vec4 c of the key row: lane c % 16 / 2 holds it, in half c % 2 of its 8 floats.
             { let kv = subgroupBroadcast(k0[0], 0u);
                 d0 = fma(q0[0], kv, d0);
@@ -2787,6 +4109,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[0], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[0], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[0], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[0], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[0], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[0], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2811,6 +4145,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[1], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[1], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[1], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[1], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[1], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[1], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2835,6 +4181,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[2], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[2], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[2], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[2], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[2], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[2], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2859,6 +4217,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[3], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[3], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[3], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[3], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[3], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[3], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2883,6 +4253,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[4], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[4], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[4], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[4], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[4], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[4], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2907,6 +4289,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[5], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[5], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[5], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[5], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[5], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[5], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2931,6 +4325,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[6], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[6], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[6], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[6], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[6], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[6], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2955,6 +4361,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[7], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[7], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[7], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[7], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[7], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[7], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -2979,6 +4397,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[8], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[8], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[8], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[8], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[8], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[8], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3003,6 +4433,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[9], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[9], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[9], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[9], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[9], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[9], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3027,6 +4469,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[10], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[10], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[10], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[10], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[10], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[10], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3051,6 +4505,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[11], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[11], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[11], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[11], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[11], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[11], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3075,6 +4541,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[12], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[12], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[12], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[12], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[12], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[12], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3099,6 +4577,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[13], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[13], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[13], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[13], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[13], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[13], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3123,6 +4613,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[14], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[14], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[14], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[14], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[14], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[14], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3147,6 +4649,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[15], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[15], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[15], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[15], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[15], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[15], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3172,6 +4686,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[16], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[16], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[16], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[16], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[16], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[16], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3196,6 +4722,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[17], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[17], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[17], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[17], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[17], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[17], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3220,6 +4758,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[18], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[18], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[18], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[18], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[18], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[18], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3244,6 +4794,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[19], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[19], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[19], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[19], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[19], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[19], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3268,6 +4830,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[20], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[20], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[20], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[20], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[20], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[20], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3292,6 +4866,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[21], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[21], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[21], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[21], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[21], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[21], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3316,6 +4902,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[22], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[22], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[22], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[22], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[22], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[22], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3340,6 +4938,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[23], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[23], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[23], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[23], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[23], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[23], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3364,6 +4974,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[24], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[24], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[24], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[24], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[24], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[24], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3388,6 +5010,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[25], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[25], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[25], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[25], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[25], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[25], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3412,6 +5046,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[26], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[26], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[26], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[26], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[26], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[26], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3436,6 +5082,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[27], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[27], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[27], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[27], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[27], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[27], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3460,6 +5118,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[28], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[28], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[28], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[28], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[28], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[28], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3484,6 +5154,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[29], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[29], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[29], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[29], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[29], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[29], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3508,6 +5190,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[30], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[30], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[30], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[30], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[30], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[30], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3532,6 +5226,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[31], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[31], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[31], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[31], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[31], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[31], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3556,6 +5262,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             sl6.w = hsum(d6);
             if (QPL > 7u) {
             sl7.w = hsum(d7);
+            if (QPL > 8u) {
+            sl8.w = hsum(d8);
+            if (QPL > 9u) {
+            sl9.w = hsum(d9);
+            if (QPL > 10u) {
+            sl10.w = hsum(d10);
+            if (QPL > 11u) {
+            sl11.w = hsum(d11);
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -3577,6 +5295,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             var d5 = vec4<f32>();
             var d6 = vec4<f32>();
             var d7 = vec4<f32>();
+            var d8 = vec4<f32>();
+            var d9 = vec4<f32>();
+            var d10 = vec4<f32>();
+            var d11 = vec4<f32>();
             // vec4 c of the key row: lane c % 16 / 2 holds it, in half c % 2 of its 8 floats.
             { let kv = subgroupBroadcast(k0[0], 0u);
                 d0 = fma(q0[0], kv, d0);
@@ -3594,6 +5316,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[0], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[0], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[0], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[0], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[0], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[0], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3618,6 +5352,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[1], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[1], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[1], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[1], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[1], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[1], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3642,6 +5388,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[2], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[2], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[2], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[2], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[2], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[2], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3666,6 +5424,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[3], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[3], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[3], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[3], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[3], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[3], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3690,6 +5460,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[4], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[4], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[4], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[4], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[4], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[4], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3714,6 +5496,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[5], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[5], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[5], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[5], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[5], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[5], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3738,6 +5532,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[6], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[6], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[6], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[6], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[6], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[6], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3762,6 +5568,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[7], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[7], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[7], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[7], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[7], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[7], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3786,6 +5604,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[8], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[8], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[8], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[8], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[8], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[8], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3810,6 +5640,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[9], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[9], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[9], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[9], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[9], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[9], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3834,6 +5676,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[10], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[10], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[10], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[10], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[10], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[10], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3858,6 +5712,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[11], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[11], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[11], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[11], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[11], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[11], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3882,6 +5748,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[12], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[12], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[12], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[12], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[12], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[12], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3906,6 +5784,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[13], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[13], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[13], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[13], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[13], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[13], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3930,6 +5820,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[14], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[14], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[14], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[14], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[14], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[14], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3954,6 +5856,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[15], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[15], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[15], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[15], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[15], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[15], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -3979,6 +5893,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[16], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[16], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[16], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[16], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[16], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[16], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4003,6 +5929,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[17], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[17], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[17], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[17], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[17], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[17], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4027,6 +5965,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[18], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[18], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[18], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[18], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[18], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[18], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4051,6 +6001,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[19], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[19], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[19], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[19], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[19], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[19], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4075,6 +6037,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[20], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[20], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[20], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[20], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[20], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[20], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4099,6 +6073,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[21], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[21], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[21], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[21], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[21], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[21], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4123,6 +6109,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[22], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[22], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[22], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[22], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[22], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[22], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4147,6 +6145,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[23], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[23], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[23], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[23], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[23], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[23], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4171,6 +6181,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[24], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[24], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[24], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[24], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[24], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[24], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4195,6 +6217,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[25], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[25], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[25], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[25], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[25], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[25], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4219,6 +6253,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[26], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[26], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[26], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[26], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[26], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[26], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4243,6 +6289,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[27], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[27], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[27], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[27], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[27], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[27], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4267,6 +6325,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[28], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[28], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[28], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[28], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[28], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[28], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4291,6 +6361,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[29], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[29], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[29], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[29], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[29], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[29], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4315,6 +6397,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[30], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[30], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[30], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[30], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[30], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[30], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4339,6 +6433,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[31], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[31], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[31], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[31], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[31], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[31], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4363,6 +6469,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             sh6.x = hsum(d6);
             if (QPL > 7u) {
             sh7.x = hsum(d7);
+            if (QPL > 8u) {
+            sh8.x = hsum(d8);
+            if (QPL > 9u) {
+            sh9.x = hsum(d9);
+            if (QPL > 10u) {
+            sh10.x = hsum(d10);
+            if (QPL > 11u) {
+            sh11.x = hsum(d11);
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -4384,6 +6502,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             var d5 = vec4<f32>();
             var d6 = vec4<f32>();
             var d7 = vec4<f32>();
+            var d8 = vec4<f32>();
+            var d9 = vec4<f32>();
+            var d10 = vec4<f32>();
+            var d11 = vec4<f32>();
             // vec4 c of the key row: lane c % 16 / 2 holds it, in half c % 2 of its 8 floats.
             { let kv = subgroupBroadcast(k0[0], 0u);
                 d0 = fma(q0[0], kv, d0);
@@ -4401,6 +6523,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[0], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[0], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[0], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[0], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[0], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[0], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4425,6 +6559,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[1], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[1], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[1], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[1], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[1], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[1], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4449,6 +6595,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[2], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[2], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[2], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[2], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[2], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[2], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4473,6 +6631,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[3], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[3], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[3], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[3], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[3], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[3], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4497,6 +6667,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[4], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[4], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[4], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[4], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[4], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[4], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4521,6 +6703,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[5], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[5], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[5], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[5], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[5], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[5], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4545,6 +6739,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[6], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[6], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[6], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[6], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[6], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[6], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4569,6 +6775,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[7], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[7], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[7], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[7], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[7], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[7], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4593,6 +6811,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[8], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[8], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[8], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[8], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[8], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[8], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4617,6 +6847,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[9], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[9], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[9], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[9], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[9], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[9], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4641,6 +6883,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[10], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[10], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[10], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[10], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[10], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[10], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4665,6 +6919,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[11], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[11], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[11], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[11], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[11], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[11], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4689,6 +6955,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[12], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[12], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[12], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[12], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[12], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[12], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4713,6 +6991,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[13], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[13], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[13], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[13], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[13], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[13], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4737,6 +7027,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[14], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[14], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[14], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[14], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[14], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[14], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4761,6 +7063,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[15], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[15], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[15], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[15], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[15], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[15], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4786,6 +7100,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[16], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[16], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[16], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[16], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[16], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[16], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4810,6 +7136,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[17], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[17], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[17], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[17], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[17], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[17], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4834,6 +7172,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[18], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[18], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[18], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[18], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[18], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[18], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4858,6 +7208,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[19], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[19], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[19], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[19], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[19], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[19], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4882,6 +7244,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[20], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[20], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[20], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[20], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[20], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[20], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4906,6 +7280,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[21], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[21], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[21], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[21], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[21], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[21], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4930,6 +7316,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[22], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[22], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[22], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[22], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[22], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[22], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4954,6 +7352,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[23], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[23], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[23], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[23], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[23], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[23], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -4978,6 +7388,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[24], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[24], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[24], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[24], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[24], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[24], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5002,6 +7424,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[25], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[25], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[25], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[25], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[25], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[25], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5026,6 +7460,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[26], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[26], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[26], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[26], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[26], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[26], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5050,6 +7496,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[27], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[27], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[27], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[27], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[27], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[27], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5074,6 +7532,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[28], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[28], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[28], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[28], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[28], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[28], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5098,6 +7568,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[29], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[29], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[29], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[29], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[29], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[29], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5122,6 +7604,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[30], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[30], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[30], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[30], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[30], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[30], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5146,6 +7640,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[31], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[31], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[31], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[31], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[31], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[31], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5170,6 +7676,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             sh6.y = hsum(d6);
             if (QPL > 7u) {
             sh7.y = hsum(d7);
+            if (QPL > 8u) {
+            sh8.y = hsum(d8);
+            if (QPL > 9u) {
+            sh9.y = hsum(d9);
+            if (QPL > 10u) {
+            sh10.y = hsum(d10);
+            if (QPL > 11u) {
+            sh11.y = hsum(d11);
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -5191,6 +7709,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             var d5 = vec4<f32>();
             var d6 = vec4<f32>();
             var d7 = vec4<f32>();
+            var d8 = vec4<f32>();
+            var d9 = vec4<f32>();
+            var d10 = vec4<f32>();
+            var d11 = vec4<f32>();
             // vec4 c of the key row: lane c % 16 / 2 holds it, in half c % 2 of its 8 floats.
             { let kv = subgroupBroadcast(k0[0], 0u);
                 d0 = fma(q0[0], kv, d0);
@@ -5208,6 +7730,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[0], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[0], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[0], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[0], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[0], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[0], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5232,6 +7766,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[1], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[1], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[1], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[1], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[1], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[1], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5256,6 +7802,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[2], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[2], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[2], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[2], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[2], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[2], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5280,6 +7838,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[3], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[3], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[3], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[3], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[3], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[3], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5304,6 +7874,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[4], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[4], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[4], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[4], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[4], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[4], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5328,6 +7910,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[5], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[5], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[5], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[5], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[5], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[5], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5352,6 +7946,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[6], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[6], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[6], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[6], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[6], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[6], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5376,6 +7982,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[7], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[7], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[7], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[7], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[7], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[7], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5400,6 +8018,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[8], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[8], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[8], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[8], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[8], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[8], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5424,6 +8054,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[9], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[9], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[9], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[9], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[9], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[9], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5448,6 +8090,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[10], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[10], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[10], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[10], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[10], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[10], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5472,6 +8126,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[11], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[11], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[11], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[11], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[11], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[11], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5496,6 +8162,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[12], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[12], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[12], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[12], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[12], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[12], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5520,6 +8198,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[13], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[13], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[13], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[13], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[13], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[13], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5544,6 +8234,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[14], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[14], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[14], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[14], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[14], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[14], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5568,6 +8270,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[15], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[15], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[15], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[15], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[15], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[15], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5593,6 +8307,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[16], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[16], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[16], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[16], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[16], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[16], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5617,6 +8343,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[17], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[17], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[17], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[17], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[17], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[17], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5641,6 +8379,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[18], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[18], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[18], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[18], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[18], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[18], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5665,6 +8415,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[19], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[19], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[19], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[19], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[19], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[19], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5689,6 +8451,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[20], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[20], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[20], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[20], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[20], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[20], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5713,6 +8487,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[21], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[21], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[21], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[21], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[21], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[21], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5737,6 +8523,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[22], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[22], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[22], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[22], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[22], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[22], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5761,6 +8559,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[23], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[23], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[23], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[23], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[23], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[23], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5785,6 +8595,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[24], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[24], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[24], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[24], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[24], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[24], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5809,6 +8631,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[25], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[25], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[25], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[25], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[25], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[25], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5833,6 +8667,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[26], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[26], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[26], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[26], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[26], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[26], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5857,6 +8703,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[27], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[27], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[27], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[27], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[27], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[27], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5881,6 +8739,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[28], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[28], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[28], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[28], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[28], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[28], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5905,6 +8775,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[29], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[29], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[29], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[29], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[29], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[29], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5929,6 +8811,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[30], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[30], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[30], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[30], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[30], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[30], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5953,6 +8847,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[31], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[31], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[31], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[31], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[31], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[31], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -5977,6 +8883,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             sh6.z = hsum(d6);
             if (QPL > 7u) {
             sh7.z = hsum(d7);
+            if (QPL > 8u) {
+            sh8.z = hsum(d8);
+            if (QPL > 9u) {
+            sh9.z = hsum(d9);
+            if (QPL > 10u) {
+            sh10.z = hsum(d10);
+            if (QPL > 11u) {
+            sh11.z = hsum(d11);
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -5998,6 +8916,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             var d5 = vec4<f32>();
             var d6 = vec4<f32>();
             var d7 = vec4<f32>();
+            var d8 = vec4<f32>();
+            var d9 = vec4<f32>();
+            var d10 = vec4<f32>();
+            var d11 = vec4<f32>();
             // vec4 c of the key row: lane c % 16 / 2 holds it, in half c % 2 of its 8 floats.
             { let kv = subgroupBroadcast(k0[0], 0u);
                 d0 = fma(q0[0], kv, d0);
@@ -6015,6 +8937,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[0], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[0], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[0], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[0], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[0], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[0], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6039,6 +8973,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[1], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[1], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[1], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[1], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[1], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[1], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6063,6 +9009,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[2], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[2], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[2], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[2], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[2], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[2], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6087,6 +9045,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[3], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[3], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[3], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[3], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[3], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[3], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6111,6 +9081,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[4], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[4], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[4], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[4], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[4], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[4], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6135,6 +9117,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[5], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[5], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[5], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[5], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[5], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[5], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6159,6 +9153,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[6], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[6], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[6], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[6], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[6], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[6], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6183,6 +9189,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[7], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[7], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[7], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[7], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[7], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[7], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6207,6 +9225,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[8], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[8], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[8], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[8], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[8], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[8], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6231,6 +9261,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[9], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[9], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[9], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[9], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[9], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[9], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6255,6 +9297,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[10], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[10], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[10], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[10], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[10], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[10], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6279,6 +9333,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[11], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[11], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[11], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[11], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[11], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[11], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6303,6 +9369,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[12], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[12], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[12], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[12], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[12], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[12], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6327,6 +9405,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[13], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[13], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[13], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[13], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[13], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[13], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6351,6 +9441,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[14], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[14], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[14], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[14], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[14], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[14], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6375,6 +9477,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[15], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[15], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[15], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[15], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[15], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[15], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6400,6 +9514,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[16], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[16], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[16], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[16], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[16], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[16], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6424,6 +9550,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[17], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[17], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[17], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[17], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[17], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[17], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6448,6 +9586,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[18], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[18], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[18], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[18], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[18], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[18], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6472,6 +9622,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[19], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[19], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[19], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[19], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[19], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[19], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6496,6 +9658,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[20], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[20], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[20], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[20], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[20], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[20], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6520,6 +9694,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[21], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[21], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[21], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[21], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[21], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[21], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6544,6 +9730,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[22], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[22], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[22], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[22], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[22], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[22], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6568,6 +9766,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[23], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[23], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[23], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[23], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[23], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[23], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6592,6 +9802,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[24], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[24], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[24], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[24], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[24], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[24], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6616,6 +9838,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[25], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[25], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[25], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[25], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[25], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[25], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6640,6 +9874,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[26], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[26], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[26], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[26], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[26], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[26], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6664,6 +9910,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[27], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[27], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[27], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[27], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[27], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[27], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6688,6 +9946,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[28], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[28], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[28], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[28], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[28], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[28], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6712,6 +9982,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[29], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[29], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[29], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[29], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[29], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[29], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6736,6 +10018,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[30], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[30], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[30], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[30], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[30], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[30], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6760,6 +10054,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 d6 = fma(q6[31], kv, d6);
               if (QPL > 7u) {
                 d7 = fma(q7[31], kv, d7);
+              if (QPL > 8u) {
+                d8 = fma(q8[31], kv, d8);
+              if (QPL > 9u) {
+                d9 = fma(q9[31], kv, d9);
+              if (QPL > 10u) {
+                d10 = fma(q10[31], kv, d10);
+              if (QPL > 11u) {
+                d11 = fma(q11[31], kv, d11);
+              }
+              }
+              }
+              }
               }
               }
               }
@@ -6784,6 +10090,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             sh6.w = hsum(d6);
             if (QPL > 7u) {
             sh7.w = hsum(d7);
+            if (QPL > 8u) {
+            sh8.w = hsum(d8);
+            if (QPL > 9u) {
+            sh9.w = hsum(d9);
+            if (QPL > 10u) {
+            sh10.w = hsum(d10);
+            if (QPL > 11u) {
+            sh11.w = hsum(d11);
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -6813,6 +10131,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         var pl5 = vec4<f32>(); var ph5 = vec4<f32>(); var c5 = 1.0;
         var pl6 = vec4<f32>(); var ph6 = vec4<f32>(); var c6 = 1.0;
         var pl7 = vec4<f32>(); var ph7 = vec4<f32>(); var c7 = 1.0;
+        var pl8 = vec4<f32>(); var ph8 = vec4<f32>(); var c8 = 1.0;
+        var pl9 = vec4<f32>(); var ph9 = vec4<f32>(); var c9 = 1.0;
+        var pl10 = vec4<f32>(); var ph10 = vec4<f32>(); var c10 = 1.0;
+        var pl11 = vec4<f32>(); var ph11 = vec4<f32>(); var c11 = 1.0;
         {
             let vl = okl & (jl < vec4(lim0)); let vh = okh & (jh < vec4(lim0));
             let s_l = select(vec4(NEG), sl0 + bl, vl); let s_h = select(vec4(NEG), sh0 + bh, vh);
@@ -6877,6 +10199,38 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             pl7 = select(vec4(0.0), exp2(s_l - vec4(mx)), vl); ph7 = select(vec4(0.0), exp2(s_h - vec4(mx)), vh);
             l7 = l7 * c7 + (hsum(pl7) + hsum(ph7)); m7 = mx;
         }
+        if (QPL > 8u) {
+            let vl = okl & (jl < vec4(lim8)); let vh = okh & (jh < vec4(lim8));
+            let s_l = select(vec4(NEG), sl8 + bl, vl); let s_h = select(vec4(NEG), sh8 + bh, vh);
+            let mx = max(m8, max(hmax(s_l), hmax(s_h)));
+            c8 = exp2(m8 - mx);
+            pl8 = select(vec4(0.0), exp2(s_l - vec4(mx)), vl); ph8 = select(vec4(0.0), exp2(s_h - vec4(mx)), vh);
+            l8 = l8 * c8 + (hsum(pl8) + hsum(ph8)); m8 = mx;
+        }
+        if (QPL > 9u) {
+            let vl = okl & (jl < vec4(lim9)); let vh = okh & (jh < vec4(lim9));
+            let s_l = select(vec4(NEG), sl9 + bl, vl); let s_h = select(vec4(NEG), sh9 + bh, vh);
+            let mx = max(m9, max(hmax(s_l), hmax(s_h)));
+            c9 = exp2(m9 - mx);
+            pl9 = select(vec4(0.0), exp2(s_l - vec4(mx)), vl); ph9 = select(vec4(0.0), exp2(s_h - vec4(mx)), vh);
+            l9 = l9 * c9 + (hsum(pl9) + hsum(ph9)); m9 = mx;
+        }
+        if (QPL > 10u) {
+            let vl = okl & (jl < vec4(lim10)); let vh = okh & (jh < vec4(lim10));
+            let s_l = select(vec4(NEG), sl10 + bl, vl); let s_h = select(vec4(NEG), sh10 + bh, vh);
+            let mx = max(m10, max(hmax(s_l), hmax(s_h)));
+            c10 = exp2(m10 - mx);
+            pl10 = select(vec4(0.0), exp2(s_l - vec4(mx)), vl); ph10 = select(vec4(0.0), exp2(s_h - vec4(mx)), vh);
+            l10 = l10 * c10 + (hsum(pl10) + hsum(ph10)); m10 = mx;
+        }
+        if (QPL > 11u) {
+            let vl = okl & (jl < vec4(lim11)); let vh = okh & (jh < vec4(lim11));
+            let s_l = select(vec4(NEG), sl11 + bl, vl); let s_h = select(vec4(NEG), sh11 + bh, vh);
+            let mx = max(m11, max(hmax(s_l), hmax(s_h)));
+            c11 = exp2(m11 - mx);
+            pl11 = select(vec4(0.0), exp2(s_l - vec4(mx)), vl); ph11 = select(vec4(0.0), exp2(s_h - vec4(mx)), vh);
+            l11 = l11 * c11 + (hsum(pl11) + hsum(ph11)); m11 = mx;
+        }
         // Phase 2: a = a * c + sum_t p_t v_t, value rows v (first 64 floats) and x (HD128: the rest).
         let v0 = unpack8(vbuf[vb + min(j0 + 0u, last) * vst]);
         let v1 = unpack8(vbuf[vb + min(j0 + 1u, last) * vst]);
@@ -6936,6 +10290,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[0] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[0] * c7))))))));
+            if (QPL > 8u) {
+            a8[0] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[0] * c8))))))));
+            if (QPL > 9u) {
+            a9[0] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[0] * c9))))))));
+            if (QPL > 10u) {
+            a10[0] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[0] * c10))))))));
+            if (QPL > 11u) {
+            a11[0] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[0] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -6976,6 +10346,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[1] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[1] * c7))))))));
+            if (QPL > 8u) {
+            a8[1] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[1] * c8))))))));
+            if (QPL > 9u) {
+            a9[1] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[1] * c9))))))));
+            if (QPL > 10u) {
+            a10[1] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[1] * c10))))))));
+            if (QPL > 11u) {
+            a11[1] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[1] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7016,6 +10402,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[2] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[2] * c7))))))));
+            if (QPL > 8u) {
+            a8[2] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[2] * c8))))))));
+            if (QPL > 9u) {
+            a9[2] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[2] * c9))))))));
+            if (QPL > 10u) {
+            a10[2] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[2] * c10))))))));
+            if (QPL > 11u) {
+            a11[2] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[2] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7056,6 +10458,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[3] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[3] * c7))))))));
+            if (QPL > 8u) {
+            a8[3] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[3] * c8))))))));
+            if (QPL > 9u) {
+            a9[3] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[3] * c9))))))));
+            if (QPL > 10u) {
+            a10[3] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[3] * c10))))))));
+            if (QPL > 11u) {
+            a11[3] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[3] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7096,6 +10514,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[4] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[4] * c7))))))));
+            if (QPL > 8u) {
+            a8[4] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[4] * c8))))))));
+            if (QPL > 9u) {
+            a9[4] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[4] * c9))))))));
+            if (QPL > 10u) {
+            a10[4] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[4] * c10))))))));
+            if (QPL > 11u) {
+            a11[4] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[4] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7136,6 +10570,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[5] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[5] * c7))))))));
+            if (QPL > 8u) {
+            a8[5] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[5] * c8))))))));
+            if (QPL > 9u) {
+            a9[5] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[5] * c9))))))));
+            if (QPL > 10u) {
+            a10[5] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[5] * c10))))))));
+            if (QPL > 11u) {
+            a11[5] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[5] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7176,6 +10626,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[6] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[6] * c7))))))));
+            if (QPL > 8u) {
+            a8[6] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[6] * c8))))))));
+            if (QPL > 9u) {
+            a9[6] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[6] * c9))))))));
+            if (QPL > 10u) {
+            a10[6] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[6] * c10))))))));
+            if (QPL > 11u) {
+            a11[6] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[6] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7216,6 +10682,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[7] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[7] * c7))))))));
+            if (QPL > 8u) {
+            a8[7] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[7] * c8))))))));
+            if (QPL > 9u) {
+            a9[7] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[7] * c9))))))));
+            if (QPL > 10u) {
+            a10[7] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[7] * c10))))))));
+            if (QPL > 11u) {
+            a11[7] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[7] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7256,6 +10738,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[8] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[8] * c7))))))));
+            if (QPL > 8u) {
+            a8[8] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[8] * c8))))))));
+            if (QPL > 9u) {
+            a9[8] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[8] * c9))))))));
+            if (QPL > 10u) {
+            a10[8] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[8] * c10))))))));
+            if (QPL > 11u) {
+            a11[8] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[8] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7296,6 +10794,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[9] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[9] * c7))))))));
+            if (QPL > 8u) {
+            a8[9] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[9] * c8))))))));
+            if (QPL > 9u) {
+            a9[9] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[9] * c9))))))));
+            if (QPL > 10u) {
+            a10[9] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[9] * c10))))))));
+            if (QPL > 11u) {
+            a11[9] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[9] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7336,6 +10850,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[10] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[10] * c7))))))));
+            if (QPL > 8u) {
+            a8[10] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[10] * c8))))))));
+            if (QPL > 9u) {
+            a9[10] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[10] * c9))))))));
+            if (QPL > 10u) {
+            a10[10] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[10] * c10))))))));
+            if (QPL > 11u) {
+            a11[10] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[10] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7376,6 +10906,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[11] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[11] * c7))))))));
+            if (QPL > 8u) {
+            a8[11] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[11] * c8))))))));
+            if (QPL > 9u) {
+            a9[11] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[11] * c9))))))));
+            if (QPL > 10u) {
+            a10[11] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[11] * c10))))))));
+            if (QPL > 11u) {
+            a11[11] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[11] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7416,6 +10962,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[12] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[12] * c7))))))));
+            if (QPL > 8u) {
+            a8[12] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[12] * c8))))))));
+            if (QPL > 9u) {
+            a9[12] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[12] * c9))))))));
+            if (QPL > 10u) {
+            a10[12] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[12] * c10))))))));
+            if (QPL > 11u) {
+            a11[12] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[12] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7456,6 +11018,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[13] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[13] * c7))))))));
+            if (QPL > 8u) {
+            a8[13] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[13] * c8))))))));
+            if (QPL > 9u) {
+            a9[13] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[13] * c9))))))));
+            if (QPL > 10u) {
+            a10[13] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[13] * c10))))))));
+            if (QPL > 11u) {
+            a11[13] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[13] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7496,6 +11074,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[14] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[14] * c7))))))));
+            if (QPL > 8u) {
+            a8[14] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[14] * c8))))))));
+            if (QPL > 9u) {
+            a9[14] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[14] * c9))))))));
+            if (QPL > 10u) {
+            a10[14] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[14] * c10))))))));
+            if (QPL > 11u) {
+            a11[14] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[14] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7536,6 +11130,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[15] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[15] * c7))))))));
+            if (QPL > 8u) {
+            a8[15] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[15] * c8))))))));
+            if (QPL > 9u) {
+            a9[15] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[15] * c9))))))));
+            if (QPL > 10u) {
+            a10[15] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[15] * c10))))))));
+            if (QPL > 11u) {
+            a11[15] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[15] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7577,6 +11187,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[16] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[16] * c7))))))));
+            if (QPL > 8u) {
+            a8[16] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[16] * c8))))))));
+            if (QPL > 9u) {
+            a9[16] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[16] * c9))))))));
+            if (QPL > 10u) {
+            a10[16] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[16] * c10))))))));
+            if (QPL > 11u) {
+            a11[16] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[16] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7617,6 +11243,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[17] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[17] * c7))))))));
+            if (QPL > 8u) {
+            a8[17] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[17] * c8))))))));
+            if (QPL > 9u) {
+            a9[17] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[17] * c9))))))));
+            if (QPL > 10u) {
+            a10[17] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[17] * c10))))))));
+            if (QPL > 11u) {
+            a11[17] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[17] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7657,6 +11299,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[18] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[18] * c7))))))));
+            if (QPL > 8u) {
+            a8[18] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[18] * c8))))))));
+            if (QPL > 9u) {
+            a9[18] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[18] * c9))))))));
+            if (QPL > 10u) {
+            a10[18] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[18] * c10))))))));
+            if (QPL > 11u) {
+            a11[18] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[18] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7697,6 +11355,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[19] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[19] * c7))))))));
+            if (QPL > 8u) {
+            a8[19] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[19] * c8))))))));
+            if (QPL > 9u) {
+            a9[19] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[19] * c9))))))));
+            if (QPL > 10u) {
+            a10[19] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[19] * c10))))))));
+            if (QPL > 11u) {
+            a11[19] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[19] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7737,6 +11411,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[20] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[20] * c7))))))));
+            if (QPL > 8u) {
+            a8[20] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[20] * c8))))))));
+            if (QPL > 9u) {
+            a9[20] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[20] * c9))))))));
+            if (QPL > 10u) {
+            a10[20] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[20] * c10))))))));
+            if (QPL > 11u) {
+            a11[20] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[20] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7777,6 +11467,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[21] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[21] * c7))))))));
+            if (QPL > 8u) {
+            a8[21] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[21] * c8))))))));
+            if (QPL > 9u) {
+            a9[21] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[21] * c9))))))));
+            if (QPL > 10u) {
+            a10[21] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[21] * c10))))))));
+            if (QPL > 11u) {
+            a11[21] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[21] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7817,6 +11523,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[22] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[22] * c7))))))));
+            if (QPL > 8u) {
+            a8[22] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[22] * c8))))))));
+            if (QPL > 9u) {
+            a9[22] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[22] * c9))))))));
+            if (QPL > 10u) {
+            a10[22] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[22] * c10))))))));
+            if (QPL > 11u) {
+            a11[22] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[22] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7857,6 +11579,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[23] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[23] * c7))))))));
+            if (QPL > 8u) {
+            a8[23] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[23] * c8))))))));
+            if (QPL > 9u) {
+            a9[23] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[23] * c9))))))));
+            if (QPL > 10u) {
+            a10[23] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[23] * c10))))))));
+            if (QPL > 11u) {
+            a11[23] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[23] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7897,6 +11635,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[24] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[24] * c7))))))));
+            if (QPL > 8u) {
+            a8[24] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[24] * c8))))))));
+            if (QPL > 9u) {
+            a9[24] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[24] * c9))))))));
+            if (QPL > 10u) {
+            a10[24] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[24] * c10))))))));
+            if (QPL > 11u) {
+            a11[24] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[24] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7937,6 +11691,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[25] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[25] * c7))))))));
+            if (QPL > 8u) {
+            a8[25] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[25] * c8))))))));
+            if (QPL > 9u) {
+            a9[25] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[25] * c9))))))));
+            if (QPL > 10u) {
+            a10[25] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[25] * c10))))))));
+            if (QPL > 11u) {
+            a11[25] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[25] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -7977,6 +11747,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[26] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[26] * c7))))))));
+            if (QPL > 8u) {
+            a8[26] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[26] * c8))))))));
+            if (QPL > 9u) {
+            a9[26] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[26] * c9))))))));
+            if (QPL > 10u) {
+            a10[26] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[26] * c10))))))));
+            if (QPL > 11u) {
+            a11[26] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[26] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -8017,6 +11803,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[27] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[27] * c7))))))));
+            if (QPL > 8u) {
+            a8[27] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[27] * c8))))))));
+            if (QPL > 9u) {
+            a9[27] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[27] * c9))))))));
+            if (QPL > 10u) {
+            a10[27] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[27] * c10))))))));
+            if (QPL > 11u) {
+            a11[27] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[27] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -8057,6 +11859,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[28] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[28] * c7))))))));
+            if (QPL > 8u) {
+            a8[28] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[28] * c8))))))));
+            if (QPL > 9u) {
+            a9[28] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[28] * c9))))))));
+            if (QPL > 10u) {
+            a10[28] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[28] * c10))))))));
+            if (QPL > 11u) {
+            a11[28] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[28] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -8097,6 +11915,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[29] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[29] * c7))))))));
+            if (QPL > 8u) {
+            a8[29] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[29] * c8))))))));
+            if (QPL > 9u) {
+            a9[29] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[29] * c9))))))));
+            if (QPL > 10u) {
+            a10[29] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[29] * c10))))))));
+            if (QPL > 11u) {
+            a11[29] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[29] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -8137,6 +11971,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[30] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[30] * c7))))))));
+            if (QPL > 8u) {
+            a8[30] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[30] * c8))))))));
+            if (QPL > 9u) {
+            a9[30] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[30] * c9))))))));
+            if (QPL > 10u) {
+            a10[30] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[30] * c10))))))));
+            if (QPL > 11u) {
+            a11[30] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[30] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -8177,6 +12027,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             if (QPL > 7u) {
             a7[31] = fma(vec4(ph7.w), w7, fma(vec4(ph7.z), w6, fma(vec4(ph7.y), w5, fma(vec4(ph7.x), w4,
                 fma(vec4(pl7.w), w3, fma(vec4(pl7.z), w2, fma(vec4(pl7.y), w1, fma(vec4(pl7.x), w0, a7[31] * c7))))))));
+            if (QPL > 8u) {
+            a8[31] = fma(vec4(ph8.w), w7, fma(vec4(ph8.z), w6, fma(vec4(ph8.y), w5, fma(vec4(ph8.x), w4,
+                fma(vec4(pl8.w), w3, fma(vec4(pl8.z), w2, fma(vec4(pl8.y), w1, fma(vec4(pl8.x), w0, a8[31] * c8))))))));
+            if (QPL > 9u) {
+            a9[31] = fma(vec4(ph9.w), w7, fma(vec4(ph9.z), w6, fma(vec4(ph9.y), w5, fma(vec4(ph9.x), w4,
+                fma(vec4(pl9.w), w3, fma(vec4(pl9.z), w2, fma(vec4(pl9.y), w1, fma(vec4(pl9.x), w0, a9[31] * c9))))))));
+            if (QPL > 10u) {
+            a10[31] = fma(vec4(ph10.w), w7, fma(vec4(ph10.z), w6, fma(vec4(ph10.y), w5, fma(vec4(ph10.x), w4,
+                fma(vec4(pl10.w), w3, fma(vec4(pl10.z), w2, fma(vec4(pl10.y), w1, fma(vec4(pl10.x), w0, a10[31] * c10))))))));
+            if (QPL > 11u) {
+            a11[31] = fma(vec4(ph11.w), w7, fma(vec4(ph11.z), w6, fma(vec4(ph11.y), w5, fma(vec4(ph11.x), w4,
+                fma(vec4(pl11.w), w3, fma(vec4(pl11.z), w2, fma(vec4(pl11.y), w1, fma(vec4(pl11.x), w0, a11[31] * c11))))))));
+            }
+            }
+            }
+            }
             }
             }
             }
@@ -8376,6 +12242,102 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         obuf[e + 13u] = pack8(a7[26] * inv, a7[27] * inv);
         obuf[e + 14u] = pack8(a7[28] * inv, a7[29] * inv);
         obuf[e + 15u] = pack8(a7[30] * inv, a7[31] * inv);
+        }
+    }
+    }
+    if (QPL > 8u) {
+    if (first + lane + 64u < sq) {
+        let inv = select(0.0, 1.0 / l8, l8 > 0.0);
+        let e = ((b * sq + i8) * p.o_stride4 + h * p.head_dim4) / 2u;
+        obuf[e + 0u] = pack8(a8[0] * inv, a8[1] * inv);
+        obuf[e + 1u] = pack8(a8[2] * inv, a8[3] * inv);
+        obuf[e + 2u] = pack8(a8[4] * inv, a8[5] * inv);
+        obuf[e + 3u] = pack8(a8[6] * inv, a8[7] * inv);
+        obuf[e + 4u] = pack8(a8[8] * inv, a8[9] * inv);
+        obuf[e + 5u] = pack8(a8[10] * inv, a8[11] * inv);
+        obuf[e + 6u] = pack8(a8[12] * inv, a8[13] * inv);
+        obuf[e + 7u] = pack8(a8[14] * inv, a8[15] * inv);
+        if (HD128) {
+        obuf[e + 8u] = pack8(a8[16] * inv, a8[17] * inv);
+        obuf[e + 9u] = pack8(a8[18] * inv, a8[19] * inv);
+        obuf[e + 10u] = pack8(a8[20] * inv, a8[21] * inv);
+        obuf[e + 11u] = pack8(a8[22] * inv, a8[23] * inv);
+        obuf[e + 12u] = pack8(a8[24] * inv, a8[25] * inv);
+        obuf[e + 13u] = pack8(a8[26] * inv, a8[27] * inv);
+        obuf[e + 14u] = pack8(a8[28] * inv, a8[29] * inv);
+        obuf[e + 15u] = pack8(a8[30] * inv, a8[31] * inv);
+        }
+    }
+    }
+    if (QPL > 9u) {
+    if (first + lane + 72u < sq) {
+        let inv = select(0.0, 1.0 / l9, l9 > 0.0);
+        let e = ((b * sq + i9) * p.o_stride4 + h * p.head_dim4) / 2u;
+        obuf[e + 0u] = pack8(a9[0] * inv, a9[1] * inv);
+        obuf[e + 1u] = pack8(a9[2] * inv, a9[3] * inv);
+        obuf[e + 2u] = pack8(a9[4] * inv, a9[5] * inv);
+        obuf[e + 3u] = pack8(a9[6] * inv, a9[7] * inv);
+        obuf[e + 4u] = pack8(a9[8] * inv, a9[9] * inv);
+        obuf[e + 5u] = pack8(a9[10] * inv, a9[11] * inv);
+        obuf[e + 6u] = pack8(a9[12] * inv, a9[13] * inv);
+        obuf[e + 7u] = pack8(a9[14] * inv, a9[15] * inv);
+        if (HD128) {
+        obuf[e + 8u] = pack8(a9[16] * inv, a9[17] * inv);
+        obuf[e + 9u] = pack8(a9[18] * inv, a9[19] * inv);
+        obuf[e + 10u] = pack8(a9[20] * inv, a9[21] * inv);
+        obuf[e + 11u] = pack8(a9[22] * inv, a9[23] * inv);
+        obuf[e + 12u] = pack8(a9[24] * inv, a9[25] * inv);
+        obuf[e + 13u] = pack8(a9[26] * inv, a9[27] * inv);
+        obuf[e + 14u] = pack8(a9[28] * inv, a9[29] * inv);
+        obuf[e + 15u] = pack8(a9[30] * inv, a9[31] * inv);
+        }
+    }
+    }
+    if (QPL > 10u) {
+    if (first + lane + 80u < sq) {
+        let inv = select(0.0, 1.0 / l10, l10 > 0.0);
+        let e = ((b * sq + i10) * p.o_stride4 + h * p.head_dim4) / 2u;
+        obuf[e + 0u] = pack8(a10[0] * inv, a10[1] * inv);
+        obuf[e + 1u] = pack8(a10[2] * inv, a10[3] * inv);
+        obuf[e + 2u] = pack8(a10[4] * inv, a10[5] * inv);
+        obuf[e + 3u] = pack8(a10[6] * inv, a10[7] * inv);
+        obuf[e + 4u] = pack8(a10[8] * inv, a10[9] * inv);
+        obuf[e + 5u] = pack8(a10[10] * inv, a10[11] * inv);
+        obuf[e + 6u] = pack8(a10[12] * inv, a10[13] * inv);
+        obuf[e + 7u] = pack8(a10[14] * inv, a10[15] * inv);
+        if (HD128) {
+        obuf[e + 8u] = pack8(a10[16] * inv, a10[17] * inv);
+        obuf[e + 9u] = pack8(a10[18] * inv, a10[19] * inv);
+        obuf[e + 10u] = pack8(a10[20] * inv, a10[21] * inv);
+        obuf[e + 11u] = pack8(a10[22] * inv, a10[23] * inv);
+        obuf[e + 12u] = pack8(a10[24] * inv, a10[25] * inv);
+        obuf[e + 13u] = pack8(a10[26] * inv, a10[27] * inv);
+        obuf[e + 14u] = pack8(a10[28] * inv, a10[29] * inv);
+        obuf[e + 15u] = pack8(a10[30] * inv, a10[31] * inv);
+        }
+    }
+    }
+    if (QPL > 11u) {
+    if (first + lane + 88u < sq) {
+        let inv = select(0.0, 1.0 / l11, l11 > 0.0);
+        let e = ((b * sq + i11) * p.o_stride4 + h * p.head_dim4) / 2u;
+        obuf[e + 0u] = pack8(a11[0] * inv, a11[1] * inv);
+        obuf[e + 1u] = pack8(a11[2] * inv, a11[3] * inv);
+        obuf[e + 2u] = pack8(a11[4] * inv, a11[5] * inv);
+        obuf[e + 3u] = pack8(a11[6] * inv, a11[7] * inv);
+        obuf[e + 4u] = pack8(a11[8] * inv, a11[9] * inv);
+        obuf[e + 5u] = pack8(a11[10] * inv, a11[11] * inv);
+        obuf[e + 6u] = pack8(a11[12] * inv, a11[13] * inv);
+        obuf[e + 7u] = pack8(a11[14] * inv, a11[15] * inv);
+        if (HD128) {
+        obuf[e + 8u] = pack8(a11[16] * inv, a11[17] * inv);
+        obuf[e + 9u] = pack8(a11[18] * inv, a11[19] * inv);
+        obuf[e + 10u] = pack8(a11[20] * inv, a11[21] * inv);
+        obuf[e + 11u] = pack8(a11[22] * inv, a11[23] * inv);
+        obuf[e + 12u] = pack8(a11[24] * inv, a11[25] * inv);
+        obuf[e + 13u] = pack8(a11[26] * inv, a11[27] * inv);
+        obuf[e + 14u] = pack8(a11[28] * inv, a11[29] * inv);
+        obuf[e + 15u] = pack8(a11[30] * inv, a11[31] * inv);
         }
     }
     }

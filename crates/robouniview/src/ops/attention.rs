@@ -155,27 +155,20 @@ pub fn attention_with(
         return Ok(());
     }
     if variant == AttentionVariant::Cpu && cpu_kernel_fits(ctx, s) {
-        // Query tiles of 8 * QPL rows per workgroup (workgroup x) for each (batch, head)
-        // (workgroup y): full tiles of CPU_QPL, then one tile just large enough for the rest
-        // (257 queries: 4 x 64 + 8).
+        // One dispatch of equal query tiles (workgroup x) for each (batch, head) (workgroup y):
+        // as few tiles as QPL <= the maximum allows, each just large enough (257 queries: 3
+        // tiles of 8 x 11). Every tile streams all of its keys and values once, so fewer tiles
+        // mean fewer row loads, the kernel's most expensive instructions.
         let qpl_max = if s.head_dim == 128 { CPU_QPL_128 } else { CPU_QPL_64 };
-        let tile = 8 * qpl_max;
-        let bulk = s.seq_q / tile * tile;
-        let rest = s.seq_q - bulk;
-        for (first, count, qpl) in [(0, bulk, qpl_max), (bulk, rest, rest.div_ceil(8))] {
-            if count == 0 {
-                continue;
-            }
-            let consts = [
-                ("QPL", qpl as f64),
-                ("HD128", if s.head_dim == 128 { 1.0 } else { 0.0 }),
-                ("MASKED", if key_mask.is_some() { 1.0 } else { 0.0 }),
-            ];
-            let pipeline = ctx.kernel(&kernels::ATTENTION_CPU, &consts)?;
-            let p = AttentionParams { q_first: first as u32, ..params };
-            let groups = [count.div_ceil(8 * qpl) as u32, (s.batch * s.heads) as u32, 1];
-            plan.dispatch(&pipeline, &p, &buffers, groups);
-        }
+        let tiles = s.seq_q.div_ceil(8 * qpl_max);
+        let qpl = s.seq_q.div_ceil(8 * tiles);
+        let consts = [
+            ("QPL", qpl as f64),
+            ("HD128", if s.head_dim == 128 { 1.0 } else { 0.0 }),
+            ("MASKED", if key_mask.is_some() { 1.0 } else { 0.0 }),
+        ];
+        let pipeline = ctx.kernel(&kernels::ATTENTION_CPU, &consts)?;
+        plan.dispatch(&pipeline, &params, &buffers, [tiles as u32, (s.batch * s.heads) as u32, 1]);
         return Ok(());
     }
     let pipeline = ctx.kernel(&kernels::ATTENTION, &[])?;
@@ -184,15 +177,15 @@ pub fn attention_with(
     Ok(())
 }
 
-/// Queries per lane of the CPU kernel's full tiles (a workgroup owns 8 times as many).
-const CPU_QPL_64: usize = 8;
+/// Most queries per lane of the CPU kernel (a workgroup owns 8 times as many).
+const CPU_QPL_64: usize = 12;
 const CPU_QPL_128: usize = 4;
 
 /// Whether `attention_cpu.wgsl` can run this attention: it reads rows as vec4<u64> (8 floats),
 /// so every offset and stride must be a multiple of 8 floats and a head exactly 64 or 128
 /// floats; it hands rows between the 8 lanes of a workgroup with subgroup broadcasts, so the
 /// adapter needs subgroups of at least 8 and 64-bit integers; (batch, head) pairs index
-/// workgroups in y.
+/// workgroups in y and query tiles in x.
 fn cpu_kernel_fits(ctx: &crate::gpu::GpuContext, s: &AttentionShape) -> bool {
     let features = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_INT64;
     let eights = [s.q_offset, s.q_stride, s.k_offset, s.k_stride, s.v_offset, s.v_stride, s.o_stride];
@@ -202,4 +195,5 @@ fn cpu_kernel_fits(ctx: &crate::gpu::GpuContext, s: &AttentionShape) -> bool {
         && eights.iter().all(|v| v % 8 == 0)
         && s.seq_k > 0
         && s.batch * s.heads <= ctx.limits.max_compute_workgroups_per_dimension as usize
+        && s.seq_q.div_ceil(8 * CPU_QPL_128) <= ctx.limits.max_compute_workgroups_per_dimension as usize
 }

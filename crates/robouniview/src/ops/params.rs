@@ -47,9 +47,9 @@ kernel_params! {
         pub ldy: u32,
     }
 
-    /// `attention` and `attention_cpu`: offsets and strides in vec4 units; flags bit 0: a key
-    /// mask is bound. `q_first` is the first query of a dispatch (the CPU kernel's query tiles;
-    /// the generic kernel always starts at 0 and ignores it).
+    /// `attention` and `attention_cpu`: offsets and strides in vec4 units;
+    /// flags bit 0: a key mask is bound. `q_first`: the first query of a dispatch (the CPU
+    /// kernel adds it to its tiles' first rows; the host passes 0, the other kernels ignore it).
     pub struct AttentionParams {
         pub batch: u32,
         pub heads: u32,
