@@ -94,9 +94,10 @@ fn parse(k: &kernels::KernelSource) -> naga::Module {
 fn every_variant_is_valid_wgsl() {
     // What the kernels need beyond core WGSL: subgroups and 64-bit integers (the CPU kernels; the
     // host checks the adapter has them) and unpack2x16float (the f16 weight kernels; wgpu grants
-    // it with the downlevel flag SHADER_F16_IN_F32, which Vulkan, Metal and DX12 devices have).
+    // it with the downlevel flag SHADER_F16_IN_F32, which Vulkan, Metal and DX12 devices have),
+    // and f16 (attention_flash_subgroup_f16; the host uses it only on adapters with SHADER_F16).
     use naga::valid::Capabilities;
-    let caps = Capabilities::SUBGROUP | Capabilities::SHADER_INT64 | Capabilities::SHADER_FLOAT16_IN_FLOAT32;
+    let caps = Capabilities::SUBGROUP | Capabilities::SHADER_INT64 | Capabilities::SHADER_FLOAT16_IN_FLOAT32 | Capabilities::SHADER_FLOAT16;
     for k in kernels::ALL {
         let module = parse(k);
         naga::valid::Validator::new(naga::valid::ValidationFlags::all(), caps)

@@ -1,4 +1,5 @@
-//! Multi-head softmax attention without a materialised score matrix.
+//! Multi-head softmax attention without a materialised score matrix: a kernel family for GPUs
+//! (flash attention), one for CPU adapters, and a generic fallback (see docs/kernels.md).
 
 use super::params::AttentionParams;
 use crate::error::{Error, Result};
@@ -7,13 +8,24 @@ use crate::gpu::{groups_1d, kernels, AdapterKind, GpuTensor, PlanBuilder};
 /// Which attention kernel: chosen by adapter kind unless forced.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum AttentionVariant {
-    /// One query per lane, keys loaded by every lane (`attention.wgsl`): any head_dim <= 128
-    /// that is a multiple of 4, any vec4-aligned layout.
+    /// The GPU family: flash attention (`attention_flash.wgsl`), with subgroup reductions where
+    /// the adapter offers subgroups of 4 or more (`FlashSubgroup`), else `Flash`; `Generic` when
+    /// the workgroup grid or workgroup memory does not allow it.
     Gpu,
     /// Register tiles of queries per lane, each key/value row loaded once per workgroup and
     /// handed to the lanes with subgroup broadcasts (`attention_cpu.wgsl`): for CPU adapters.
-    /// Takes head_dim 64 and 128 with 8-float aligned layouts; anything else runs `Gpu`.
+    /// Takes head_dim 64 and 128 with 8-float aligned layouts; anything else runs `Generic`.
     Cpu,
+    /// One query per invocation, keys loaded by every invocation (`attention.wgsl`): any
+    /// vec4-aligned layout.
+    Generic,
+    /// Flash attention, one invocation per query, key/value tiles in workgroup memory.
+    Flash,
+    /// Flash attention, four invocations per query summing their scores with subgroup shuffles
+    /// (needs subgroups of at least 4).
+    FlashSubgroup,
+    /// `FlashSubgroup` with f16 key/value tiles, f32 arithmetic (needs SHADER_F16 too).
+    FlashSubgroupF16,
 }
 
 impl AttentionVariant {
@@ -171,10 +183,56 @@ pub fn attention_with(
         plan.dispatch(&pipeline, &params, &buffers, [tiles as u32, (s.batch * s.heads) as u32, 1]);
         return Ok(());
     }
+    let flash = match variant {
+        AttentionVariant::Gpu if flash_grid_fits(ctx, s) => {
+            Some(if subgroups_of(ctx, 4) { &kernels::ATTENTION_FLASH_SUBGROUP } else { &kernels::ATTENTION_FLASH })
+        }
+        AttentionVariant::Flash => Some(&kernels::ATTENTION_FLASH),
+        AttentionVariant::FlashSubgroup => Some(&kernels::ATTENTION_FLASH_SUBGROUP),
+        AttentionVariant::FlashSubgroupF16 => Some(&kernels::ATTENTION_FLASH_SUBGROUP_F16),
+        _ => None,
+    };
+    if let Some(kernel) = flash {
+        let subgroup = !std::ptr::eq(kernel, &kernels::ATTENTION_FLASH);
+        let f16 = std::ptr::eq(kernel, &kernels::ATTENTION_FLASH_SUBGROUP_F16);
+        if !flash_grid_fits(ctx, s) {
+            return Err(Error::shape("attention", format!("{variant:?}: too many queries or heads for one dispatch: {s:?}")));
+        }
+        if subgroup && !subgroups_of(ctx, 4) {
+            return Err(Error::shape("attention", format!("{variant:?} needs subgroups of at least 4 ({})", ctx.describe())));
+        }
+        if f16 && !ctx.features.contains(wgpu::Features::SHADER_F16) {
+            return Err(Error::shape("attention", format!("{variant:?} needs SHADER_F16 ({})", ctx.describe())));
+        }
+        let consts = [("HD4", (s.head_dim / 4) as f64), ("MASKED", if key_mask.is_some() { 1.0 } else { 0.0 })];
+        let pipeline = ctx.kernel(kernel, &consts)?;
+        let per_group = if subgroup { FLASH_WG / 4 } else { FLASH_WG };
+        plan.dispatch(&pipeline, &params, &buffers, [s.seq_q.div_ceil(per_group) as u32, (s.batch * s.heads) as u32, 1]);
+        return Ok(());
+    }
     let pipeline = ctx.kernel(&kernels::ATTENTION, &[])?;
     let n = (s.batch * s.heads * s.seq_q).div_ceil(64) as u32;
     plan.dispatch(&pipeline, &params, &buffers, groups_1d(ctx, n));
     Ok(())
+}
+
+/// Invocations per workgroup of the flash kernels; their two key/value tiles take 16 KiB of
+/// workgroup memory (the WebGPU default limit).
+const FLASH_WG: usize = 64;
+const FLASH_TILE_BYTES: u32 = 16384;
+
+fn subgroups_of(ctx: &crate::gpu::GpuContext, n: u32) -> bool {
+    ctx.features.contains(wgpu::Features::SUBGROUP) && ctx.info.subgroup_min_size >= n
+}
+
+/// Whether the flash kernels' grid (query tiles in x, (batch, head) pairs in y) and workgroup
+/// memory fit the adapter.
+fn flash_grid_fits(ctx: &crate::gpu::GpuContext, s: &AttentionShape) -> bool {
+    let max = ctx.limits.max_compute_workgroups_per_dimension as usize;
+    s.seq_q.div_ceil(FLASH_WG / 4) <= max
+        && s.batch * s.heads <= max
+        && ctx.limits.max_compute_workgroup_storage_size >= FLASH_TILE_BYTES
+        && ctx.limits.max_compute_invocations_per_workgroup as usize >= FLASH_WG
 }
 
 /// Most queries per lane of the CPU kernel (a workgroup owns 8 times as many).
