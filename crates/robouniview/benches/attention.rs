@@ -1,9 +1,11 @@
-//! Attention timing: `cargo bench --bench attention [-- [--only=cpu|gpu] [--shape=NAME] [--runs=N] [--budget=SECONDS]]`.
+//! Attention timing: `cargo bench --bench attention [-- [--only=VARIANT] [--shape=NAME] [--runs=N] [--budget=SECONDS]]`,
+//! VARIANT one of generic, flash, flashsubgroup, flashsubgroupf16, cpu (case-insensitive).
 //!
 //! The shapes the model runs: the ViT-L self-attention (2 images x 16 heads x 257 tokens x 64,
 //! fused QKV), the MPT decoder's causal ALiBi self-attention (16 heads x 12 tokens x 128, q and
 //! k in buffers of their own, v inside fused QKV) and the gated cross-attention (12 query rows x
-//! 8 heads x 64 over 464 media keys, K and V packed). Each shape and kernel family gets a plan
+//! 8 heads x 64 over 464 media keys, K and V packed) and the perceiver's (64 latents x 8 heads x
+//! 64 over 320 keys, K and V packed). Each shape and every kernel the adapter runs gets a plan
 //! with that one dispatch, warmed up (the first run compiles the pipeline), then timed as
 //! submit + wait. Prints median and best wall time, CPU time per run of all the process's threads
 //! (on a CPU adapter: the kernel's cost, less sensitive than wall time to other processes on the
@@ -109,6 +111,19 @@ fn cases(ctx: &GpuContext) -> Vec<Case> {
         v: kv,
         o: ctx.tensor("o", &[sq, w]).unwrap(),
     });
+    // Perceiver: 64 latents over the 256 gripper tokens and themselves, K | V packed.
+    let (sq, sk, h, d) = (64, 320, 8, 64);
+    let w = h * d;
+    let shape = AttentionShape { seq_q: sq, seq_k: sk, ..out[2].shape.clone() };
+    let kv = ctx.upload("kv", &[sk, 2 * w], &fill(sk * 2 * w, 7, 1.0)).unwrap();
+    out.push(Case {
+        name: format!("1x{h}x{sq}x{d}-k{sk}"),
+        shape,
+        q: ctx.upload("q", &[sq, w], &fill(sq * w, 8, 1.0)).unwrap(),
+        k: kv.clone(),
+        v: kv,
+        o: ctx.tensor("o", &[sq, w]).unwrap(),
+    });
     out
 }
 
@@ -141,11 +156,21 @@ fn main() {
         if filter.is_some_and(|f| !case.name.contains(f)) {
             continue;
         }
-        let mut variants = vec![AttentionVariant::Gpu, AttentionVariant::Cpu];
+        let mut variants = vec![
+            AttentionVariant::Generic,
+            AttentionVariant::Flash,
+            AttentionVariant::FlashSubgroup,
+            AttentionVariant::FlashSubgroupF16,
+            AttentionVariant::Cpu,
+        ];
         variants.retain(|v| only.is_none_or(|o| format!("{v:?}").eq_ignore_ascii_case(o)));
         for variant in variants {
             let mut plan = PlanBuilder::new(&ctx).without_timestamps();
-            attention_with(&mut plan, variant, &case.shape, &case.q, &case.k, &case.v, None, &case.o).unwrap();
+            // A kernel this adapter cannot run (no subgroups, no SHADER_F16) is an error: skip it.
+            if let Err(e) = attention_with(&mut plan, variant, &case.shape, &case.q, &case.k, &case.v, None, &case.o) {
+                println!("{:>16} {variant:?}: skipped ({e})", case.name);
+                continue;
+            }
             let plan = plan.finish().unwrap();
             let t0 = Instant::now();
             plan.run(&ctx).unwrap();
@@ -167,7 +192,7 @@ fn main() {
             let med = times[times.len() / 2];
             let name = format!("{variant:?}").to_lowercase();
             println!(
-                "{:>16} {name:>4}: median {med:8.3} ms  best {:8.3} ms{cpu}  ({} runs, first run {:.2} s)",
+                "{:>16} {name:>16}: median {med:8.3} ms  best {:8.3} ms{cpu}  ({} runs, first run {:.2} s)",
                 case.name,
                 times[0],
                 times.len(),
