@@ -11,13 +11,32 @@ pub struct PromptTokenizer {
     inner: tokenizers::Tokenizer,
     max_tokens: usize,
     cache: Option<(String, Encoded)>,
+    load_warnings: Vec<String>,
 }
 
-/// Token ids of one prompt, and whether truncation cut it.
+/// Token ids of one prompt, and what the caller should know about it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Encoded {
     pub ids: Vec<u32>,
+    /// The prompt's length before truncation to [`MAX_TOKENS`], when it was cut.
     pub truncated_from: Option<usize>,
+    /// The instruction was empty or only whitespace: the prompt is the authors' 3-token
+    /// `<image><|endofchunk|><|endoftext|>`, which their code runs without complaint.
+    pub empty_instruction: bool,
+}
+
+impl Encoded {
+    /// Warnings for the step's `Action::warnings`.
+    pub fn warnings(&self) -> Vec<String> {
+        let mut w = Vec::new();
+        if let Some(n) = self.truncated_from {
+            w.push(format!("the instruction's prompt has {n} tokens; truncated to {MAX_TOKENS} as the authors do"));
+        }
+        if self.empty_instruction {
+            w.push("the instruction is empty; running the prompt `<image><|endofchunk|><|endoftext|>` as the authors' code does".into());
+        }
+        w
+    }
 }
 
 impl PromptTokenizer {
@@ -34,13 +53,37 @@ impl PromptTokenizer {
         Self::check(inner, "tokenizer")
     }
 
-    fn check(inner: tokenizers::Tokenizer, path: &str) -> Result<Self> {
+    fn check(mut inner: tokenizers::Tokenizer, path: &str) -> Result<Self> {
         for t in ["<image>", "<|endofchunk|>", "<|endoftext|>"] {
             if inner.token_to_id(t).is_none() {
                 return Err(Error::Format { path: path.into(), message: format!("tokenizer has no `{t}` token") });
             }
         }
-        Ok(Self { inner, max_tokens: MAX_TOKENS, cache: None })
+        // The prompt is never padded and is truncated only to MAX_TOKENS, here: settings in the
+        // file would change the prompt (pads enter the max-pool) without a word.
+        let mut load_warnings = Vec::new();
+        if let Some(p) = inner.get_padding() {
+            load_warnings.push(format!(
+                "{path}: padding settings ({:?} to {:?}, pad token `{}`) switched off: the prompt is never padded",
+                p.direction, p.strategy, p.pad_token
+            ));
+            inner.with_padding(None);
+        }
+        if let Some(t) = inner.get_truncation() {
+            load_warnings.push(format!(
+                "{path}: truncation settings (max_length {}, {:?}) switched off: prompts are truncated to {MAX_TOKENS} tokens",
+                t.max_length, t.direction
+            ));
+            if inner.with_truncation(None).is_err() {
+                return Err(Error::Format { path: path.into(), message: "its truncation settings cannot be switched off".into() });
+            }
+        }
+        Ok(Self { inner, max_tokens: MAX_TOKENS, cache: None, load_warnings })
+    }
+
+    /// What loading changed in the file's settings (padding or truncation switched off).
+    pub fn load_warnings(&self) -> &[String] {
+        &self.load_warnings
     }
 
     pub fn token_id(&self, token: &str) -> Option<u32> {
@@ -59,9 +102,6 @@ impl PromptTokenizer {
             }
         }
         let trimmed = python_strip(instruction);
-        if trimmed.is_empty() {
-            return Err(Error::BadInput { what: "instruction".into(), message: "is empty".into() });
-        }
         let prompt = format!("<image>{trimmed}<|endofchunk|><|endoftext|>");
         let enc = self
             .inner
@@ -70,7 +110,7 @@ impl PromptTokenizer {
         let mut ids = enc.get_ids().to_vec();
         let truncated_from = (ids.len() > self.max_tokens).then_some(ids.len());
         ids.truncate(self.max_tokens);
-        let out = Encoded { ids, truncated_from };
+        let out = Encoded { ids, truncated_from, empty_instruction: trimmed.is_empty() };
         self.cache = Some((instruction.to_string(), out.clone()));
         Ok(out)
     }

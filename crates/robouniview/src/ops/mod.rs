@@ -4,6 +4,7 @@ pub mod attention;
 pub mod cosformer;
 pub mod deform;
 pub mod elementwise;
+pub mod finite;
 pub mod layernorm;
 pub mod matmul;
 
@@ -66,6 +67,7 @@ pub struct ParamsLayout {
 
 pub use attention::{attention, attention_kv, attention_with, AttentionShape, AttentionVariant};
 pub use elementwise::{add, add_slices, copy, lstm_cell, max_rows, patchify, scale_rows, vit_embed};
+pub use finite::check_finite;
 pub use layernorm::layernorm;
 pub use matmul::{matmul, Linear, MatmulVariant, WeightStorage};
 pub use params::Activation;

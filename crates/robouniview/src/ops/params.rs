@@ -176,4 +176,13 @@ kernel_params! {
         pub grid: u32,
         pub value_rows_per_cam: u32,
     }
+
+    /// `check_finite`: `bit` is or-ed into the flags word when a value of
+    /// `x[offset .. offset + n]` is NaN or infinite; each invocation checks `per_invocation` values.
+    pub struct CheckFiniteParams {
+        pub n: u32,
+        pub bit: u32,
+        pub offset: u32,
+        pub per_invocation: u32,
+    }
 }
