@@ -12,7 +12,7 @@ use robouniview::model::config::ModelConfig;
 use robouniview::model::media::MediaEncoder;
 use robouniview::model::probe::Stepwise;
 use robouniview::model::vit::Vit;
-use robouniview::model::WeightStorage;
+use robouniview::model::{expected_tensors, unused_tensors, WeightStorage};
 use robouniview::ops::{self, Activation, Linear};
 use robouniview::preprocess::RgbImage;
 use robouniview::weights::{SafetensorsFile, Synthetic, WeightSource};
@@ -48,6 +48,8 @@ pub struct BenchReport {
     pub weight_storage: WeightStorage,
     /// Bytes of all GPU buffers (weights and activations) when the timing started.
     pub gpu_bytes: u64,
+    /// What the load of a weight file noticed (unused tensors, tokenizer settings switched off).
+    pub warnings: Vec<String>,
 }
 
 /// Median and 90th percentile (nearest rank).
@@ -91,6 +93,7 @@ fn report_base(ctx: &GpuContext, model: &str) -> BenchReport {
         peak_rss_bytes: 0,
         weight_storage: WeightStorage::F32,
         gpu_bytes: ctx.bytes_allocated(),
+        warnings: Vec::new(),
     }
 }
 
@@ -110,6 +113,10 @@ pub fn bench_matmul(
     warmup: usize,
     storage: WeightStorage,
 ) -> Result<BenchReport> {
+    // Every size checked against the adapter before the host builds any data for it.
+    ctx.check_tensor("bench.x", &[m, k])?;
+    ctx.check_tensor("bench.w", &[k, n])?;
+    ctx.check_tensor("bench.y", &[m, n])?;
     let fill = |len: usize, seed: u32| -> Vec<f32> {
         (0..len).map(|i| ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) >> 8) as f32 / (1u32 << 24) as f32 - 0.5).collect()
     };
@@ -144,7 +151,8 @@ pub fn bench_matmul(
         p90_ms: p90,
         gpu_median_ms: if gpu.is_empty() { None } else { Some(percentiles(&gpu).0) },
     });
-    r.matmul = Some((shape, median, 2.0 * (m * n * k) as f64 / (median * 1e-3) / 1e9));
+    let flops = 2.0 * m as f64 * n as f64 * k as f64;
+    r.matmul = Some((shape, median, flops / (median * 1e-3) / 1e9));
     Ok(r)
 }
 
@@ -196,6 +204,9 @@ pub fn bench_model(
     if profile && !ctx.has_timestamps() {
         return Err(Error::BadInput { what: "--profile".into(), message: format!("adapter {} has no timestamp queries", ctx.info.name) });
     }
+    if stages.is_empty() {
+        return Err(Error::BadInput { what: "--stage".into(), message: format!("names no stage (known: {}, all)", STAGES.join(", ")) });
+    }
     for s in stages {
         if !STAGES.contains(&s.as_str()) {
             return Err(Error::BadInput {
@@ -228,6 +239,16 @@ pub fn bench_model(
     let mut report = report_base(ctx, &name);
     report.weight_storage = storage;
     report.load_ms = t_load.elapsed().as_secs_f64() * 1e3;
+    if let ModelChoice::File(_) = model {
+        // Unused against everything the file describes, not only the stages benchmarked.
+        let specs = match (cfg.full(), cfg.media()) {
+            (Ok(full), _) => expected_tensors(&full)?,
+            (_, Ok(mc)) => expected_tensors(&mc)?,
+            _ => expected_tensors(&vc)?,
+        };
+        let unused = unused_tensors(src, &specs, cfg.decoder.as_ref());
+        report.warnings = unused.into_iter().map(|n| format!("weight file has an unused tensor `{n}`")).collect();
+    }
 
     let cams = (Camera::calvin_static(), Camera::example_gripper());
     let static_img = synthetic_image(cams.0.width, cams.0.height, 0);
@@ -431,6 +452,7 @@ pub fn bench_policy(
     let mut report = report_base(policy.gpu(), &name);
     report.weight_storage = storage;
     report.load_ms = policy.load_ms();
+    report.warnings = policy.load_warnings().to_vec();
     let cams = (Camera::calvin_static(), Camera::example_gripper());
     let static_img = synthetic_image(cams.0.width, cams.0.height, 0);
     let gripper_img = synthetic_image(cams.1.width, cams.1.height, 1);

@@ -4,6 +4,7 @@
 
 pub mod bench;
 pub mod episode;
+pub mod output;
 pub mod report;
 pub mod soak;
 pub mod synthetic;

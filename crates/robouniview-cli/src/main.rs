@@ -8,6 +8,7 @@ use robouniview::ops::WeightStorage;
 use robouniview::policy::PolicyOptions;
 use robouniview::Result;
 use robouniview_cli::bench::{self, ModelChoice};
+use robouniview_cli::{errln, outln};
 
 #[derive(Parser)]
 #[command(name = "robouniview", version, about = "RoboUniView policy runtime on wgpu (WGSL kernels)")]
@@ -155,50 +156,26 @@ enum Cmd {
 
 fn info(device: &DeviceArgs) -> Result<()> {
     let opts = device.options()?;
-    println!("adapters ({:?}):", opts.backend);
+    outln!("adapters ({:?}):", opts.backend);
     for a in list_adapters(opts.backend) {
-        println!("  {}", robouniview::gpu::describe_adapter(&a.get_info()));
+        outln!("  {}", robouniview::gpu::describe_adapter(&a.get_info()));
     }
     let ctx = GpuContext::new(&opts)?;
-    println!("chosen: {}", ctx.describe());
-    println!("kernel family: {:?}", ctx.kind);
-    println!("features: {:?}", ctx.features);
+    outln!("chosen: {}", ctx.describe());
+    outln!("kernel family: {:?}", ctx.kind);
+    outln!("features: {:?}", ctx.features);
     let l = &ctx.limits;
-    println!("limits:");
-    println!("  max_buffer_size                      {}", l.max_buffer_size);
-    println!("  max_storage_buffer_binding_size      {}", l.max_storage_buffer_binding_size);
-    println!("  max_storage_buffers_per_shader_stage {}", l.max_storage_buffers_per_shader_stage);
-    println!("  max_compute_workgroup_storage_size   {}", l.max_compute_workgroup_storage_size);
-    println!("  max_compute_invocations_per_workgroup {}", l.max_compute_invocations_per_workgroup);
-    println!("  max_compute_workgroups_per_dimension {}", l.max_compute_workgroups_per_dimension);
-    println!("  min_uniform_buffer_offset_alignment  {}", l.min_uniform_buffer_offset_alignment);
+    outln!("limits:");
+    outln!("  max_buffer_size                      {}", l.max_buffer_size);
+    outln!("  max_storage_buffer_binding_size      {}", l.max_storage_buffer_binding_size);
+    outln!("  max_storage_buffers_per_shader_stage {}", l.max_storage_buffers_per_shader_stage);
+    outln!("  max_compute_workgroup_storage_size   {}", l.max_compute_workgroup_storage_size);
+    outln!("  max_compute_invocations_per_workgroup {}", l.max_compute_invocations_per_workgroup);
+    outln!("  max_compute_workgroups_per_dimension {}", l.max_compute_workgroups_per_dimension);
+    outln!("  min_uniform_buffer_offset_alignment  {}", l.min_uniform_buffer_offset_alignment);
     let ai = ctx.adapter.get_info();
-    println!("subgroup size: {}..{}", ai.subgroup_min_size, ai.subgroup_max_size);
+    outln!("subgroup size: {}..{}", ai.subgroup_min_size, ai.subgroup_max_size);
     Ok(())
-}
-
-fn verify_one(
-    ctx: &GpuContext,
-    path: &str,
-    weights: Option<&str>,
-    tokenizer: Option<&str>,
-    storage: WeightStorage,
-    device: &DeviceArgs,
-) -> Result<Vec<robouniview_cli::verify::StageReport>> {
-    use robouniview_cli::verify;
-    let f = robouniview::weights::SafetensorsFile::open(path)?;
-    match verify::file_format(&f).as_str() {
-        "weights" => Ok(vec![verify::verify_weights(&f)?]),
-        "episode" => {
-            let w = weights.ok_or_else(|| robouniview::Error::BadInput {
-                what: path.into(),
-                message: "is an episode: pass the policy's weights with --weights".into(),
-            })?;
-            let options = PolicyOptions { gpu: device.options()?, weight_storage: storage, ..Default::default() };
-            robouniview_cli::verify_episode::verify_policy_episode(w, tokenizer, path, &options)
-        }
-        _ => verify::verify_file_with(ctx, path, storage),
-    }
 }
 
 fn verify(
@@ -209,36 +186,39 @@ fn verify(
     storage: WeightStorage,
     device: &DeviceArgs,
 ) -> Result<bool> {
+    use robouniview_cli::verify::{verify_path, VerifyOptions};
     let ctx = GpuContext::new(&device.options()?)?;
-    println!("adapter: {}", ctx.describe());
+    outln!("adapter: {}", ctx.describe());
     let rel_tol = rel_tol.or((storage == WeightStorage::F16).then_some(robouniview_cli::verify::F16_REL_TOL));
     if storage == WeightStorage::F16 {
-        println!("matmul weights stored as f16");
+        outln!("matmul weights stored as f16");
     }
+    let options =
+        VerifyOptions { weights: weights.map(String::from), tokenizer: tokenizer.map(String::from), storage, gpu: device.options()? };
     let mut all_pass = true;
     for f in fixtures {
-        println!("{f}:");
-        match verify_one(&ctx, f, weights, tokenizer, storage, device) {
-            Ok(reports) => {
-                let reports: Vec<_> = reports
-                    .into_iter()
-                    .map(|r| match rel_tol {
+        outln!("{f}:");
+        match verify_path(&ctx, f, &options) {
+            Ok(file) => {
+                for w in &file.warnings {
+                    outln!("  warning: {w}");
+                }
+                for r in file.reports {
+                    let r = match rel_tol {
                         Some(t) => r.with_tolerance(t),
                         None => r,
-                    })
-                    .collect();
-                for r in &reports {
-                    println!("  {}", r.line());
+                    };
+                    outln!("  {}", r.line());
                     all_pass &= r.pass;
                 }
             }
             Err(e) => {
-                println!("  FAIL {e}");
+                outln!("  FAIL {e}");
                 all_pass = false;
             }
         }
     }
-    println!("{}", if all_pass { "all stages within tolerance" } else { "SOME STAGES FAILED" });
+    outln!("{}", if all_pass { "all stages within tolerance" } else { "SOME STAGES FAILED" });
     Ok(all_pass)
 }
 
@@ -269,12 +249,7 @@ fn run_bench(
         };
     if full {
         let report = bench::bench_policy(&gpu, &model_choice, steps, warmup, seed, storage)?;
-        if json {
-            println!("{}", report.to_json());
-        } else {
-            print!("{}", report.to_text());
-        }
-        return Ok(());
+        return print_bench(&report, json);
     }
     let ctx = GpuContext::new(&gpu)?;
     let report = match matmul {
@@ -288,12 +263,20 @@ fn run_bench(
             bench::bench_model(&ctx, &model_choice, &stages, steps, warmup, seed, profile, storage)?
         }
     };
-    if json {
-        println!("{}", report.to_json());
-    } else {
-        print!("{}", report.to_text());
+    print_bench(&report, json)
+}
+
+/// The report on standard output, its warnings (unused tensors of a weight file) on standard error.
+fn print_bench(report: &bench::BenchReport, json: bool) -> Result<()> {
+    for w in &report.warnings {
+        errln!("warning: {w}");
     }
-    Ok(())
+    if json {
+        outln!("{}", report.to_json());
+        Ok(())
+    } else {
+        robouniview_cli::output::text(&report.to_text())
+    }
 }
 
 fn run_episode(weights: &str, tokenizer: Option<&str>, episode: &str, storage: WeightStorage, device: &DeviceArgs) -> Result<()> {
@@ -301,7 +284,10 @@ fn run_episode(weights: &str, tokenizer: Option<&str>, episode: &str, storage: W
     let ep = robouniview_cli::episode::Episode::open(episode)?;
     let mut policy =
         Policy::load(weights, tokenizer, &PolicyOptions { gpu: device.options()?, weight_storage: storage, ..Default::default() })?;
-    eprintln!("adapter: {}; loaded in {:.0} ms; {} steps", policy.adapter_info(), policy.load_ms(), ep.steps);
+    errln!("adapter: {}; loaded in {:.0} ms; {} steps", policy.adapter_info(), policy.load_ms(), ep.steps);
+    for w in policy.load_warnings() {
+        errln!("warning: {w}");
+    }
     for s in 0..ep.steps {
         let st = ep.step(s)?;
         if st.reset {
@@ -316,11 +302,7 @@ fn run_episode(weights: &str, tokenizer: Option<&str>, episode: &str, storage: W
             "latency_ms": a.latency_ms,
             "warnings": a.warnings,
         });
-        // A closed pipe (`| head`) ends the replay quietly instead of panicking.
-        use std::io::Write;
-        if writeln!(std::io::stdout(), "{line}").is_err() {
-            break;
-        }
+        outln!("{line}");
     }
     Ok(())
 }
@@ -332,16 +314,17 @@ fn soak(steps: usize, every: usize, weights: Option<&str>, device: &DeviceArgs) 
         Some(w) => robouniview::policy::Policy::load(w, None, &PolicyOptions { gpu, ..Default::default() })?,
         None => soak::tiny_policy(&gpu)?,
     };
-    println!("adapter: {}; {steps} steps, a reset every 50", policy.adapter_info());
+    outln!("adapter: {}; {steps} steps, a reset every 50", policy.adapter_info());
     let t = std::time::Instant::now();
     let samples = soak::soak(&mut policy, steps, every, 50, |s| {
-        println!("step {:>7}  rss {:>8.1} MB  gpu buffers {}", s.step, s.rss_bytes as f64 / 1e6, s.gpu_buffers);
+        outln!("step {:>7}  rss {:>8.1} MB  gpu buffers {}", s.step, s.rss_bytes as f64 / 1e6, s.gpu_buffers);
+        Ok(())
     })?;
     let (Some(first), Some(last)) = (samples.first(), samples.last()) else { return Ok(true) };
     let growth = last.rss_bytes as f64 - first.rss_bytes as f64;
     // Allocator noise of a few MB is not growth; a leak of even 1 KB per step over 10,000 steps is.
     let ok = last.gpu_buffers == first.gpu_buffers && growth < 8e6;
-    println!(
+    outln!(
         "{:.1} ms per step; rss {:+.1} MB from step {} to {}, gpu buffers {} -> {}: {}",
         t.elapsed().as_secs_f64() * 1e3 / steps.max(1) as f64,
         growth / 1e6,
@@ -401,9 +384,6 @@ fn main() -> ExitCode {
     match result {
         Ok(true) => ExitCode::SUCCESS,
         Ok(false) => ExitCode::from(1),
-        Err(e) => {
-            eprintln!("error: {e}");
-            ExitCode::from(2)
-        }
+        Err(e) => robouniview_cli::output::exit_for(&e),
     }
 }

@@ -33,13 +33,13 @@ pub struct SoakSample {
 }
 
 /// Run `steps` steps (a reset every `subtask` steps, instructions alternating), sampling every
-/// `every` steps. `on_sample` sees each sample as it is taken.
+/// `every` steps. `on_sample` sees each sample as it is taken (its error ends the run).
 pub fn soak(
     policy: &mut Policy,
     steps: usize,
     every: usize,
     subtask: usize,
-    mut on_sample: impl FnMut(&SoakSample),
+    mut on_sample: impl FnMut(&SoakSample) -> Result<()>,
 ) -> Result<Vec<SoakSample>> {
     let cams = (Camera::calvin_static(), Camera::example_gripper());
     let s_img = synthetic_image(200, 200, 0);
@@ -64,7 +64,7 @@ pub fn soak(
         policy.step(&obs)?;
         if (step + 1) % every.max(1) == 0 || step + 1 == steps {
             let s = SoakSample { step: step + 1, rss_bytes: rss_bytes().unwrap_or(0), gpu_buffers: policy.gpu().buffers_created() };
-            on_sample(&s);
+            on_sample(&s)?;
             samples.push(s);
         }
     }

@@ -1,15 +1,20 @@
 //! `verify` for the language half and whole episodes (docs/model.md §6–§7): per step the token ids
-//! (exact), the decoder hidden state, pooled feature, LSTM input and output, the action
-//! (relative error <= 1e-4) and the gripper decision (identical at every step).
+//! and, in an episode, which reference points are valid (exact), the media, the decoder hidden
+//! state, pooled feature, LSTM input and output, the action (relative error <= 1e-4) and the
+//! gripper decision (identical at every step). An expected tensor of the wrong shape fails its
+//! stage and the rest still runs.
 
 use crate::episode::{instruction, reset_flag, steps, tokenizer_of, u32s, Episode};
-use crate::report::{expect_f32, StageReport};
-use robouniview::error::Result;
+use crate::report::{expect_f32, expect_u8, Sink, StageReport};
+use crate::verify::FileReport;
+use robouniview::error::{Error, Result};
 use robouniview::gpu::GpuContext;
 use robouniview::model::config::{LanguageConfig, ModelConfig};
 use robouniview::model::decoder::HiddenLayers;
 use robouniview::model::language::PolicyCore;
 use robouniview::model::probe::Probe;
+use robouniview::model::reference_points::INVALID;
+use robouniview::model::uvformer::CAMERAS;
 use robouniview::model::WeightStorage;
 use robouniview::policy::{Policy, PolicyOptions};
 use robouniview::weights::SafetensorsFile;
@@ -37,9 +42,18 @@ impl Worst {
                 if let (Some(a), Some(b)) = (w.mismatches, r.mismatches) {
                     w.mismatches = Some(a + b);
                 }
+                if w.note.is_none() {
+                    w.note = r.note;
+                }
             }
             None => self.0.push(r),
         }
+    }
+}
+
+impl Sink for Worst {
+    fn add(&mut self, r: StageReport) {
+        Worst::add(self, r);
     }
 }
 
@@ -51,13 +65,10 @@ pub fn check_step(f: &SafetensorsFile, lc: &LanguageConfig, s: usize, step: &Ste
     let t = ids.len();
     let e = |k: &str| format!("expected.step.{s}.{k}");
     if f.contains(&e("token_ids")) {
-        let want = u32s(f, &e("token_ids"))?;
-        let got: Vec<u8> = ids.iter().flat_map(|v| v.to_le_bytes()).collect();
-        let w: Vec<u8> = want.iter().flat_map(|v| v.to_le_bytes()).collect();
-        let mut r = StageReport::bytes("token_ids", &got, &w);
-        r.mismatches = Some(if want == ids { 0 } else { 1 });
-        r.pass = want == ids;
-        worst.add(r);
+        match u32s(f, &e("token_ids")) {
+            Ok(want) => worst.add(StageReport::exact("token_ids", usize::from(want != ids), 0.0)),
+            Err(err) => worst.add(StageReport::failed("token_ids", err.to_string())),
+        }
     }
     for (key, probe, shape) in [
         ("hidden", Probe::Hidden, vec![t, d]),
@@ -65,24 +76,17 @@ pub fn check_step(f: &SafetensorsFile, lc: &LanguageConfig, s: usize, step: &Ste
         ("feature", Probe::Feature, vec![d]),
         ("lstm_out", Probe::LstmOut, vec![h]),
     ] {
-        if let Some(want) = expect_f32(f, &e(key), &shape)? {
+        if let Some(want) = expect_f32(f, &e(key), &shape, key, worst) {
             worst.add(StageReport::float(key, &(step.probe)(probe)?, &want));
         }
     }
-    if let Some(want) = expect_f32(f, &e("action"), &[7])? {
+    if let Some(want) = expect_f32(f, &e("action"), &[7], "action.arm", worst) {
         let got = step.action;
         worst.add(StageReport::float("action.arm", &got[..6], &want[..6]));
         let same = got[6] == want[6];
-        worst.add(StageReport {
-            stage: "action.gripper".into(),
-            max_abs: (got[6] - want[6]).abs() as f64,
-            rel: 0.0,
-            mismatches: Some(!same as usize),
-            tol: 0.0,
-            pass: same,
-        });
+        worst.add(StageReport::exact("action.gripper", usize::from(!same), (got[6] - want[6]).abs() as f64));
     }
-    if let Some(want) = expect_f32(f, &e("gripper_prob"), &[1])? {
+    if let Some(want) = expect_f32(f, &e("gripper_prob"), &[1], "gripper_prob", worst) {
         worst.add(StageReport::float("gripper_prob", &[step.gripper_prob], &want));
     }
     Ok(())
@@ -91,9 +95,15 @@ pub fn check_step(f: &SafetensorsFile, lc: &LanguageConfig, s: usize, step: &Ste
 /// The decoder fixture: media are inputs (`input.step.{s}.media`, carried over when absent).
 pub fn verify_decoder(ctx: &GpuContext, f: &SafetensorsFile, storage: WeightStorage) -> Result<Vec<StageReport>> {
     let mut lc = ModelConfig::from_file(f)?.language()?;
-    let media_rows = {
-        let (shape, _) = f.f32_any("input.step.0.media")?;
-        shape[0]
+    let media_rows = match f.f32_any("input.step.0.media")?.0.as_slice() {
+        [rows, width] if *width == lc.media_width => *rows,
+        other => {
+            return Err(Error::TensorShape {
+                name: "input.step.0.media".into(),
+                expected: vec![464, lc.media_width],
+                found: other.to_vec(),
+            })
+        }
     };
     let mut worst = Worst::default();
     let n = steps(f)?;
@@ -126,7 +136,8 @@ pub fn verify_decoder(ctx: &GpuContext, f: &SafetensorsFile, storage: WeightStor
         let mut core = PolicyCore::load(ctx, f, storage, &lc, &media)?;
         let d = lc.decoder.d_model;
         replay(&mut core, &mut |s, step| {
-            if let Some(want) = expect_f32(f, &format!("expected.step.{s}.hidden_final_norm"), &[step.ids.len(), d])? {
+            let key = format!("expected.step.{s}.hidden_final_norm");
+            if let Some(want) = expect_f32(f, &key, &[step.ids.len(), d], "hidden_final_norm", &mut worst) {
                 worst.add(StageReport::float("hidden_final_norm", &(step.probe)(Probe::Hidden)?, &want));
             }
             Ok(())
@@ -142,6 +153,11 @@ pub fn verify_decoder(ctx: &GpuContext, f: &SafetensorsFile, storage: WeightStor
 /// A recorded episode with expected actions, replayed through the whole policy loaded from
 /// `weights` (tokenizer from the weight file's metadata unless given).
 pub fn verify_policy_episode(weights: &str, tokenizer: Option<&str>, episode: &str, options: &PolicyOptions) -> Result<Vec<StageReport>> {
+    Ok(verify_policy_episode_report(weights, tokenizer, episode, options)?.reports)
+}
+
+/// [`verify_policy_episode`] with the load's warnings (unused tensors, tokenizer settings).
+pub fn verify_policy_episode_report(weights: &str, tokenizer: Option<&str>, episode: &str, options: &PolicyOptions) -> Result<FileReport> {
     let ep = Episode::open(episode)?;
     let mut policy = Policy::load(weights, tokenizer, options)?;
     let full = policy.config().full()?;
@@ -154,7 +170,15 @@ pub fn verify_policy_episode(weights: &str, tokenizer: Option<&str>, episode: &s
         let action = policy.step(&st.observation()?)?;
         let ids = policy.tokenize(&st.instruction)?;
         let rows = full.media.media_rows();
-        if let Some(want) = expect_f32(&ep.file, &format!("expected.step.{s}.media"), &[rows, full.media.vision.width])? {
+        let (q, levels) = (full.media.uvformer.queries(), full.media.uvformer.z_anchors * CAMERAS);
+        if let Some(want) = expect_u8(&ep.file, &format!("expected.step.{s}.valid"), Some(&[q, levels]), "valid", &mut worst) {
+            // The reference points the UVFormer sampled at: -99 marks an invalid (query, level).
+            let points = policy.probe(Probe::RefPoints)?;
+            let got: Vec<u8> = points.chunks_exact(2).map(|p| u8::from(p[0] != INVALID as f32)).collect();
+            worst.add(StageReport::bytes("valid", &got, &want));
+        }
+        let key = format!("expected.step.{s}.media");
+        if let Some(want) = expect_f32(&ep.file, &key, &[rows, full.media.vision.width], "media", &mut worst) {
             worst.add(StageReport::float("media", &policy.probe(Probe::Media)?, &want));
         }
         let probe = |p: Probe| policy.probe(p);
@@ -166,5 +190,5 @@ pub fn verify_policy_episode(weights: &str, tokenizer: Option<&str>, episode: &s
     for r in &mut out {
         r.stage = format!("{} ({n} steps)", r.stage);
     }
-    Ok(out)
+    Ok(FileReport { reports: out, warnings: policy.load_warnings().to_vec() })
 }

@@ -1,7 +1,7 @@
 //! `verify` for the images and the ViT (docs/model.md §1–§2): the runtime's preprocessing of the
 //! fixture's camera images, then every ViT stage, part by part.
 
-use crate::report::{check_probe, expect_f32, StageReport};
+use crate::report::{check_probe, expect_f32, expect_u8, StageReport};
 use robouniview::error::Result;
 use robouniview::gpu::GpuContext;
 use robouniview::model::config::VisionConfig;
@@ -21,12 +21,11 @@ pub fn verify_preprocess(f: &SafetensorsFile, vc: &VisionConfig, reports: &mut V
     let s = vc.image_size;
     let mut pre = vc.preprocessor(2);
     let normalized = pre.prepare(&[("static camera", &cams[0]), ("gripper camera", &cams[1])])?.to_vec();
-    if f.contains("expected.resized") {
-        let (_, want) = f.u8_any("expected.resized")?;
+    if let Some(want) = expect_u8(f, "expected.resized", Some(&[2, s, s, 3]), "resized", reports) {
         let resized = [pre.resized(0), pre.resized(1)].concat();
-        reports.push(StageReport::bytes("resized", &resized, want));
+        reports.push(StageReport::bytes("resized", &resized, &want));
     }
-    if let Some(want) = expect_f32(f, "expected.normalized", &[2, 3, s, s])? {
+    if let Some(want) = expect_f32(f, "expected.normalized", &[2, 3, s, s], "normalized", reports) {
         reports.push(StageReport::float("normalized", &normalized, &want));
     }
     Ok(normalized)

@@ -34,7 +34,16 @@ fn tokenizer_prompt_is_not_padded_and_truncates_at_32() {
     let long = tok.encode(&"push the pink block to the left and then ".repeat(6)).unwrap();
     assert_eq!(long.ids.len(), 32);
     assert!(long.truncated_from.unwrap() > 32);
-    let err = tok.encode(" \t\n").unwrap_err().to_string();
-    assert!(err.contains("instruction") && err.contains("empty"), "{err}");
+    // Whitespace only: the authors' code runs `<image><|endofchunk|><|endoftext|>`, and says so.
+    let empty = tok.encode(" \t\n").unwrap();
+    let special: Vec<u32> = ["<image>", "<|endofchunk|>", "<|endoftext|>"].iter().map(|t| tok.token_id(t).unwrap()).collect();
+    assert_eq!(empty.ids, special);
+    assert!(empty.empty_instruction && empty.truncated_from.is_none());
+    let warnings = empty.warnings();
+    assert!(
+        warnings.len() == 1 && warnings[0].contains("instruction is empty") && warnings[0].contains("<image><|endofchunk|><|endoftext|>"),
+        "{warnings:?}"
+    );
+    assert!(short.warnings().is_empty() && long.warnings().iter().any(|w| w.contains("truncated to 32")));
     assert_eq!(robouniview::tokenizer::python_strip("\u{1c} a b \u{1f}"), "a b");
 }

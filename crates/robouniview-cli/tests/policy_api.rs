@@ -1,5 +1,6 @@
 //! The robot-facing API on the tiny configuration with synthetic weights: bad input is an error
-//! naming the input (never a panic), warnings are readable, a steady loop allocates no GPU
+//! naming the input (never a panic), warnings are readable (truncation, an empty instruction, a
+//! blind camera), a steady loop allocates no GPU
 //! buffer, and the same inputs give bit-identical actions.
 mod common;
 
@@ -66,9 +67,6 @@ fn bad_inputs_are_named_errors() {
     let e = err(o, &mut p);
     assert!(e.contains("robot state") && e.contains("NaN"), "{e}");
 
-    let e = err(observe(&i, "   "), &mut p);
-    assert!(e.contains("instruction") && e.contains("empty"), "{e}");
-
     let mut o = observe(&i, "open the drawer");
     o.rgb_gripper = RgbImage::new("gripper", 200, 200, &i.s).unwrap();
     let e = err(o, &mut p);
@@ -95,6 +93,12 @@ fn warnings_for_truncation_and_blind_cameras() {
     let long = "push the pink block to the left and then ".repeat(6);
     let a = p.step(&observe(&i, &long)).unwrap();
     assert!(a.warnings.iter().any(|w| w.contains("truncated to 32")), "{:?}", a.warnings);
+
+    // A whitespace-only instruction runs the authors' 3-token prompt, with a warning.
+    let a = p.step(&observe(&i, " \t\n ")).unwrap();
+    let said = a.warnings.iter().any(|w| w.contains("instruction is empty") && w.contains("`<image><|endofchunk|><|endoftext|>`"));
+    assert!(said, "{:?}", a.warnings);
+    assert_eq!(p.tokenize("   ").unwrap().len(), 3);
 
     // A gripper camera far away from the workspace sees none of the grid.
     let far = Camera::look_at([30.0, 30.0, 0.5], [31.0, 30.0, 0.5], [0.0, 0.0, 1.0], 75.0, 84, 84);

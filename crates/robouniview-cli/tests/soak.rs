@@ -6,7 +6,7 @@ use robouniview_cli::soak::{soak, tiny_policy};
 #[test]
 fn no_growth_over_many_steps() {
     let mut p = tiny_policy(&GpuOptions::default()).unwrap();
-    let samples = soak(&mut p, 120, 30, 50, |_| {}).unwrap();
+    let samples = soak(&mut p, 120, 30, 50, |_| Ok(())).unwrap();
     let (first, last) = (samples.first().unwrap(), samples.last().unwrap());
     assert_eq!(first.gpu_buffers, last.gpu_buffers, "GPU buffers grew");
     // 8 MB covers allocator noise; a per-step leak large enough to matter shows up over a

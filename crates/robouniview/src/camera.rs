@@ -86,11 +86,20 @@ impl Camera {
         if self.width == 0 || self.height == 0 {
             return bad(format!("image size {}x{} is empty", self.width, self.height));
         }
+        let max = crate::model::config::CAMERA_SIZE.max;
+        if self.width > max || self.height > max {
+            return bad(format!("image size {}x{} exceeds {max} pixels per side", self.width, self.height));
+        }
         let k = &self.intrinsic;
         let det = k[0][0] * (k[1][1] * k[2][2] - k[1][2] * k[2][1]) - k[0][1] * (k[1][0] * k[2][2] - k[1][2] * k[2][0])
             + k[0][2] * (k[1][0] * k[2][1] - k[1][1] * k[2][0]);
         if det.abs() < 1e-12 || k[0][0] == 0.0 || k[1][1] == 0.0 {
             return bad(format!("intrinsic matrix is singular (det {det:e}, fx {}, fy {})", k[0][0], k[1][1]));
+        }
+        // OpenCV's pinhole model: a negative focal length mirrors the image, which no calibration
+        // of a real camera gives (and the validity test would then accept points behind it).
+        if !(k[0][0] > 0.0 && k[1][1] > 0.0) {
+            return bad(format!("focal lengths fx = {}, fy = {} must be positive", k[0][0], k[1][1]));
         }
         let e = &self.extrinsic;
         if e[3] != [0.0, 0.0, 0.0, 1.0] {

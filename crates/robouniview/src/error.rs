@@ -13,6 +13,9 @@ pub enum Error {
     DeviceLost(String),
     /// A GPU allocation failed.
     OutOfMemory(String),
+    /// A buffer or host allocation larger than the adapter or the address space allows, refused
+    /// before anything is allocated: `what` names the tensor.
+    TooLarge { what: String, message: String },
     /// A wgpu validation or driver error: a bug in the engine, reported instead of panicking.
     Gpu(String),
     /// An op was called with shapes or arguments it cannot take (a bug in the caller's stage,
@@ -30,6 +33,10 @@ pub enum Error {
     TensorDtype { name: String, expected: String, found: String },
     /// A tensor contains NaN or Inf.
     NonFinite { name: String },
+    /// A step's internals went NaN or infinite: `stage` is the first stage that did (in pipeline
+    /// order), `later` the stages after it that did too. No action is returned and the history
+    /// did not advance.
+    NonFiniteStep { stage: String, later: Vec<String> },
     /// Several problems found at once (a weight file is validated as a whole).
     Many(Vec<Error>),
     /// The configuration is invalid or contradicts the tensors.
@@ -63,6 +70,7 @@ impl fmt::Display for Error {
             Error::Device(m) => write!(f, "device request failed: {m}"),
             Error::DeviceLost(m) => write!(f, "GPU device lost: {m} (drop the runtime and load it again)"),
             Error::OutOfMemory(m) => write!(f, "out of GPU memory: {m}"),
+            Error::TooLarge { what, message } => write!(f, "{what} is too large: {message}"),
             Error::Gpu(m) => write!(f, "GPU error: {m}"),
             Error::Shape { op, message } => write!(f, "{op}: {message}"),
             Error::Io { path, source } => write!(f, "{path}: {source}"),
@@ -75,6 +83,13 @@ impl fmt::Display for Error {
                 write!(f, "tensor `{name}` has dtype {found}, expected {expected}")
             }
             Error::NonFinite { name } => write!(f, "tensor `{name}` contains NaN or Inf"),
+            Error::NonFiniteStep { stage, later } => {
+                write!(f, "the step's {stage} holds NaN or Inf")?;
+                if !later.is_empty() {
+                    write!(f, " (and so do: {})", later.join(", "))?;
+                }
+                write!(f, "; no action is returned and the history did not advance (check the weights and this step's inputs)")
+            }
             Error::Many(errors) => {
                 write!(f, "{} problems:", errors.len())?;
                 for e in errors {

@@ -5,25 +5,28 @@
 //! (one per prompt length 1..=32 for the decoder, one per history length for the LSTM head), so
 //! a step allocates no GPU buffer. A step uploads the images, reference points, prompt
 //! embeddings and robot state, records the media, decoder and head plans into one command
-//! encoder, submits once and reads back 7 floats.
+//! encoder, submits once and reads back 7 floats and the non-finite guard's flags word (the
+//! media, the decoder's hidden state, the LSTM input, its gates and the heads' hidden layers are
+//! scanned for NaN and Inf inside the plans, so a broken model is an error, not a finite action).
 
 use std::time::Instant;
 
 use crate::camera::Camera;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuOptions, Plan, PlanBuilder};
-use crate::model::config::{FullConfig, ModelConfig};
-use crate::model::decoder::{HiddenLayers, MAX_TOKENS};
-use crate::model::language::PolicyCore;
+use crate::model::config::{CamerasConfig, FullConfig, ModelConfig};
+use crate::model::decoder::HiddenLayers;
+use crate::model::language::{PolicyCore, MEDIA_FLAG};
 use crate::model::loader::{self, Loader};
 use crate::model::media::MediaEncoder;
 use crate::model::policy_head::ARM_DIMS;
 pub use crate::model::policy_head::ROBOT_OBS_LEN;
 use crate::model::probe::{Probe, Stepwise};
 use crate::model::WeightStorage;
+use crate::ops;
 use crate::preprocess::{CameraPreprocessor, RgbImage};
 use crate::tokenizer::PromptTokenizer;
-use crate::weights::{SafetensorsFile, WeightSource};
+use crate::weights::{SafetensorsFile, TensorSpec, WeightSource};
 
 /// Relative tolerance of float outputs with f16 weights (a weight file in f16, or any weights
 /// stored as f16 on the GPU): half precision keeps 11 significant bits (rounding 2^-11 = 4.9e-4
@@ -95,6 +98,8 @@ pub struct Policy {
     ctx: GpuContext,
     /// The file's configuration (with [`PolicyOptions::hidden_layers`] applied).
     cfg: ModelConfig,
+    /// The image sizes the calibrations must be for (`cameras`, the validity test's W x H).
+    cameras: CamerasConfig,
     media: MediaEncoder,
     core: PolicyCore,
     media_plan: Plan,
@@ -105,25 +110,51 @@ pub struct Policy {
     timings: StepTimings,
 }
 
-impl Policy {
-    /// Load weights (a `.safetensors` file with its configuration in the metadata) and a
-    /// `tokenizer.json`; `tokenizer = None` takes the one embedded in the weight file's metadata.
-    pub fn load(weights: &str, tokenizer: Option<&str>, options: &PolicyOptions) -> Result<Self> {
-        let file = SafetensorsFile::open(weights)?;
-        let cfg = ModelConfig::from_file(&file)?;
-        let tokenizer = match tokenizer {
-            Some(p) => PromptTokenizer::from_file(p)?,
-            None => match file.metadata().get("robouniview.tokenizer") {
-                Some(json) => PromptTokenizer::from_json(json)?,
-                None => return Err(Error::BadInput { what: "tokenizer".into(), message: format!("none given and {weights} embeds none") }),
-            },
-        };
-        Self::from_source(&file, cfg, tokenizer, options)
-    }
+/// What [`check_weights`] found in a weight file that passed: how many tensors the policy reads,
+/// and the warnings [`Policy::load`] would give (unused tensors, tokenizer settings switched off).
+#[derive(Debug, Clone, PartialEq)]
+pub struct WeightCheck {
+    pub tensors: usize,
+    pub warnings: Vec<String>,
+}
 
-    /// Build from any weight source (a file, or synthetic weights for benchmarks).
-    pub fn from_source(src: &dyn WeightSource, mut cfg: ModelConfig, tokenizer: PromptTokenizer, options: &PolicyOptions) -> Result<Self> {
-        let start = Instant::now();
+/// Everything [`Policy::load`] checks before it opens a device, without one: the file opens,
+/// its configuration parses and is within bounds, every tensor the policy reads is present, of
+/// the right shape and dtype and finite, and the tokenizer (`tokenizer`, or the one the file
+/// embeds) fits the vocabulary. A file this accepts loads unless the adapter cannot hold it.
+pub fn check_weights(weights: &str, tokenizer: Option<&str>) -> Result<WeightCheck> {
+    check_weights_file(&SafetensorsFile::open(weights)?, tokenizer)
+}
+
+/// [`check_weights`] of an open file.
+pub fn check_weights_file(file: &SafetensorsFile, tokenizer: Option<&str>) -> Result<WeightCheck> {
+    let cfg = ModelConfig::from_file(file)?;
+    let tokenizer = tokenizer_for(file, tokenizer)?;
+    let checked = Checked::new(file, cfg, &tokenizer, &PolicyOptions::default())?;
+    Ok(WeightCheck { tensors: checked.specs.len(), warnings: checked.warnings })
+}
+
+/// The tokenizer at `path`, or the one `file` embeds in its metadata.
+fn tokenizer_for(file: &SafetensorsFile, path: Option<&str>) -> Result<PromptTokenizer> {
+    match path {
+        Some(p) => PromptTokenizer::from_file(p),
+        None => match file.metadata().get("robouniview.tokenizer") {
+            Some(json) => PromptTokenizer::from_json(json),
+            None => Err(Error::BadInput { what: "tokenizer".into(), message: format!("none given and {} embeds none", file.path()) }),
+        },
+    }
+}
+
+/// A configuration and weight source that passed every check a load makes before the device.
+struct Checked {
+    cfg: ModelConfig,
+    full: FullConfig,
+    specs: Vec<TensorSpec>,
+    warnings: Vec<String>,
+}
+
+impl Checked {
+    fn new(src: &dyn WeightSource, mut cfg: ModelConfig, tokenizer: &PromptTokenizer, options: &PolicyOptions) -> Result<Self> {
         if let (Some(h), Some(d)) = (options.hidden_layers, cfg.decoder.as_mut()) {
             d.hidden_layers = h;
         }
@@ -154,18 +185,39 @@ impl Policy {
             }));
             return Err(Error::Many(errors));
         }
-        let load_warnings = unused.into_iter().map(|n| format!("weight file has an unused tensor `{n}`")).collect();
+        let mut warnings: Vec<String> = tokenizer.load_warnings().to_vec();
+        warnings.extend(unused.into_iter().map(|n| format!("weight file has an unused tensor `{n}`")));
+        Ok(Self { cfg, full, specs, warnings })
+    }
+}
+
+impl Policy {
+    /// Load weights (a `.safetensors` file with its configuration in the metadata) and a
+    /// `tokenizer.json`; `tokenizer = None` takes the one embedded in the weight file's metadata.
+    pub fn load(weights: &str, tokenizer: Option<&str>, options: &PolicyOptions) -> Result<Self> {
+        let file = SafetensorsFile::open(weights)?;
+        let cfg = ModelConfig::from_file(&file)?;
+        let tokenizer = tokenizer_for(&file, tokenizer)?;
+        Self::from_source(&file, cfg, tokenizer, options)
+    }
+
+    /// Build from any weight source (a file, or synthetic weights for benchmarks).
+    pub fn from_source(src: &dyn WeightSource, cfg: ModelConfig, tokenizer: PromptTokenizer, options: &PolicyOptions) -> Result<Self> {
+        let start = Instant::now();
+        let Checked { cfg, full, specs, warnings: load_warnings } = Checked::new(src, cfg, &tokenizer, options)?;
         let ctx = GpuContext::new(&options.gpu)?;
         let w = Loader::new(&ctx, src, options.weight_storage, &specs).with_progress().load(&full)?;
         let media = MediaEncoder::new(&ctx, w.media, &full.media)?;
         let core = PolicyCore::new(&ctx, w.language, &full.language, media.media(), options.timestamps)?;
         let mut plan = if options.timestamps { PlanBuilder::new(&ctx) } else { PlanBuilder::new(&ctx).without_timestamps() };
         media.record(&mut plan)?;
+        ops::check_finite(&mut plan, media.media(), 0, media.media().numel(), MEDIA_FLAG, core.flags())?;
         let media_plan = plan.finish()?;
         let pre = cfg.vision.preprocessor(2);
         ctx.wait(None)?;
         let load_ms = start.elapsed().as_secs_f64() * 1e3;
-        Ok(Self { ctx, cfg, media, core, media_plan, tokenizer, pre, load_ms, load_warnings, timings: StepTimings::default() })
+        let cameras = cfg.cameras.clone().unwrap_or_default();
+        Ok(Self { ctx, cfg, cameras, media, core, media_plan, tokenizer, pre, load_ms, load_warnings, timings: StepTimings::default() })
     }
 
     /// The configuration the policy runs (the file's, with the options applied).
@@ -188,7 +240,7 @@ impl Policy {
         self.load_ms
     }
 
-    /// What the load noticed but did not fail on (unused tensors).
+    /// What the load noticed but did not fail on (unused tensors, tokenizer settings switched off).
     pub fn load_warnings(&self) -> &[String] {
         &self.load_warnings
     }
@@ -236,19 +288,31 @@ impl Policy {
         Ok(v)
     }
 
+    /// One control step. Every input is checked before anything is written (calibrations, image
+    /// sizes against the calibrations and the model's `cameras`, robot state, instruction), and a
+    /// step whose internals go NaN or infinite is an [`Error::NonFiniteStep`] naming the first
+    /// such stage. A step that fails leaves the history as it was.
     pub fn step(&mut self, obs: &Observation) -> Result<Action> {
         let start = Instant::now();
-        let mut warnings = Vec::new();
         let cams = [(obs.calib_static, &obs.rgb_static, "static"), (obs.calib_gripper, &obs.rgb_gripper, "gripper")];
         for (cam, img, name) in cams {
             cam.validate(name)?;
             cam.check_image(name, img.width, img.height)?;
+            let want = self.cameras.size(name);
+            if (cam.width, cam.height) != (want.width, want.height) {
+                return Err(Error::BadInput {
+                    what: format!("{name} camera"),
+                    message: format!(
+                        "the image and its calibration are {}x{}, but the model's camera `cameras.{name}` is {}x{}: the reference points' \
+                         validity test uses the model's size, as the authors do (docs/weights.md)",
+                        cam.width, cam.height, want.width, want.height
+                    ),
+                });
+            }
         }
         let t0 = Instant::now();
         let enc = self.tokenizer.encode(obs.instruction)?;
-        if let Some(n) = enc.truncated_from {
-            warnings.push(format!("the instruction's prompt has {n} tokens; truncated to {MAX_TOKENS} as the authors do"));
-        }
+        let mut warnings = enc.warnings();
         let plans = self.core.prepare(&self.ctx, &enc.ids, obs.robot_obs)?;
         let t1 = Instant::now();
         let normalized = self.pre.prepare(&[("static camera image", &obs.rgb_static), ("gripper camera image", &obs.rgb_gripper)])?;
@@ -257,6 +321,7 @@ impl Policy {
         warnings.extend(self.media.set_cameras(&self.ctx, [obs.calib_static, obs.calib_gripper])?);
         let t3 = Instant::now();
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
+        self.core.clear_flags(&mut encoder);
         self.media_plan.encode(&mut encoder);
         self.core.encode(&mut encoder, plans);
         self.ctx.queue.submit([encoder.finish()]);

@@ -78,6 +78,18 @@ fn bad_calibrations_are_named_errors() {
     let e = singular.validate("static").unwrap_err().to_string();
     assert!(e.contains("static camera") && e.contains("singular"), "{e}");
 
+    for (r, c) in [(0, 0), (1, 1)] {
+        let mut mirrored = good.clone();
+        mirrored.intrinsic[r][c] = -mirrored.intrinsic[r][c];
+        let e = mirrored.validate("static").unwrap_err().to_string();
+        assert!(e.contains("static camera") && e.contains("focal lengths") && e.contains("positive"), "{e}");
+    }
+
+    let mut huge = good.clone();
+    huge.width = 1 << 40;
+    let e = huge.validate("gripper").unwrap_err().to_string();
+    assert!(e.contains("gripper camera") && e.contains("exceeds 8192"), "{e}");
+
     let mut skew = good.clone();
     skew.extrinsic[0][1] = 0.01;
     let e = skew.validate("gripper").unwrap_err().to_string();

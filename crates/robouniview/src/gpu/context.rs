@@ -264,13 +264,7 @@ impl GpuContext {
 
     /// Every buffer goes through here: counted, size-checked, allocation errors captured.
     pub fn create_buffer(&self, label: &str, size: u64, usage: wgpu::BufferUsages) -> Result<wgpu::Buffer> {
-        let size = size.max(4).next_multiple_of(4);
-        if size > self.limits.max_buffer_size {
-            return Err(Error::OutOfMemory(format!(
-                "buffer `{label}` needs {size} bytes, the adapter allows {} per buffer",
-                self.limits.max_buffer_size
-            )));
-        }
+        let size = self.check_buffer_size(label, size, usage)?;
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let buffer = self.device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage, mapped_at_creation: false });
         if let Some(e) = pollster::block_on(scope.pop()) {
@@ -279,6 +273,25 @@ impl GpuContext {
         self.buffers_created.fetch_add(1, Ordering::Relaxed);
         self.bytes_allocated.fetch_add(size, Ordering::Relaxed);
         Ok(buffer)
+    }
+
+    /// The size a buffer of `size` bytes gets (at least 4, a multiple of 4), or an error naming
+    /// it when it passes the adapter's limits: `max_buffer_size`, and for storage buffers (every
+    /// one is bound whole) `max_storage_buffer_binding_size` and the 2^32 - 1 elements a kernel's u32
+    /// index reaches (so every element count and offset of a storage buffer fits a u32). Checked before the buffer exists, so the request never reaches the driver.
+    pub fn check_buffer_size(&self, label: &str, size: u64, usage: wgpu::BufferUsages) -> Result<u64> {
+        let too_large = |message: String| Error::TooLarge { what: format!("buffer `{label}`"), message };
+        let size = size.max(4).checked_next_multiple_of(4).ok_or_else(|| too_large(format!("{size} bytes overflow")))?;
+        if size > self.limits.max_buffer_size {
+            return Err(too_large(format!("it needs {size} bytes, the adapter allows {} per buffer", self.limits.max_buffer_size)));
+        }
+        if usage.contains(wgpu::BufferUsages::STORAGE) {
+            let bind = self.limits.max_storage_buffer_binding_size.min(u64::from(u32::MAX) * 4);
+            if size > bind {
+                return Err(too_large(format!("it needs {size} bytes, the adapter binds at most {bind} bytes per storage buffer")));
+            }
+        }
+        Ok(size)
     }
 
     /// A compute pipeline for `source` (a WGSL file's text) with override constants, built once and

@@ -9,9 +9,26 @@ pub struct GpuTensor {
     pub shape: Vec<usize>,
 }
 
+/// Elements of `shape`, or an error naming `label` when the product overflows (a shape from a
+/// file or a configuration is untrusted: a wrapped product would pass every later check).
+pub fn checked_numel(label: &str, shape: &[usize]) -> Result<usize> {
+    shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)).ok_or_else(|| Error::TooLarge {
+        what: format!("tensor `{label}`"),
+        message: format!("shape {shape:?} has more elements than the address space"),
+    })
+}
+
+/// Bytes of `n` f32 values, or an error naming `label` when they overflow.
+pub fn f32_bytes(label: &str, n: usize) -> Result<u64> {
+    n.checked_mul(4)
+        .and_then(|b| u64::try_from(b).ok())
+        .ok_or_else(|| Error::TooLarge { what: format!("tensor `{label}`"), message: format!("{n} f32 values overflow a byte count") })
+}
+
 impl GpuTensor {
+    /// Elements (saturating: a hand-built shape whose product overflows cannot pass a bounds check).
     pub fn numel(&self) -> usize {
-        self.shape.iter().product()
+        self.shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)).unwrap_or(usize::MAX)
     }
     /// Rows when viewed as a matrix [rows, last dim].
     pub fn rows(&self) -> usize {
@@ -25,11 +42,20 @@ impl GpuTensor {
 const STORAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE.union(wgpu::BufferUsages::COPY_SRC).union(wgpu::BufferUsages::COPY_DST);
 
 impl GpuContext {
-    /// A zero-filled f32 tensor.
+    /// A zero-filled f32 tensor (its size checked against the adapter's limits first).
     pub fn tensor(&self, label: &str, shape: &[usize]) -> Result<GpuTensor> {
-        let n: usize = shape.iter().product();
-        let buffer = self.create_buffer(label, (n * 4) as u64, STORAGE)?;
+        let bytes = self.check_tensor(label, shape)?;
+        let buffer = self.create_buffer(label, bytes, STORAGE)?;
         Ok(GpuTensor { buffer, shape: shape.to_vec() })
+    }
+
+    /// The bytes an f32 tensor of `shape` takes, or an error naming it when the size overflows
+    /// or passes the adapter's limits for a storage buffer. Allocates nothing: a caller checks its
+    /// sizes with this before it builds host data for them.
+    pub fn check_tensor(&self, label: &str, shape: &[usize]) -> Result<u64> {
+        let bytes = f32_bytes(label, checked_numel(label, shape)?)?;
+        self.check_buffer_size(label, bytes, STORAGE)?;
+        Ok(bytes)
     }
 
     /// A tensor holding `data`, which must have `shape`'s element count.
@@ -58,6 +84,7 @@ impl GpuContext {
     }
 
     pub fn write(&self, t: &GpuTensor, data: &[f32]) -> Result<()> {
+        // `numel` saturates, so a hand-built tensor whose shape overflows never matches.
         if data.len() != t.numel() {
             return Err(Error::BadInput {
                 what: "tensor upload".into(),
@@ -73,14 +100,14 @@ impl GpuContext {
 
     /// Write `data` at element `offset` of a tensor.
     pub fn write_at(&self, t: &GpuTensor, offset: usize, data: &[f32]) -> Result<()> {
-        if offset + data.len() > t.numel() {
+        if offset.checked_add(data.len()).is_none_or(|end| end > t.numel()) {
             return Err(Error::BadInput {
                 what: "tensor upload".into(),
                 message: format!("{} values at {offset} exceed shape {:?}", data.len(), t.shape),
             });
         }
         if !data.is_empty() {
-            self.queue.write_buffer(&t.buffer, (offset * 4) as u64, bytemuck::cast_slice(data));
+            self.queue.write_buffer(&t.buffer, f32_bytes("write", offset)?, bytemuck::cast_slice(data));
         }
         Ok(())
     }
@@ -88,9 +115,13 @@ impl GpuContext {
     /// Copy a tensor back to the host (allocates a staging buffer: for tests and verify,
     /// the per-step path uses [`Readback`]).
     pub fn read(&self, t: &GpuTensor) -> Result<Vec<f32>> {
-        let rb = Readback::new(self, "read", (t.numel() * 4) as u64)?;
+        let bytes = f32_bytes("read", t.numel())?;
+        if bytes > t.buffer.size() {
+            return Err(Error::BadInput { what: "tensor read".into(), message: format!("shape {:?} exceeds its buffer", t.shape) });
+        }
+        let rb = Readback::new(self, "read", bytes)?;
         let mut enc = self.device.create_command_encoder(&Default::default());
-        rb.copy_from(&mut enc, &t.buffer, 0, (t.numel() * 4) as u64);
+        rb.copy_from(&mut enc, &t.buffer, 0, bytes);
         let idx = self.queue.submit([enc.finish()]);
         self.wait(Some(idx))?;
         let mut out = vec![0f32; t.numel()];
@@ -113,12 +144,20 @@ impl Readback {
     }
 
     pub fn copy_from(&self, enc: &mut wgpu::CommandEncoder, src: &wgpu::Buffer, offset: u64, size: u64) {
-        enc.copy_buffer_to_buffer(src, offset, &self.buffer, 0, Some(size.min(self.size)));
+        self.copy_from_at(enc, src, offset, 0, size);
+    }
+
+    /// Copy `size` bytes of `src` from `offset` to byte `at` of the readback (clipped to it).
+    pub fn copy_from_at(&self, enc: &mut wgpu::CommandEncoder, src: &wgpu::Buffer, offset: u64, at: u64, size: u64) {
+        let size = size.min(self.size.saturating_sub(at));
+        if size > 0 {
+            enc.copy_buffer_to_buffer(src, offset, &self.buffer, at, Some(size));
+        }
     }
 
     /// Map (after the copy's submission completed) and copy out `out.len()` floats.
     pub fn read_into(&self, ctx: &GpuContext, out: &mut [f32]) -> Result<()> {
-        let bytes = (out.len() * 4) as u64;
+        let bytes = f32_bytes("readback", out.len())?;
         if bytes > self.size {
             return Err(Error::Gpu(format!("readback of {bytes} bytes into a {}-byte buffer", self.size)));
         }

@@ -1,5 +1,6 @@
 //! Model configuration: travels as JSON in the weight file's metadata (`docs/weights.md`).
-//! Every field defaults to the paper model, so `{}` is the paper configuration.
+//! Every field defaults to the paper model, `{}` is the paper configuration, and every field has
+//! bounds ([`Bounds`]) checked before anything is allocated.
 
 use serde::{Deserialize, Serialize};
 
@@ -67,25 +68,117 @@ impl VisionConfig {
         }
     }
     pub fn validate(&self) -> Result<()> {
-        let bad = |m: String| Err(Error::Config(format!("vision: {m}")));
-        if self.patch_size == 0 || self.image_size == 0 || !self.image_size.is_multiple_of(self.patch_size) {
-            return bad(format!("image_size {} is not a positive multiple of patch_size {}", self.image_size, self.patch_size));
+        IMAGE_SIZE.check("vision.image_size", self.image_size)?;
+        PATCH_SIZE.check("vision.patch_size", self.patch_size)?;
+        if !self.image_size.is_multiple_of(self.patch_size) {
+            return Err(Error::Config(format!(
+                "`vision.image_size` = {} is not a multiple of `vision.patch_size` = {}",
+                self.image_size, self.patch_size
+            )));
         }
-        if self.heads == 0 || !self.width.is_multiple_of(self.heads) {
-            return bad(format!("width {} is not divisible by heads {}", self.width, self.heads));
-        }
-        if !self.head_dim().is_multiple_of(4) || self.head_dim() > 128 {
-            return bad(format!("head dim {} must be a multiple of 4 and at most 128", self.head_dim()));
-        }
-        if self.layers == 0 || self.mlp_dim == 0 {
-            return bad("layers and mlp_dim must be positive".into());
-        }
-        if !(self.ln_eps > 0.0) || self.std.iter().any(|s| !(*s > 0.0)) {
-            return bad("ln_eps and std must be positive".into());
+        VIT_GRID.check("vision.image_size / vision.patch_size", self.grid())?;
+        WIDTH.check("vision.width", self.width)?;
+        LAYERS.check("vision.layers", self.layers)?;
+        HEADS.check("vision.heads", self.heads)?;
+        check_heads("vision", self.width, "width", self.heads)?;
+        FF_WIDTH.check("vision.mlp_dim", self.mlp_dim)?;
+        LN_EPS.check("vision.ln_eps", self.ln_eps)?;
+        for c in 0..3 {
+            PIXEL_MEAN.check(&format!("vision.mean[{c}]"), self.mean[c] as f64)?;
+            PIXEL_STD.check(&format!("vision.std[{c}]"), self.std[c] as f64)?;
         }
         self.activation().map(|_| ())
     }
 }
+
+/// Inclusive bounds of a configuration field: generous (the paper model fits inside with a wide
+/// margin) and checked before anything is allocated, so a hostile or mistyped file cannot ask
+/// for terabytes, overflow a shape product or divide by zero. Listed in docs/weights.md
+/// ("Bounds"), which `tests/config_bounds.rs` checks against these constants.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Bounds<T> {
+    pub min: T,
+    pub max: T,
+}
+
+impl<T> Bounds<T> {
+    pub const fn new(min: T, max: T) -> Self {
+        Self { min, max }
+    }
+}
+
+impl Bounds<usize> {
+    /// `value` of `field` within the bounds, or an error naming the field, the value and the bounds.
+    pub fn check(&self, field: &str, value: usize) -> Result<()> {
+        if value < self.min || value > self.max {
+            return Err(Error::Config(format!(
+                "`{field}` = {value} is outside its bounds {}..={} (docs/weights.md, \"Bounds\")",
+                self.min, self.max
+            )));
+        }
+        Ok(())
+    }
+}
+
+impl Bounds<f64> {
+    /// A finite `value` of `field` within the bounds, or an error naming the field, the value and
+    /// the bounds (NaN and infinities are outside every bound).
+    pub fn check(&self, field: &str, value: f64) -> Result<()> {
+        if !(value >= self.min && value <= self.max) {
+            return Err(Error::Config(format!(
+                "`{field}` = {value} is outside its bounds [{}, {}] (docs/weights.md, \"Bounds\")",
+                self.min, self.max
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// `width` splits into `heads` heads whose width is a multiple of 4 and at most 128 (the
+/// attention kernels read vec4 rows and keep a head in registers).
+pub(crate) fn check_heads(section: &str, width: usize, width_name: &str, heads: usize) -> Result<()> {
+    let bad = |m: String| Err(Error::Config(format!("{section}: {m}")));
+    if heads == 0 || !width.is_multiple_of(heads) {
+        return bad(format!("`{width_name}` = {width} is not divisible by `heads` = {heads}"));
+    }
+    let hd = width / heads;
+    if hd == 0 || !hd.is_multiple_of(4) || hd > 128 {
+        return bad(format!(
+            "the head width `{width_name}` / `heads` = {width} / {heads} = {hd} must be a positive multiple of 4, at most 128"
+        ));
+    }
+    Ok(())
+}
+
+/// Image sides: the ViT input, PETR's camera (paper 224, 84).
+pub const IMAGE_SIZE: Bounds<usize> = Bounds::new(1, 1024);
+/// ViT patch side (paper 14).
+pub const PATCH_SIZE: Bounds<usize> = Bounds::new(1, 64);
+/// ViT token grid side `image_size / patch_size` (paper 16): at most 4096 tokens per camera.
+pub const VIT_GRID: Bounds<usize> = Bounds::new(1, 64);
+/// Model widths: ViT / media, decoder, LSTM, MLP heads (paper 1024, 2048, 1024, 1024).
+pub const WIDTH: Bounds<usize> = Bounds::new(1, 8192);
+/// Feed-forward inner widths (ViT `mlp_dim`, PETR `hidden`; paper 4096).
+pub const FF_WIDTH: Bounds<usize> = Bounds::new(1, 32768);
+/// Layer counts of the ViT, the perceiver and the decoder (paper 24, 6, 24).
+pub const LAYERS: Bounds<usize> = Bounds::new(1, 64);
+/// Attention heads of the ViT and the decoder (paper 16, 16).
+pub const HEADS: Bounds<usize> = Bounds::new(1, 128);
+/// Feed-forward multipliers (`ff_mult`, `mlp_ratio`, `cross_ff_mult`; paper 4).
+pub const FF_MULT: Bounds<usize> = Bounds::new(1, 16);
+/// LayerNorm epsilon (paper 1e-5): positive, so a constant row cannot divide by zero.
+pub const LN_EPS: Bounds<f64> = Bounds::new(1e-12, 0.1);
+/// CLIP normalisation of pixels in [0, 1] (paper mean 0.40..0.48, std 0.26..0.28).
+pub const PIXEL_MEAN: Bounds<f64> = Bounds::new(0.0, 1.0);
+pub const PIXEL_STD: Bounds<f64> = Bounds::new(1e-3, 1e3);
+/// Lengths in metres (`pc_range`, `voxel`, `petr.range`, `petr.depths`): a robot's workspace.
+pub const METRES: Bounds<f64> = Bounds::new(-100.0, 100.0);
+/// PETR depths (paper 4).
+pub const PETR_DEPTHS: Bounds<usize> = Bounds::new(1, 16);
+/// PETR field of view in degrees (paper 75), exclusive of 0 and 180.
+pub const FOV_DEG: Bounds<f64> = Bounds::new(1e-3, 179.0);
+/// Camera image sides of the validity test (paper 200 x 200, 84 x 84).
+pub const CAMERA_SIZE: Bounds<usize> = Bounds::new(1, 8192);
 
 /// PETR 3-D position embedding of the gripper camera (docs/model.md §5).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -116,6 +209,35 @@ impl Default for PetrConfig {
     }
 }
 
+impl PetrConfig {
+    pub fn validate(&self) -> Result<()> {
+        PETR_DEPTHS.check("petr.depths (count)", self.depths.len())?;
+        for (i, d) in self.depths.iter().enumerate() {
+            METRES.check(&format!("petr.depths[{i}]"), *d)?;
+            if !(*d > 0.0) {
+                return Err(Error::Config(format!("`petr.depths[{i}]` = {d} must be positive (metres in front of the camera)")));
+            }
+        }
+        check_box("petr.range", &self.range)?;
+        FF_WIDTH.check("petr.hidden", self.hidden)?;
+        IMAGE_SIZE.check("petr.image_size", self.image_size)?;
+        FOV_DEG.check("petr.fov_deg", self.fov_deg)
+    }
+}
+
+/// A box `[x0, y0, z0, x1, y1, z1]` in metres with every max above its min.
+pub(crate) fn check_box(field: &str, r: &[f64; 6]) -> Result<()> {
+    for (i, v) in r.iter().enumerate() {
+        METRES.check(&format!("{field}[{i}]"), *v)?;
+    }
+    for a in 0..3 {
+        if !(r[a + 3] > r[a]) {
+            return Err(Error::Config(format!("`{field}`: max {} is not above min {} on axis {a}", r[a + 3], r[a])));
+        }
+    }
+    Ok(())
+}
+
 /// The image size a camera's calibration is for.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -129,6 +251,25 @@ pub struct CameraSize {
 pub struct CamerasConfig {
     pub r#static: CameraSize,
     pub gripper: CameraSize,
+}
+
+impl CamerasConfig {
+    pub fn validate(&self) -> Result<()> {
+        for (name, c) in [("static", &self.r#static), ("gripper", &self.gripper)] {
+            CAMERA_SIZE.check(&format!("cameras.{name}.width"), c.width)?;
+            CAMERA_SIZE.check(&format!("cameras.{name}.height"), c.height)?;
+        }
+        Ok(())
+    }
+
+    /// The size of camera `role` (`static` or `gripper`).
+    pub fn size(&self, role: &str) -> &CameraSize {
+        if role == "static" {
+            &self.r#static
+        } else {
+            &self.gripper
+        }
+    }
 }
 
 impl Default for CamerasConfig {
@@ -255,8 +396,15 @@ impl ModelConfig {
         Error::Config(format!("{what} needs the section(s) {}, which the configuration lacks (see docs/weights.md)", absent.join(", ")))
     }
 
+    /// Parse and [`validate`](Self::validate). `{}` (no section at all) is the paper
+    /// configuration, every section with its defaults; a configuration that names sections holds
+    /// only those stages (the ViT fixture names only `vision`).
     pub fn from_json(s: &str) -> Result<Self> {
-        let c: Self = serde_json::from_str(s).map_err(|e| Error::Config(format!("invalid JSON: {e}")))?;
+        let value: serde_json::Value = serde_json::from_str(s).map_err(|e| Error::Config(format!("invalid JSON: {e}")))?;
+        let c = match value.as_object() {
+            Some(sections) if sections.is_empty() => Self::paper(),
+            _ => serde_json::from_value(value).map_err(|e| Error::Config(format!("invalid JSON: {e}")))?,
+        };
         c.validate()?;
         Ok(c)
     }
@@ -265,29 +413,27 @@ impl ModelConfig {
         serde_json::to_string(self).unwrap_or_else(|_| "{}".into())
     }
 
+    /// Every present section within its bounds (docs/weights.md, "Bounds") and consistent with
+    /// the others; nothing is allocated before this passes.
     pub fn validate(&self) -> Result<()> {
         self.vision.validate()?;
         if let Some(u) = &self.uvformer {
             u.validate(self.vision.width)?;
         }
+        if let Some(p) = &self.petr {
+            p.validate()?;
+        }
         if let Some(p) = &self.perceiver {
             p.validate()?;
+        }
+        if let Some(c) = &self.cameras {
+            c.validate()?;
         }
         if let Some(d) = &self.decoder {
             d.validate()?;
         }
         if let Some(p) = &self.policy {
             p.validate()?;
-        }
-        if let Some(p) = &self.petr {
-            if p.depths.is_empty()
-                || p.hidden == 0
-                || p.image_size == 0
-                || !(p.fov_deg > 0.0 && p.fov_deg < 180.0)
-                || (0..3).any(|i| !(p.range[i + 3] > p.range[i]))
-            {
-                return Err(Error::Config(format!("petr: {p:?} (needs depths, hidden > 0, range max > min)")));
-            }
         }
         Ok(())
     }

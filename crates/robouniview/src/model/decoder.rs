@@ -5,7 +5,9 @@
 //! The token embedding `wte` stays on the host: a prompt needs at most 32 of its rows, and the
 //! paper's 50280 x 2048 matrix (412 MB) exceeds the 128 MiB storage-binding limit of many adapters.
 
+use super::config::{check_heads, Bounds, FF_MULT, HEADS, LAYERS, LN_EPS, WIDTH};
 use super::loader::{Gpu, Kind, LinearParts, Scope};
+use super::perceiver::HEAD_DIM;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuTensor, PlanBuilder};
 use crate::ops::matmul::MatView;
@@ -77,22 +79,34 @@ impl DecoderConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
-        let ok = self.heads > 0
-            && self.d_model.is_multiple_of(self.heads)
-            && self.head_dim().is_multiple_of(4)
-            && self.head_dim() <= 128
-            && self.cross_dim_head.is_multiple_of(4)
-            && self.cross_dim_head <= 128
-            && self.cross_heads > 0
-            && self.layers >= 1
-            && self.vocab > 0
-            && self.used_layers() >= 1;
-        if !ok {
-            return Err(Error::Config(format!("decoder: {self:?} (head dims must be multiples of 4, at most 128)")));
+        WIDTH.check("decoder.d_model", self.d_model)?;
+        HEADS.check("decoder.heads", self.heads)?;
+        check_heads("decoder", self.d_model, "d_model", self.heads)?;
+        LAYERS.check("decoder.layers", self.layers)?;
+        if self.used_layers() == 0 {
+            return Err(Error::Config(
+                "`decoder.layers` = 1 with `hidden_layers` = \"before_last\" runs no layer (needs 2 or more)".into(),
+            ));
         }
-        Ok(())
+        FF_MULT.check("decoder.mlp_ratio", self.mlp_ratio)?;
+        VOCAB.check("decoder.vocab", self.vocab)?;
+        ALIBI_BIAS_MAX.check("decoder.alibi_bias_max", self.alibi_bias_max as f64)?;
+        CROSS_HEADS.check("decoder.cross_heads", self.cross_heads)?;
+        HEAD_DIM.check("decoder.cross_dim_head", self.cross_dim_head)?;
+        if !self.cross_dim_head.is_multiple_of(4) {
+            return Err(Error::Config(format!("`decoder.cross_dim_head` = {} must be a multiple of 4", self.cross_dim_head)));
+        }
+        FF_MULT.check("decoder.cross_ff_mult", self.cross_ff_mult)?;
+        LN_EPS.check("decoder.ln_eps", self.ln_eps)
     }
 }
+
+/// Rows of the token embedding (paper 50280).
+pub const VOCAB: Bounds<usize> = Bounds::new(1, 1 << 20);
+/// ALiBi's `alibi_bias_max` (paper 8).
+pub const ALIBI_BIAS_MAX: Bounds<f64> = Bounds::new(0.0, 64.0);
+/// Gated cross-attention heads (paper 8).
+pub const CROSS_HEADS: Bounds<usize> = Bounds::new(1, 64);
 
 /// OpenFlamingo's gated cross-attention layer (`lang_encoder.gated_cross_attn_layers.N`).
 struct CrossAttn<K: Kind> {

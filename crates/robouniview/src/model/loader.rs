@@ -270,9 +270,12 @@ impl Progress {
         let pct = done * 100 / self.total.max(1);
         if self.show && pct != self.shown.get() {
             self.shown.set(pct);
-            eprint!("\rloading weights: {pct:>3}% ({:.2} / {:.2} GB)", done as f64 / 1e9, self.total as f64 / 1e9);
+            // A closed or full standard error must not stop (or panic) a load.
+            use std::io::Write;
+            let mut err = std::io::stderr().lock();
+            let _ = write!(err, "\rloading weights: {pct:>3}% ({:.2} / {:.2} GB)", done as f64 / 1e9, self.total as f64 / 1e9);
             if pct >= 100 {
-                eprintln!();
+                let _ = writeln!(err);
             }
         }
     }

@@ -117,7 +117,7 @@ impl Stepwise for MediaEncoder {
     /// The ViT's parts, each UVFormer layer, its output, the gripper branch.
     fn parts(&self) -> Vec<Part> {
         let mut v = self.vit.parts();
-        v.extend((0..self.uvformer.layer_count()).map(Part::UvLayer));
+        v.extend((0..self.uvformer.layer_count()).flat_map(|i| [Part::UvSelf(i), Part::UvCross(i)]));
         v.extend([Part::UvOutput, Part::Gripper]);
         v
     }
@@ -131,7 +131,8 @@ impl Stepwise for MediaEncoder {
         let cam_tokens = [MatView { t: x, offset: d, ld: d }, MatView { t: x, offset: (t + 2) * d, ld: d }];
         match part {
             Part::VitEmbed | Part::VitBlock(_) => self.vit.record_part(plan, part),
-            Part::UvLayer(i) => self.uvformer.record_layer(plan, i, cam_tokens),
+            Part::UvSelf(i) => self.uvformer.record_self_attention(plan, i),
+            Part::UvCross(i) => self.uvformer.record_cross_attention(plan, i, cam_tokens),
             Part::UvOutput => self.uvformer.record_output(plan, self.media.mat()),
             Part::Gripper => {
                 ops::add_slices(plan, x, (t + 2) * d, &self.petr_pe, 0, gg * d, &self.gripper_tokens, 0, gg * d)?;
@@ -146,7 +147,7 @@ impl Stepwise for MediaEncoder {
         let (q, d) = self.rows_width();
         match probe {
             Probe::PatchEmbed | Probe::VitStream | Probe::VitTokens => self.vit.probe(ctx, probe),
-            Probe::UvLayer(_) | Probe::UvDivided | Probe::SinePos => self.uvformer.probe(ctx, probe),
+            Probe::RefPoints | Probe::UvLayer(_) | Probe::UvDivided | Probe::SinePos => self.uvformer.probe(ctx, probe),
             Probe::UvTokens => Ok(ctx.read(&self.media)?[..q * d].to_vec()),
             Probe::Perceiver => Ok(ctx.read(&self.media)?[q * d..].to_vec()),
             Probe::Media => ctx.read(&self.media),

@@ -51,6 +51,20 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Result<Vec<TensorSpec>> {
     Ok(specs)
 }
 
+/// Every tensor a stage's configuration reads (a dry run of its load code): a [`FullConfig`],
+/// [`config::MediaConfig`], [`config::LanguageConfig`] or [`config::VisionConfig`].
+#[allow(private_bounds)] // HasWeights is the loader's; the configurations implement it.
+pub fn expected_tensors<W: HasWeights>(cfg: &W) -> Result<Vec<TensorSpec>> {
+    loader::expected(cfg)
+}
+
+/// Tensor names `src` holds that none of `specs` asks for and that are not known to go unread
+/// (the checkpoint's unused modules, the decoder layers `decoder` does not run, fixture inputs
+/// and expected outputs).
+pub fn unused_tensors(src: &dyn WeightSource, specs: &[TensorSpec], decoder: Option<&decoder::DecoderConfig>) -> Vec<String> {
+    unused(src, specs, |n| decoder.is_some_and(|d| d.skips(n)))
+}
+
 /// Tensor names the source holds that no spec asks for, are not known to be unused and that
 /// `skipped` does not expect to go unread (warnings: a misspelt name shows up here and as a
 /// missing tensor). Fixture inputs and expected outputs are not weights.

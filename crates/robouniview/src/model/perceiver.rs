@@ -2,6 +2,7 @@
 //! camera's tokens (keys/values over concat(media, latents)), with a feed-forward after each
 //! attention, and a final LayerNorm. Output rows go straight into the media buffer.
 
+use super::config::{Bounds, FF_MULT, LAYERS};
 use super::loader::{Gpu, Kind, Scope};
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuTensor, PlanBuilder};
@@ -27,19 +28,24 @@ impl Default for PerceiverConfig {
 
 impl PerceiverConfig {
     pub fn validate(&self) -> Result<()> {
-        if self.layers == 0
-            || self.heads == 0
-            || self.latents == 0
-            || self.ff_mult == 0
-            || !self.dim_head.is_multiple_of(4)
-            || self.dim_head > 128
-            || self.dim_head == 0
-        {
-            return Err(Error::Config(format!("perceiver: {self:?} (dim_head must be a multiple of 4, at most 128)")));
+        LAYERS.check("perceiver.layers", self.layers)?;
+        PERCEIVER_HEADS.check("perceiver.heads", self.heads)?;
+        HEAD_DIM.check("perceiver.dim_head", self.dim_head)?;
+        if !self.dim_head.is_multiple_of(4) {
+            return Err(Error::Config(format!("`perceiver.dim_head` = {} must be a multiple of 4", self.dim_head)));
         }
-        Ok(())
+        LATENTS.check("perceiver.latents", self.latents)?;
+        FF_MULT.check("perceiver.ff_mult", self.ff_mult)
     }
 }
+
+/// Perceiver heads (paper 8).
+pub const PERCEIVER_HEADS: Bounds<usize> = Bounds::new(1, 64);
+/// Width of one attention head given as `dim_head` (perceiver, cross-attention; paper 64): a
+/// multiple of 4.
+pub const HEAD_DIM: Bounds<usize> = Bounds::new(4, 128);
+/// Perceiver latents, the gripper branch's tokens (paper 64).
+pub const LATENTS: Bounds<usize> = Bounds::new(1, 1024);
 
 /// One layer: `layers.i.0` is the attention, `layers.i.1` the feed-forward
 /// (`Sequential(LayerNorm, Linear, GELU, Linear)`, hence `.0`, `.1`, `.3`).

@@ -55,26 +55,22 @@ pub fn petr_coords(c: &PetrConfig, grid: usize) -> Vec<f32> {
     let f = s as f64 / (2.0 * (c.fov_deg.to_radians() / 2.0).tan());
     let half = (s / 2) as f64;
     let r = &c.range;
-    // Full-resolution coordinates, [ch][v][u]. With the identity pose the OpenGL deprojection
-    // (x, -y, -z) maps back to the camera's OpenCV frame: X = (u - S/2) d / f, Y = (v - S/2) d / f, Z = d.
-    let mut full = vec![0f64; ch * s * s];
-    for (di, &d) in c.depths.iter().enumerate() {
-        for v in 0..s {
-            for u in 0..s {
-                let xyz = [(u as f64 - half) * d / f, -(-(v as f64 - half) * d / f), -(-d)];
-                for a in 0..3 {
-                    full[((di * 3 + a) * s + v) * s + u] = (xyz[a] - r[a]) / (r[a + 3] - r[a]);
-                }
-            }
-        }
-    }
+    // The full-resolution coordinate of channel `cc` at pixel (u, v), computed where the resize
+    // reads it (an S x S x 12 table would be allocated for 16 values per token). With the identity
+    // pose the OpenGL deprojection (x, -y, -z) maps back to the camera's OpenCV frame:
+    // X = (u - S/2) d / f, Y = (v - S/2) d / f, Z = d.
+    let at_full = |cc: usize, v: usize, u: usize| {
+        let (d, a) = (c.depths[cc / 3], cc % 3);
+        let xyz = [(u as f64 - half) * d / f, -(-(v as f64 - half) * d / f), -(-d)];
+        (xyz[a] - r[a]) / (r[a + 3] - r[a])
+    };
     let mut out = vec![0f32; grid * grid * ch];
     for gy in 0..grid {
         let (y0, y1, ly) = source_index(gy, s, grid);
         for gx in 0..grid {
             let (x0, x1, lx) = source_index(gx, s, grid);
             for cc in 0..ch {
-                let at = |y: usize, x: usize| full[(cc * s + y) * s + x];
+                let at = |y: usize, x: usize| at_full(cc, y, x);
                 let val = (1.0 - ly) * ((1.0 - lx) * at(y0, x0) + lx * at(y0, x1)) + ly * ((1.0 - lx) * at(y1, x0) + lx * at(y1, x1));
                 // inverse_sigmoid in f32: log(clamp(x, eps) / clamp(1 - x, eps)), x clamped to [0, 1].
                 let x = (val as f32).clamp(0.0, 1.0);

@@ -2,6 +2,7 @@
 //! into a 12-step history; a 4-layer LSTM over the most recent min(t, 12) features from a zero
 //! state; MLP heads for the 6 arm actions (tanh) and the gripper (sigmoid, thresholded at 0.5).
 
+use super::config::{Bounds, WIDTH};
 use super::loader::{Gpu, Kind, LinearParts, Scope};
 use super::probe::Probe;
 use crate::error::{Error, Result};
@@ -28,12 +29,24 @@ impl Default for PolicyConfig {
 
 impl PolicyConfig {
     pub fn validate(&self) -> Result<()> {
-        if self.lstm_hidden == 0 || self.lstm_layers == 0 || self.window == 0 || self.mlp.contains(&0) {
-            return Err(Error::Config(format!("policy: {self:?}")));
+        WIDTH.check("policy.lstm_hidden", self.lstm_hidden)?;
+        LSTM_LAYERS.check("policy.lstm_layers", self.lstm_layers)?;
+        WINDOW.check("policy.window", self.window)?;
+        MLP_LAYERS.check("policy.mlp (count)", self.mlp.len())?;
+        for (i, w) in self.mlp.iter().enumerate() {
+            WIDTH.check(&format!("policy.mlp[{i}]"), *w)?;
         }
         Ok(())
     }
 }
+
+/// LSTM layers (paper 4).
+pub const LSTM_LAYERS: Bounds<usize> = Bounds::new(1, 16);
+/// History length (paper 12). The head records one plan per history length, each running the
+/// LSTM over up to `window` features, so the plans grow with its square.
+pub const WINDOW: Bounds<usize> = Bounds::new(1, 64);
+/// Hidden layers of each MLP head (paper 3).
+pub const MLP_LAYERS: Bounds<usize> = Bounds::new(0, 8);
 
 pub const ARM_DIMS: usize = 6;
 
@@ -103,8 +116,10 @@ pub(crate) struct PolicyHead {
     feature: GpuTensor,
     /// The max-pooled hidden state (before the state embedding).
     pooled: GpuTensor,
-    history: GpuTensor,
-    shift: GpuTensor,
+    /// The features of the steps since the reset, oldest first, in one of two buffers: a step
+    /// past the window writes the shifted history into the other one, so a step that fails
+    /// (non-finite internals, a lost device) leaves the history it read untouched.
+    history: [GpuTensor; 2],
     pre: GpuTensor,
     c: GpuTensor,
     hout: [GpuTensor; 2],
@@ -129,8 +144,7 @@ impl PolicyHead {
             state_in: ctx.tensor("policy.state_in", &[1, 2 * d])?,
             feature: ctx.tensor("policy.feature", &[1, d])?,
             pooled: ctx.tensor("policy.pooled", &[1, d])?,
-            history: ctx.tensor("policy.history", &[c.window, d])?,
-            shift: ctx.tensor("policy.shift", &[c.window, d])?,
+            history: [ctx.tensor("policy.history.0", &[c.window, d])?, ctx.tensor("policy.history.1", &[c.window, d])?],
             pre: ctx.tensor("policy.pre", &[c.window, 4 * h])?,
             c: ctx.tensor("policy.c", &[h])?,
             hout: [ctx.tensor("policy.h0", &[c.window, h])?, ctx.tensor("policy.h1", &[c.window, h])?],
@@ -143,6 +157,11 @@ impl PolicyHead {
 
     pub(crate) fn window(&self) -> usize {
         self.cfg.window
+    }
+
+    /// This step's LSTM input: the pooled hidden state plus the state embedding `[1, d]`.
+    pub(crate) fn feature(&self) -> &GpuTensor {
+        &self.feature
     }
 
     /// The head's output `[6 actions (tanh), gripper probability, unused]`.
@@ -204,20 +223,37 @@ impl PolicyHead {
         ops::matmul(plan, self.state_in.mat(), 1, &self.w.state, self.feature.mat(), Activation::None, true)
     }
 
-    /// Store this step's feature as history entry `n - 1` (after dropping the oldest when
-    /// `shift`), run the LSTM over entries 0..n from a zero state, and the MLP heads.
-    pub(crate) fn record_step(&self, plan: &mut PlanBuilder, n: usize, shift: bool) -> Result<()> {
+    /// Store this step's feature as entry `n - 1` of history 0 (`shift_from` = None), or, with a
+    /// full history in buffer `shift_from`, the oldest entry dropped and this step's feature
+    /// appended into the other buffer (`n` = window); run the LSTM over entries 0..n from a zero
+    /// state, and the MLP heads. Every LSTM layer's gates and every hidden layer of the heads are
+    /// scanned for NaN and Inf (`guard`: flag bits for the LSTM and the heads, and the flags),
+    /// since the sigmoid, tanh and ReLU that follow would turn an infinity into a finite value.
+    pub(crate) fn record_step(
+        &self,
+        plan: &mut PlanBuilder,
+        n: usize,
+        shift_from: Option<usize>,
+        guard: (u32, u32, &GpuTensor),
+    ) -> Result<()> {
         let c = &self.cfg;
         let (d, h, w) = (self.d, c.lstm_hidden, c.window);
-        if n == 0 || n > w || (shift && n != w) {
-            return Err(Error::shape("policy_head", format!("history step n={n} shift={shift} (window {w})")));
+        if n == 0 || n > w || shift_from.is_some_and(|s| n != w || s > 1) {
+            return Err(Error::shape("policy_head", format!("history step n={n} shift from {shift_from:?} (window {w})")));
         }
-        if shift {
-            ops::copy(plan, &self.history, d, &self.shift, 0, (w - 1) * d)?;
-            ops::copy(plan, &self.shift, 0, &self.history, 0, (w - 1) * d)?;
-        }
-        ops::copy(plan, &self.feature, 0, &self.history, (n - 1) * d, d)?;
-        let mut input = &self.history;
+        let (lstm_bit, heads_bit, flags) = guard;
+        let input = match shift_from {
+            None => &self.history[0],
+            Some(src) => {
+                let dst = &self.history[1 - src];
+                if w > 1 {
+                    ops::copy(plan, &self.history[src], d, dst, 0, (w - 1) * d)?;
+                }
+                dst
+            }
+        };
+        ops::copy(plan, &self.feature, 0, input, (n - 1) * d, d)?;
+        let mut input = input;
         for (li, layer) in self.w.lstm.iter().enumerate() {
             let hout = &self.hout[li % 2];
             ops::matmul(plan, input.mat(), n, &layer.w_ih, self.pre.mat(), Activation::None, false)?;
@@ -229,14 +265,24 @@ impl PolicyHead {
                 }
                 ops::lstm_cell(plan, &self.pre, t * 4 * h, &self.c, hout, t * h, t == 0)?;
             }
+            // Finite gates give a finite cell state and output (|c| grows by at most 1 per position).
+            ops::check_finite(plan, &self.pre, 0, n * 4 * h, lstm_bit, flags)?;
             input = hout;
         }
         ops::copy(plan, input, (n - 1) * h, &self.lstm_out, 0, h)?;
-        self.record_mlp(plan, &self.w.actions, Activation::Tanh, 0)?;
-        self.record_mlp(plan, &self.w.gripper, Activation::Sigmoid, ARM_DIMS)
+        self.record_mlp(plan, &self.w.actions, Activation::Tanh, 0, heads_bit, flags)?;
+        self.record_mlp(plan, &self.w.gripper, Activation::Sigmoid, ARM_DIMS, heads_bit, flags)
     }
 
-    fn record_mlp(&self, plan: &mut PlanBuilder, layers: &[Linear], last_act: Activation, out_offset: usize) -> Result<()> {
+    fn record_mlp(
+        &self,
+        plan: &mut PlanBuilder,
+        layers: &[Linear],
+        last_act: Activation,
+        out_offset: usize,
+        bit: u32,
+        flags: &GpuTensor,
+    ) -> Result<()> {
         let bufs = [&self.mlp_a, &self.mlp_b];
         let mut x = self.lstm_out.mat();
         for (i, l) in layers.iter().enumerate() {
@@ -247,6 +293,9 @@ impl PolicyHead {
                 MatView { t: bufs[i % 2], offset: 0, ld: l.n() }
             };
             ops::matmul(plan, x, 1, l, y, if last { last_act } else { Activation::Relu }, false)?;
+            if !last {
+                ops::check_finite(plan, y.t, 0, l.n(), bit, flags)?;
+            }
             x = y;
         }
         Ok(())

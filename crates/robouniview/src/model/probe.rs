@@ -24,7 +24,12 @@ pub enum Probe {
     VitStream,
     /// Both cameras' ViT output tokens, class tokens dropped, `[B, T, D]`; after the last block.
     VitTokens,
-    /// UVFormer layer i's output `[Q, C]`; after [`Part::UvLayer`]`(i)`, until layer i + 2 runs.
+    /// The reference points this step's calibrations give, as the UVFormer samples them
+    /// `[Q, L, 2]` (x, y in [0, 1]; -99 where the (query, level) pair is invalid); after
+    /// `set_cameras`.
+    RefPoints,
+    /// UVFormer layer i's output `[Q, C]`: after [`Part::UvSelf`]`(i)` the cosFormer step's
+    /// (`norm2` output), after [`Part::UvCross`]`(i)` the whole layer's; until layer i + 2 runs.
     UvLayer(usize),
     /// The last UVFormer layer's output divided by valid_weight `[Q, C]`; after [`Part::UvOutput`].
     UvDivided,
@@ -71,8 +76,10 @@ pub enum Part {
     VitEmbed,
     /// ViT block i.
     VitBlock(usize),
-    /// UVFormer layer i.
-    UvLayer(usize),
+    /// UVFormer layer i's cosFormer self-attention step (up to `norm2`).
+    UvSelf(usize),
+    /// UVFormer layer i's deformable cross-attention into both cameras (after [`Part::UvSelf`]`(i)`).
+    UvCross(usize),
     /// Division by valid_weight, sine position, alignment layer into the media.
     UvOutput,
     /// Gripper tokens plus PETR, the perceiver into the media.
@@ -84,7 +91,7 @@ impl Part {
     pub fn stage(self) -> &'static str {
         match self {
             Part::VitEmbed | Part::VitBlock(_) => "vit",
-            Part::UvLayer(_) | Part::UvOutput => "uvformer",
+            Part::UvSelf(_) | Part::UvCross(_) | Part::UvOutput => "uvformer",
             Part::Gripper => "gripper",
         }
     }

@@ -79,9 +79,8 @@ pub fn undistort_bounds(cam: &Camera) -> (f64, f64) {
     (undistort(0.0), undistort(cam.width as f64))
 }
 
-/// Project one world point; `None` when it is behind the camera or outside the image.
-/// Returns the truncated pixel divided by the image size.
-pub fn project(cam: &Camera, x: f64, y: f64, z: f64) -> Option<(f64, f64)> {
+/// p = K (E [x, y, z, 1])[:3], in the authors' order of operations.
+pub fn homogeneous(cam: &Camera, x: f64, y: f64, z: f64) -> [f64; 3] {
     let e = &cam.extrinsic;
     let k = &cam.intrinsic;
     let pw = [x, y, z, 1.0];
@@ -93,20 +92,59 @@ pub fn project(cam: &Camera, x: f64, y: f64, z: f64) -> Option<(f64, f64)> {
     for (r, out) in p.iter_mut().enumerate() {
         *out = k[r][0] * pc[0] + k[r][1] * pc[1] + k[r][2] * pc[2];
     }
+    p
+}
+
+/// The pixel (p0 / p2, p1 / p2) of `p`, and that after OpenCV's projectPoints round trip.
+fn pixel(cam: &Camera, p: [f64; 3]) -> ((f64, f64), (f64, f64)) {
+    let k = &cam.intrinsic;
+    let (u, v) = (p[0] / p[2], p[1] / p[2]);
+    ((u, v), (roundtrip(u, k[0][2], k[0][0]), roundtrip(v, k[1][2], k[1][1])))
+}
+
+/// Project one world point; `None` when it is behind the camera or outside the image.
+/// Returns the truncated pixel divided by the image size.
+pub fn project(cam: &Camera, x: f64, y: f64, z: f64) -> Option<(f64, f64)> {
+    let p = homogeneous(cam, x, y, z);
     if !(p[2] > 0.0) {
         return None;
     }
-    let (u, v) = (p[0] / p[2], p[1] / p[2]);
     // The round trip decides the truncated pixel; the unrounded u (x only) is tested against
     // the undistorted image bounds, as the authors' project_grid_image does.
-    let u2 = roundtrip(u, k[0][2], k[0][0]);
-    let v2 = roundtrip(v, k[1][2], k[1][1]);
+    let ((u, _), (u2, v2)) = pixel(cam, p);
     let (w, h) = (cam.width as f64, cam.height as f64);
     let (umin, umax) = undistort_bounds(cam);
     if !(umin < u && u < umax && u2 > 0.0 && u2 < w && v2 > 0.0 && v2 < h) {
         return None;
     }
     Some((u2.trunc() / w, v2.trunc() / h))
+}
+
+/// One camera's view of every grid point (query q, z anchor z), row-major over (q, z): the
+/// depth p2, the pixel (u, v) and that pixel after the round trip (x, y pairs). The fixtures'
+/// `expected.cam.<cam>.*`.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Projections {
+    pub depth: Vec<f64>,
+    pub uv: Vec<f64>,
+    pub uv_roundtrip: Vec<f64>,
+}
+
+pub fn projections(grid: &GridConfig, cam: &Camera) -> Projections {
+    let (xs, ys, zs) = grid.axes();
+    let mut out = Projections::default();
+    for &x in &xs {
+        for &y in &ys {
+            for &z in &zs {
+                let p = homogeneous(cam, x, y, z);
+                let ((u, v), (u2, v2)) = pixel(cam, p);
+                out.depth.push(p[2]);
+                out.uv.extend([u, v]);
+                out.uv_roundtrip.extend([u2, v2]);
+            }
+        }
+    }
+    out
 }
 
 pub const INVALID: f64 = -99.0;

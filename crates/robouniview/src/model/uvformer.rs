@@ -3,6 +3,7 @@
 //! step from the calibration, `reference_points.rs`). Output: `alignment_layer(tgt / valid_weight
 //! + sine_pos)`, 400 tokens, written into the first rows of the media buffer.
 
+use super::config::{check_box, Bounds, METRES};
 use super::loader::{Gpu, Kind, Scope};
 use super::probe::Probe;
 use super::reference_points::GridConfig;
@@ -39,20 +40,54 @@ impl UvFormerConfig {
     pub fn queries(&self) -> usize {
         self.grid[0] * self.grid[1]
     }
+    /// Within the bounds below, consistent with the ViT `width` and with its own grid: `grid` and
+    /// `z_anchors` are `round((max - min) / voxel)` of `pc_range`, as the authors derive them.
     pub fn validate(&self, width: usize) -> Result<()> {
-        let bad = |m: String| Err(Error::Config(format!("uvformer: {m}")));
-        if self.heads == 0 || !width.is_multiple_of(4 * self.heads) {
-            return bad(format!("width {width} must be divisible by 4 * heads ({})", self.heads));
+        UV_LAYERS.check("uvformer.layers", self.layers)?;
+        UV_HEADS.check("uvformer.heads", self.heads)?;
+        UV_POINTS.check("uvformer.points", self.points)?;
+        Z_ANCHORS.check("uvformer.z_anchors", self.z_anchors)?;
+        UV_GRID.check("uvformer.grid[0]", self.grid[0])?;
+        UV_GRID.check("uvformer.grid[1]", self.grid[1])?;
+        if !width.is_multiple_of(4 * self.heads) {
+            return Err(Error::Config(format!(
+                "uvformer: `vision.width` = {width} must be divisible by 4 * `uvformer.heads` = {}",
+                4 * self.heads
+            )));
         }
-        if self.layers == 0 || self.points == 0 || self.z_anchors == 0 || self.grid.contains(&0) {
-            return bad("layers, points, z_anchors and grid must be positive".into());
+        check_box("uvformer.pc_range", &self.pc_range)?;
+        for (i, v) in self.voxel.iter().enumerate() {
+            METRES.check(&format!("uvformer.voxel[{i}]"), *v)?;
+            if !(*v > 0.0) {
+                return Err(Error::Config(format!("`uvformer.voxel[{i}]` = {v} must be positive")));
+            }
         }
-        if self.voxel.iter().chain(self.pc_range.iter()).any(|v| !v.is_finite()) {
-            return bad("pc_range and voxel must be finite".into());
+        let counts = [("uvformer.grid[0]", self.grid[0]), ("uvformer.grid[1]", self.grid[1]), ("uvformer.z_anchors", self.z_anchors)];
+        for (axis, (field, n)) in counts.into_iter().enumerate() {
+            let derived = ((self.pc_range[axis + 3] - self.pc_range[axis]) / self.voxel[axis]).round();
+            if derived != n as f64 {
+                return Err(Error::Config(format!(
+                    "`{field}` = {n} but `uvformer.pc_range` and `uvformer.voxel` give round(({} - {}) / {}) = {derived}",
+                    self.pc_range[axis + 3],
+                    self.pc_range[axis],
+                    self.voxel[axis]
+                )));
+            }
         }
         Ok(())
     }
 }
+
+/// UVFormer decoder layers (paper 2).
+pub const UV_LAYERS: Bounds<usize> = Bounds::new(1, 16);
+/// Heads of cosFormer and deformable attention (paper 8).
+pub const UV_HEADS: Bounds<usize> = Bounds::new(1, 64);
+/// Sampling points per head and level (paper 4).
+pub const UV_POINTS: Bounds<usize> = Bounds::new(1, 16);
+/// z anchors per pillar (paper 5).
+pub const Z_ANCHORS: Bounds<usize> = Bounds::new(1, 32);
+/// Queries per side of the unified view (paper 20 x 20): at most 4096 queries.
+pub const UV_GRID: Bounds<usize> = Bounds::new(1, 64);
 
 pub const CAMERAS: usize = 2;
 
@@ -219,14 +254,17 @@ impl UvFormer {
         &self.outs[i % 2]
     }
 
-    /// One decoder layer. `cam_tokens[c]`: camera c's G*G ViT tokens as a matrix view.
-    pub(crate) fn record_layer(&self, plan: &mut PlanBuilder, i: usize, cam_tokens: [MatView; CAMERAS]) -> Result<()> {
-        let c = &self.cfg;
-        let l = self.layers.get(i).ok_or_else(|| Error::shape("uvformer", format!("layer {i} of {}", self.layers.len())))?;
-        let qn = c.queries();
+    fn layer(&self, i: usize) -> Result<&Layer<Gpu>> {
+        self.layers.get(i).ok_or_else(|| Error::shape("uvformer", format!("layer {i} of {}", self.layers.len())))
+    }
+
+    /// Layer i's first half, cosFormer self-attention, post-norm:
+    /// out = norm2(tgt + attn(q = k = tgt + pos, v = tgt)).
+    pub(crate) fn record_self_attention(&self, plan: &mut PlanBuilder, i: usize) -> Result<()> {
+        let l = self.layer(i)?;
+        let qn = self.cfg.queries();
         let tgt_in = if i == 0 { &self.tgt_init } else { &self.outs[(i - 1) % 2] };
         let out = &self.outs[i % 2];
-        // 1. cosFormer self-attention, post-norm: out = norm2(tgt + attn(q = k = tgt + pos, v = tgt)).
         ops::add(plan, tgt_in, &self.query_pos, &self.qk_in)?;
         ops::matmul(plan, self.qk_in.mat(), qn, &l.q_proj, self.q.mat(), Activation::Relu, false)?;
         ops::matmul(plan, self.qk_in.mat(), qn, &l.k_proj, self.k.mat(), Activation::Relu, false)?;
@@ -235,8 +273,16 @@ impl UvFormer {
         ops::matmul(plan, self.attn.mat(), qn, &l.out_proj, self.sum.mat(), Activation::None, false)?;
         // q and k are computed, so qk_in is free to hold the residual sum.
         ops::add(plan, tgt_in, &self.sum, &self.qk_in)?;
-        ops::layernorm(plan, self.qk_in.mat(), qn, &l.norm2, out.mat())?;
-        // 2. Deformable cross-attention into both cameras, residual, no norm.
+        ops::layernorm(plan, self.qk_in.mat(), qn, &l.norm2, out.mat())
+    }
+
+    /// Layer i's second half: deformable cross-attention into both cameras, residual, no norm.
+    /// `cam_tokens[c]`: camera c's G*G ViT tokens as a matrix view.
+    pub(crate) fn record_cross_attention(&self, plan: &mut PlanBuilder, i: usize, cam_tokens: [MatView; CAMERAS]) -> Result<()> {
+        let c = &self.cfg;
+        let l = self.layer(i)?;
+        let qn = c.queries();
+        let out = &self.outs[i % 2];
         ops::add(plan, out, &self.query_pos, &self.qk_in)?;
         ops::matmul(plan, self.qk_in.mat(), qn, &l.sampling_offsets, self.offsets.mat(), Activation::None, false)?;
         ops::matmul(plan, self.qk_in.mat(), qn, &l.attention_weights, self.logits.mat(), Activation::None, false)?;
@@ -259,9 +305,10 @@ impl UvFormer {
         ops::matmul(plan, self.with_pos.mat(), self.cfg.queries(), &self.alignment, dst, Activation::None, false)
     }
 
-    /// [`Probe::UvLayer`], [`Probe::UvDivided`], [`Probe::SinePos`].
+    /// [`Probe::RefPoints`], [`Probe::UvLayer`], [`Probe::UvDivided`], [`Probe::SinePos`].
     pub(crate) fn probe(&self, ctx: &GpuContext, probe: Probe) -> Result<Vec<f32>> {
         match probe {
+            Probe::RefPoints => ctx.read(&self.ref_points),
             Probe::UvLayer(i) if i < self.layers.len() => ctx.read(self.layer_output(i)),
             Probe::UvDivided => ctx.read(&self.tgt_out),
             Probe::SinePos => ctx.read(&self.sine_pos),

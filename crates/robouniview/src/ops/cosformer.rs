@@ -6,8 +6,9 @@
 
 use super::matmul::{matmul, Activation, Linear, MatView, WeightStorage};
 use super::params::{CosformerFeatsParams, CosformerNormParams};
+use super::{groups_for, product, u32_of};
 use crate::error::{Error, Result};
-use crate::gpu::{groups_1d, kernels, GpuContext, GpuTensor, PlanBuilder};
+use crate::gpu::{kernels, GpuContext, GpuTensor, PlanBuilder};
 
 /// The re-weighting table `[sin(pi (i+1) / 2m) for i < m, then cos(...)]`, m = seq, computed in
 /// f32 in the reference's order ((i+1) * pi/2 / m).
@@ -67,27 +68,28 @@ impl Cosformer {
         let (seq, heads, hd, pad) = (self.seq, self.heads, self.hd, self.pad);
         let width = heads * hd;
         for (name, t) in [("q", q), ("k", k), ("v", v), ("o", o)] {
-            if t.numel() != seq * width {
+            if product(&[seq, width]) != Some(t.numel()) {
                 return Err(Error::shape("cosformer", format!("{name} {:?}, expected [{seq}, {width}]", t.shape)));
             }
         }
         let ctx = plan.ctx();
         let feats = ctx.kernel(&kernels::COSFORMER_FEATS, &[])?;
         let f = 2 * hd;
-        let fp = |mode: u32, head: usize| CosformerFeatsParams {
-            seq: seq as u32,
-            heads: heads as u32,
-            head_dim: hd as u32,
-            mode,
-            pad: pad as u32,
-            head: head as u32,
+        let u = |what, v| u32_of("cosformer", what, v);
+        let base = CosformerFeatsParams {
+            seq: u("seq", seq)?,
+            heads: u("heads", heads)?,
+            head_dim: u("head_dim", hd)?,
+            pad: u("pad", pad)?,
             ..Default::default()
         };
-        let n = |count: usize| groups_1d(ctx, count.div_ceil(64) as u32);
-        plan.dispatch(&feats, &fp(0, 0), &[&q.buffer, &self.trig.buffer, &self.qf.buffer], n(seq * heads * f));
-        plan.dispatch(&feats, &fp(1, 0), &[&k.buffer, &self.trig.buffer, &self.kt.buffer], n(heads * f * seq));
+        let fp =
+            |mode: u32, head: usize| -> Result<CosformerFeatsParams> { Ok(CosformerFeatsParams { mode, head: u("head", head)?, ..base }) };
+        let n = |count: usize| groups_for("cosformer", ctx, count);
+        plan.dispatch(&feats, &fp(0, 0)?, &[&q.buffer, &self.trig.buffer, &self.qf.buffer], n(seq * heads * f)?);
+        plan.dispatch(&feats, &fp(1, 0)?, &[&k.buffer, &self.trig.buffer, &self.kt.buffer], n(heads * f * seq)?);
         for h in 0..heads {
-            plan.dispatch(&feats, &fp(2, h), &[&v.buffer, &self.trig.buffer, &self.vaug[h].w_t.buffer], n(seq * pad));
+            plan.dispatch(&feats, &fp(2, h)?, &[&v.buffer, &self.trig.buffer, &self.vaug[h].w_t.buffer], n(seq * pad)?);
         }
         for h in 0..heads {
             // kv_h [2hd, pad] = kt_h [2hd, seq] x vaug_h [seq, pad]
@@ -99,8 +101,8 @@ impl Cosformer {
             matmul(plan, qf_h, seq, &self.kv[h], num_h, Activation::None, false)?;
         }
         let norm = ctx.kernel(&kernels::COSFORMER_NORM, &[])?;
-        let np = CosformerNormParams { seq: seq as u32, heads: heads as u32, head_dim: hd as u32, pad: pad as u32 };
-        plan.dispatch(&norm, &np, &[&self.num.buffer, &o.buffer], n(seq * width));
+        let np = CosformerNormParams { seq: base.seq, heads: base.heads, head_dim: base.head_dim, pad: base.pad };
+        plan.dispatch(&norm, &np, &[&self.num.buffer, &o.buffer], n(seq * width)?);
         Ok(())
     }
 }

@@ -1,8 +1,9 @@
 //! Multi-scale deformable attention sampling (docs/model.md §4), after the offset / logit projections.
 
 use super::params::DeformParams;
+use super::{groups_for, product, u32_of};
 use crate::error::{Error, Result};
-use crate::gpu::{groups_1d, kernels, GpuTensor, PlanBuilder};
+use crate::gpu::{kernels, GpuTensor, PlanBuilder};
 
 #[derive(Debug, Clone, Copy)]
 pub struct DeformShape {
@@ -27,14 +28,14 @@ pub fn ms_deform_attn(
     o: &GpuTensor,
 ) -> Result<()> {
     let width = value.cols();
-    let lp = s.levels * s.points;
+    let lp = s.levels.saturating_mul(s.points);
     let ok = s.heads > 0
         && width.is_multiple_of(4 * s.heads)
-        && value.rows() == s.cams * s.grid * s.grid
-        && offsets.numel() == s.queries * s.heads * lp * 2
-        && logits.numel() == s.queries * s.heads * lp
-        && ref_pts.numel() == s.queries * s.levels * 2
-        && o.numel() == s.queries * width
+        && product(&[s.cams, s.grid, s.grid]) == Some(value.rows())
+        && product(&[s.queries, s.heads, lp, 2]) == Some(offsets.numel())
+        && product(&[s.queries, s.heads, lp]) == Some(logits.numel())
+        && product(&[s.queries, s.levels, 2]) == Some(ref_pts.numel())
+        && product(&[s.queries, width]) == Some(o.numel())
         && s.cams > 0;
     if !ok {
         return Err(Error::shape(
@@ -46,15 +47,16 @@ pub fn ms_deform_attn(
         ));
     }
     let ctx = plan.ctx();
+    let u = |what, v| u32_of("ms_deform_attn", what, v);
     let params = DeformParams {
-        queries: s.queries as u32,
-        heads: s.heads as u32,
-        head_dim: (width / s.heads) as u32,
-        levels: s.levels as u32,
-        points: s.points as u32,
-        cams: s.cams as u32,
-        grid: s.grid as u32,
-        value_rows_per_cam: (s.grid * s.grid) as u32,
+        queries: u("queries", s.queries)?,
+        heads: u("heads", s.heads)?,
+        head_dim: u("head_dim", width / s.heads)?,
+        levels: u("levels", s.levels)?,
+        points: u("points", s.points)?,
+        cams: u("cams", s.cams)?,
+        grid: u("grid", s.grid)?,
+        value_rows_per_cam: u("grid * grid", s.grid * s.grid)?,
     };
     let p = ctx.kernel(&kernels::MS_DEFORM_ATTN, &[])?;
     let n = s.queries * width / 4;
@@ -62,7 +64,7 @@ pub fn ms_deform_attn(
         &p,
         &params,
         &[&value.buffer, &offsets.buffer, &logits.buffer, &ref_pts.buffer, &o.buffer],
-        groups_1d(ctx, n.div_ceil(64) as u32),
+        groups_for("ms_deform_attn", ctx, n)?,
     );
     Ok(())
 }

@@ -1,8 +1,9 @@
 //! Small memory-bound kernels: residual add, patch im2col, ViT token assembly.
 
 use super::params::{AddParams, CopyParams, LstmCellParams, MaxRowsParams, PatchifyParams, ScaleRowsParams, VitEmbedParams};
+use super::{fits, groups_for, product, u32_of};
 use crate::error::{Error, Result};
-use crate::gpu::{groups_1d, kernels, GpuTensor, PlanBuilder};
+use crate::gpu::{kernels, GpuTensor, PlanBuilder};
 
 /// `y = a + b`, where `b` is either as long as `a` or one row broadcast over `a`'s rows.
 pub fn add(plan: &mut PlanBuilder, a: &GpuTensor, b: &GpuTensor, y: &GpuTensor) -> Result<()> {
@@ -22,7 +23,12 @@ pub fn add_slices(
     y_offset: usize,
     n: usize,
 ) -> Result<()> {
-    if b_len == 0 || !n.is_multiple_of(b_len) || a_offset + n > a.numel() || b_offset + b_len > b.numel() || y_offset + n > y.numel() {
+    if b_len == 0
+        || !n.is_multiple_of(b_len)
+        || !fits(a_offset, n, a.numel())
+        || !fits(b_offset, b_len, b.numel())
+        || !fits(y_offset, n, y.numel())
+    {
         return Err(Error::shape(
             "add",
             format!("{n} values of {:?}@{a_offset} + {b_len} of {:?}@{b_offset} -> {:?}@{y_offset}", a.shape, b.shape, y.shape),
@@ -30,27 +36,29 @@ pub fn add_slices(
     }
     let ctx = plan.ctx();
     let p = ctx.kernel(&kernels::ADD, &[])?;
+    let u = |what, v| u32_of("add", what, v);
     let params = AddParams {
-        n: n as u32,
-        b_len: b_len as u32,
-        a_offset: a_offset as u32,
-        b_offset: b_offset as u32,
-        y_offset: y_offset as u32,
+        n: u("n", n)?,
+        b_len: u("b_len", b_len)?,
+        a_offset: u("a_offset", a_offset)?,
+        b_offset: u("b_offset", b_offset)?,
+        y_offset: u("y_offset", y_offset)?,
         ..Default::default()
     };
-    plan.dispatch(&p, &params, &[&a.buffer, &b.buffer, &y.buffer], groups_1d(ctx, n.div_ceil(64) as u32));
+    plan.dispatch(&p, &params, &[&a.buffer, &b.buffer, &y.buffer], groups_for("add", ctx, n)?);
     Ok(())
 }
 
 /// `y[yo..yo+n] = x[xo..xo+n]`.
 pub fn copy(plan: &mut PlanBuilder, x: &GpuTensor, x_offset: usize, y: &GpuTensor, y_offset: usize, n: usize) -> Result<()> {
-    if x_offset + n > x.numel() || y_offset + n > y.numel() {
+    if !fits(x_offset, n, x.numel()) || !fits(y_offset, n, y.numel()) {
         return Err(Error::shape("copy", format!("{n} values of {:?}@{x_offset} -> {:?}@{y_offset}", x.shape, y.shape)));
     }
     let ctx = plan.ctx();
     let p = ctx.kernel(&kernels::COPY, &[])?;
-    let params = CopyParams { n: n as u32, x_offset: x_offset as u32, y_offset: y_offset as u32, _p: 0 };
-    plan.dispatch(&p, &params, &[&x.buffer, &y.buffer], groups_1d(ctx, n.div_ceil(64) as u32));
+    let u = |what, v| u32_of("copy", what, v);
+    let params = CopyParams { n: u("n", n)?, x_offset: u("x_offset", x_offset)?, y_offset: u("y_offset", y_offset)?, _p: 0 };
+    plan.dispatch(&p, &params, &[&x.buffer, &y.buffer], groups_for("copy", ctx, n)?);
     Ok(())
 }
 
@@ -62,25 +70,33 @@ pub fn scale_rows(plan: &mut PlanBuilder, x: &GpuTensor, d: &GpuTensor, y: &GpuT
     }
     let ctx = plan.ctx();
     let p = ctx.kernel(&kernels::SCALE_ROWS, &[])?;
-    let params = ScaleRowsParams { rows: rows as u32, cols: (x.numel() / rows) as u32, ..Default::default() };
-    plan.dispatch(&p, &params, &[&x.buffer, &d.buffer, &y.buffer], groups_1d(ctx, x.numel().div_ceil(64) as u32));
+    let params = ScaleRowsParams {
+        rows: u32_of("scale_rows", "rows", rows)?,
+        cols: u32_of("scale_rows", "cols", x.numel() / rows)?,
+        ..Default::default()
+    };
+    plan.dispatch(&p, &params, &[&x.buffer, &d.buffer, &y.buffer], groups_for("scale_rows", ctx, x.numel())?);
     Ok(())
 }
 
 /// im2col of `img` `[batch, 3, size, size]` into `cols` `[batch*grid*grid, 3*patch*patch]`.
 pub fn patchify(plan: &mut PlanBuilder, img: &GpuTensor, batch: usize, size: usize, patch: usize, cols: &GpuTensor) -> Result<()> {
-    let grid = size / patch;
-    if img.numel() != batch * 3 * size * size || cols.numel() != batch * grid * grid * 3 * patch * patch || grid * patch != size {
+    let grid = size.checked_div(patch).unwrap_or(0);
+    if grid == 0
+        || product(&[batch, 3, size, size]) != Some(img.numel())
+        || product(&[batch, grid, grid, 3, patch, patch]) != Some(cols.numel())
+        || grid * patch != size
+    {
         return Err(Error::shape("patchify", format!("{:?} -> {:?} with patch {patch}", img.shape, cols.shape)));
     }
     let ctx = plan.ctx();
     let p = ctx.kernel(&kernels::PATCHIFY, &[])?;
-    let n = cols.numel();
+    let u = |what, v| u32_of("patchify", what, v);
     plan.dispatch(
         &p,
-        &PatchifyParams { batch: batch as u32, size: size as u32, psize: patch as u32, grid: grid as u32 },
+        &PatchifyParams { batch: u("batch", batch)?, size: u("size", size)?, psize: u("patch", patch)?, grid: u("grid", grid)? },
         &[&img.buffer, &cols.buffer],
-        groups_1d(ctx, n.div_ceil(64) as u32),
+        groups_for("patchify", ctx, cols.numel())?,
     );
     Ok(())
 }
@@ -95,8 +111,11 @@ pub fn vit_embed(
     out: &GpuTensor,
 ) -> Result<()> {
     let width = cls.numel();
-    let tokens = patches.numel() / (batch * width).max(1);
-    if patches.numel() != batch * tokens * width || pos.numel() != (tokens + 1) * width || out.numel() != batch * (tokens + 1) * width {
+    let tokens = patches.numel() / batch.saturating_mul(width).max(1);
+    if product(&[batch, tokens, width]) != Some(patches.numel())
+        || product(&[tokens + 1, width]) != Some(pos.numel())
+        || product(&[batch, tokens + 1, width]) != Some(out.numel())
+    {
         return Err(Error::shape(
             "vit_embed",
             format!("patches {:?}, cls {:?}, pos {:?} -> {:?}", patches.shape, cls.shape, pos.shape, out.shape),
@@ -104,11 +123,12 @@ pub fn vit_embed(
     }
     let ctx = plan.ctx();
     let p = ctx.kernel(&kernels::VIT_EMBED, &[])?;
+    let u = |what, v| u32_of("vit_embed", what, v);
     plan.dispatch(
         &p,
-        &VitEmbedParams { batch: batch as u32, tokens: tokens as u32, width: width as u32, _p: 0 },
+        &VitEmbedParams { batch: u("batch", batch)?, tokens: u("tokens", tokens)?, width: u("width", width)?, _p: 0 },
         &[&patches.buffer, &cls.buffer, &pos.buffer, &out.buffer],
-        groups_1d(ctx, out.numel().div_ceil(64) as u32),
+        groups_for("vit_embed", ctx, out.numel())?,
     );
     Ok(())
 }
@@ -116,16 +136,16 @@ pub fn vit_embed(
 /// `y[c] = max_r x[r, c]` over the first `rows` rows.
 pub fn max_rows(plan: &mut PlanBuilder, x: &GpuTensor, rows: usize, y: &GpuTensor) -> Result<()> {
     let cols = y.numel();
-    if rows == 0 || rows * cols > x.numel() || x.cols() != cols {
+    if rows == 0 || product(&[rows, cols]).is_none_or(|n| n > x.numel()) || x.cols() != cols {
         return Err(Error::shape("max_rows", format!("{rows} rows of {:?} -> {:?}", x.shape, y.shape)));
     }
     let ctx = plan.ctx();
     let p = ctx.kernel(&kernels::MAX_ROWS, &[])?;
     plan.dispatch(
         &p,
-        &MaxRowsParams { rows: rows as u32, cols: cols as u32, ..Default::default() },
+        &MaxRowsParams { rows: u32_of("max_rows", "rows", rows)?, cols: u32_of("max_rows", "cols", cols)?, ..Default::default() },
         &[&x.buffer, &y.buffer],
-        groups_1d(ctx, cols.div_ceil(64) as u32),
+        groups_for("max_rows", ctx, cols)?,
     );
     Ok(())
 }
@@ -141,7 +161,7 @@ pub fn lstm_cell(
     zero_state: bool,
 ) -> Result<()> {
     let hidden = c.numel();
-    if gates_offset + 4 * hidden > gates.numel() || h_offset + hidden > h.numel() {
+    if !fits(gates_offset, hidden.saturating_mul(4), gates.numel()) || !fits(h_offset, hidden, h.numel()) {
         return Err(Error::shape(
             "lstm_cell",
             format!("gates {:?}@{gates_offset}, c {:?}, h {:?}@{h_offset}", gates.shape, c.shape, h.shape),
@@ -149,8 +169,14 @@ pub fn lstm_cell(
     }
     let ctx = plan.ctx();
     let p = ctx.kernel(&kernels::LSTM_CELL, &[])?;
-    let params =
-        LstmCellParams { hidden: hidden as u32, gates_offset: gates_offset as u32, h_offset: h_offset as u32, flags: zero_state as u32 };
-    plan.dispatch(&p, &params, &[&gates.buffer, &c.buffer, &h.buffer], [(hidden as u32).div_ceil(64), 1, 1]);
+    let u = |what, v| u32_of("lstm_cell", what, v);
+    let hidden = u("hidden", hidden)?;
+    let params = LstmCellParams {
+        hidden,
+        gates_offset: u("gates_offset", gates_offset)?,
+        h_offset: u("h_offset", h_offset)?,
+        flags: u32::from(zero_state),
+    };
+    plan.dispatch(&p, &params, &[&gates.buffer, &c.buffer, &h.buffer], [hidden.div_ceil(64), 1, 1]);
     Ok(())
 }

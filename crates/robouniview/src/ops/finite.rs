@@ -4,8 +4,8 @@
 //! whose internals are not finite is an error naming the first such stage, even where later
 //! maths (max-pool, tanh, a threshold) would have hidden it.
 
-use crate::error::{Error, Result};
 use super::params::CheckFiniteParams;
+use crate::error::{Error, Result};
 use crate::gpu::{kernels, GpuTensor, PlanBuilder};
 
 /// Values each invocation checks at least (more when the workgroup count would pass the limit).

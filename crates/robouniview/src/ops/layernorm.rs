@@ -2,8 +2,9 @@
 
 use super::matmul::MatView;
 use super::params::LayerNormParams;
+use super::{groups_for, u32_of};
 use crate::error::{Error, Result};
-use crate::gpu::{groups_1d, kernels, GpuTensor, PlanBuilder};
+use crate::gpu::{kernels, GpuTensor, PlanBuilder};
 
 /// A LayerNorm's parameters on the GPU.
 #[derive(Clone, Debug)]
@@ -17,24 +18,25 @@ pub struct LayerNormW {
 pub fn layernorm(plan: &mut PlanBuilder, x: MatView, rows: usize, ln: &LayerNormW, y: MatView) -> Result<()> {
     let dim = ln.gamma.numel();
     for (what, v) in [("input", &x), ("output", &y)] {
-        let need = if rows == 0 { 0 } else { v.offset + (rows - 1) * v.ld + dim };
-        if need > v.t.numel() || v.ld < dim {
+        let need = if rows == 0 { Some(0) } else { (rows - 1).checked_mul(v.ld).and_then(|r| r.checked_add(v.offset)?.checked_add(dim)) };
+        if need.is_none_or(|n| n > v.t.numel()) || v.ld < dim {
             return Err(Error::shape("layernorm", format!("{what}: {rows}x{dim} exceeds tensor {:?}", v.t.shape)));
         }
     }
     let ctx = plan.ctx();
+    let u = |what, v| u32_of("layernorm", what, v);
     let params = LayerNormParams {
-        rows: rows as u32,
-        dim: dim as u32,
-        flags: ln.beta.is_some() as u32,
+        rows: u("rows", rows)?,
+        dim: u("dim", dim)?,
+        flags: u32::from(ln.beta.is_some()),
         eps: ln.eps,
-        x_offset: x.offset as u32,
-        ldx: x.ld as u32,
-        y_offset: y.offset as u32,
-        ldy: y.ld as u32,
+        x_offset: u("x offset", x.offset)?,
+        ldx: u("x stride", x.ld)?,
+        y_offset: u("y offset", y.offset)?,
+        ldy: u("y stride", y.ld)?,
     };
     let beta = ln.beta.as_ref().map(|b| &b.buffer).unwrap_or(ctx.dummy());
     let pipeline = ctx.kernel(&kernels::LAYERNORM, &[])?;
-    plan.dispatch(&pipeline, &params, &[&x.t.buffer, &ln.gamma.buffer, beta, &y.t.buffer], groups_1d(ctx, rows.div_ceil(64) as u32));
+    plan.dispatch(&pipeline, &params, &[&x.t.buffer, &ln.gamma.buffer, beta, &y.t.buffer], groups_for("layernorm", ctx, rows)?);
     Ok(())
 }

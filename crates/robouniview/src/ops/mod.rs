@@ -1,5 +1,8 @@
 //! Host-side wrappers, one per kernel: each validates shapes and adds dispatches to a plan.
 //! Plain-Rust references of the same maths live in `tests/common` for the kernel tests.
+use crate::error::{Error, Result};
+use crate::gpu::{groups_1d, GpuContext};
+
 pub mod attention;
 pub mod cosformer;
 pub mod deform;
@@ -63,6 +66,28 @@ pub struct ParamsLayout {
     pub name: &'static str,
     pub size: usize,
     pub fields: &'static [ParamField],
+}
+
+/// `offset + n <= len`, without overflow (offsets and counts come from configurations).
+pub(crate) fn fits(offset: usize, n: usize, len: usize) -> bool {
+    offset.checked_add(n).is_some_and(|end| end <= len)
+}
+
+/// The product of `factors`, or `None` when it overflows.
+pub(crate) fn product(factors: &[usize]) -> Option<usize> {
+    factors.iter().try_fold(1usize, |p, &f| p.checked_mul(f))
+}
+
+/// `v` as the u32 a kernel's Params hold, or a shape error of `op` naming `what`. Storage buffers
+/// hold fewer than 2^32 elements (`GpuContext::check_buffer_size`), so counts and offsets inside
+/// one always fit; this turns a violation into an error instead of a wrapped index.
+pub(crate) fn u32_of(op: &'static str, what: &str, v: usize) -> Result<u32> {
+    u32::try_from(v).map_err(|_| Error::shape(op, format!("{what} = {v} exceeds 32-bit indexing")))
+}
+
+/// Workgroups for `n` invocations of 64, split over x and y (see [`groups_1d`]).
+pub(crate) fn groups_for(op: &'static str, ctx: &GpuContext, n: usize) -> Result<[u32; 3]> {
+    Ok(groups_1d(ctx, u32_of(op, "workgroups", n.div_ceil(64))?))
 }
 
 pub use attention::{attention, attention_kv, attention_with, AttentionShape, AttentionVariant};
