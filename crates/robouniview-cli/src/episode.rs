@@ -79,7 +79,10 @@ impl RecordedStep {
 
 impl Episode {
     pub fn open(path: &str) -> Result<Self> {
-        let file = SafetensorsFile::open(path)?;
+        Self::from_file(SafetensorsFile::open(path)?)
+    }
+
+    pub fn from_file(file: SafetensorsFile) -> Result<Self> {
         let steps = steps(&file)?;
         Ok(Self { file, steps })
     }

@@ -1,7 +1,7 @@
 //! The first end-to-end check: a recorded 20-step episode (moving gripper camera, two subtasks,
 //! a truncated instruction) replayed through `Policy` loaded from the tiny weight file, against
-//! the PyTorch reference (`reference/make_policy_fixture.py`): token ids and gripper decisions
-//! identical at every step, actions and intermediate features at relative error <= 1e-4.
+//! the PyTorch reference (`reference/make_policy_fixture.py`): token ids, the reference points'
+//! validity and gripper decisions identical at every step, actions and intermediate features at relative error <= 1e-4.
 use robouniview::ops::WeightStorage;
 use robouniview::policy::PolicyOptions;
 use robouniview_cli::verify::StageReport;
@@ -18,7 +18,7 @@ fn episode_matches_pytorch_end_to_end() {
     )
     .expect("episode replays");
     let stages: Vec<String> = reports.iter().map(|r| r.stage.split(' ').next().unwrap_or("").to_string()).collect();
-    for want in ["media", "token_ids", "pooled", "feature", "lstm_out", "action.arm", "action.gripper", "gripper_prob"] {
+    for want in ["valid", "media", "token_ids", "pooled", "feature", "lstm_out", "action.arm", "action.gripper", "gripper_prob"] {
         assert!(stages.iter().any(|s| s == want), "stage {want} not checked; checked {stages:?}");
     }
     for r in &reports {

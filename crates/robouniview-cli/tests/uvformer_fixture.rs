@@ -1,6 +1,7 @@
 //! UVFormer and gripper branch against the PyTorch reference (`reference/make_fixtures.py`):
-//! reference points, validity and valid_weight exactly; every float stage at relative error
-//! <= 1e-4. Two calibrations with the same weights: the training cameras and an unseen pair.
+//! reference points, validity, points behind a camera and valid_weight exactly; the cameras'
+//! f64 projections at relative error <= 1e-12; every float stage (both halves of each UVFormer
+//! layer included) at relative error <= 1e-4. Two calibrations with the same weights: the training cameras and an unseen pair.
 mod common;
 
 use robouniview_cli::verify::verify_file;
@@ -15,10 +16,19 @@ fn check(name: &str) {
         "calib.gripper",
         "roundtrip.static",
         "roundtrip.gripper",
+        "cam.static.depth",
+        "cam.static.uv",
+        "cam.static.uv_roundtrip",
+        "cam.gripper.depth",
+        "cam.gripper.uv",
+        "cam.gripper.uv_roundtrip",
         "ref_points",
         "ref_valid",
+        "behind",
         "valid_weight",
+        "uvformer.layer.0.self",
         "uvformer.layer.0",
+        "uvformer.layer.1.self",
         "uvformer.layer.1",
         "uvformer.out",
         "sine_pos",

@@ -9,6 +9,7 @@
 //! media, the decoder's hidden state, the LSTM input, its gates and the heads' hidden layers are
 //! scanned for NaN and Inf inside the plans, so a broken model is an error, not a finite action).
 
+use std::sync::Arc;
 use std::time::Instant;
 
 use crate::camera::Camera;
@@ -95,7 +96,7 @@ impl Action {
 
 /// The whole policy.
 pub struct Policy {
-    ctx: GpuContext,
+    ctx: Arc<GpuContext>,
     /// The file's configuration (with [`PolicyOptions::hidden_layers`] applied).
     cfg: ModelConfig,
     /// The image sizes the calibrations must be for (`cameras`, the validity test's W x H).
@@ -203,9 +204,41 @@ impl Policy {
 
     /// Build from any weight source (a file, or synthetic weights for benchmarks).
     pub fn from_source(src: &dyn WeightSource, cfg: ModelConfig, tokenizer: PromptTokenizer, options: &PolicyOptions) -> Result<Self> {
+        Self::build(None, src, cfg, tokenizer, options)
+    }
+
+    /// [`Policy::from_source`] on a device that already exists (`options.gpu` is not used):
+    /// several policies share one GPU, and each reuses the kernels compiled for the others.
+    pub fn from_source_on(
+        ctx: Arc<GpuContext>,
+        src: &dyn WeightSource,
+        cfg: ModelConfig,
+        tokenizer: PromptTokenizer,
+        options: &PolicyOptions,
+    ) -> Result<Self> {
+        Self::build(Some(ctx), src, cfg, tokenizer, options)
+    }
+
+    /// [`Policy::load`] of an open weight file on a device that already exists.
+    pub fn load_file_on(ctx: Arc<GpuContext>, file: &SafetensorsFile, tokenizer: Option<&str>, options: &PolicyOptions) -> Result<Self> {
+        let cfg = ModelConfig::from_file(file)?;
+        let tokenizer = tokenizer_for(file, tokenizer)?;
+        Self::build(Some(ctx), file, cfg, tokenizer, options)
+    }
+
+    fn build(
+        ctx: Option<Arc<GpuContext>>,
+        src: &dyn WeightSource,
+        cfg: ModelConfig,
+        tokenizer: PromptTokenizer,
+        options: &PolicyOptions,
+    ) -> Result<Self> {
         let start = Instant::now();
         let Checked { cfg, full, specs, warnings: load_warnings } = Checked::new(src, cfg, &tokenizer, options)?;
-        let ctx = GpuContext::new(&options.gpu)?;
+        let ctx = match ctx {
+            Some(c) => c,
+            None => Arc::new(GpuContext::new(&options.gpu)?),
+        };
         let w = Loader::new(&ctx, src, options.weight_storage, &specs).with_progress().load(&full)?;
         let media = MediaEncoder::new(&ctx, w.media, &full.media)?;
         let core = PolicyCore::new(&ctx, w.language, &full.language, media.media(), options.timestamps)?;

@@ -39,8 +39,9 @@ impl TensorSpec {
         Self { name: name.into(), shape: shape.to_vec(), init }
     }
 
+    /// Elements (saturating: shapes come from bounded configurations, but never wrap).
     pub fn numel(&self) -> usize {
-        self.shape.iter().product()
+        self.shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)).unwrap_or(usize::MAX)
     }
 }
 
@@ -59,16 +60,32 @@ pub trait WeightSource {
     }
     /// Total bytes of the specs' tensors as stored (for progress reports).
     fn bytes(&self, specs: &[TensorSpec]) -> u64 {
-        specs.iter().map(|s| s.numel() as u64 * 4).sum()
+        specs.iter().map(|s| (s.numel() as u64).saturating_mul(4)).fold(0, u64::saturating_add)
     }
 }
 
-/// A memory-mapped `.safetensors` file.
+/// A memory-mapped `.safetensors` file (or one held in memory, [`SafetensorsFile::from_bytes`]).
 pub struct SafetensorsFile {
     path: String,
-    mmap: memmap2::Mmap,
+    mmap: Bytes,
     data_start: usize,
     meta: Metadata,
+}
+
+/// The file's bytes: mapped from disk, or owned.
+enum Bytes {
+    Mapped(memmap2::Mmap),
+    Owned(Vec<u8>),
+}
+
+impl std::ops::Deref for Bytes {
+    type Target = [u8];
+    fn deref(&self) -> &[u8] {
+        match self {
+            Bytes::Mapped(m) => m,
+            Bytes::Owned(v) => v,
+        }
+    }
 }
 
 fn dtype_name(d: Dtype) -> String {
@@ -83,9 +100,20 @@ impl SafetensorsFile {
         // SAFETY: the file is mapped read-only; a file truncated by another process while mapped
         // is outside what any reader can defend against.
         let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(|source| Error::Io { path: path.clone(), source })?;
+        Self::parse(path, Bytes::Mapped(mmap))
+    }
+
+    /// A file's bytes held in memory (`name` names it in errors): what tests and fuzzing check
+    /// without writing files.
+    pub fn from_bytes(name: &str, bytes: Vec<u8>) -> Result<Self> {
+        Self::parse(name.to_string(), Bytes::Owned(bytes))
+    }
+
+    fn parse(path: String, mmap: Bytes) -> Result<Self> {
         let (n, meta) = safetensors::SafeTensors::read_metadata(&mmap)
             .map_err(|e| Error::Format { path: path.clone(), message: format!("not a valid safetensors file: {e}") })?;
-        Ok(Self { path, mmap, data_start: 8 + n, meta })
+        let data_start = n.checked_add(8).ok_or_else(|| Error::Format { path: path.clone(), message: "header too large".into() })?;
+        Ok(Self { path, mmap, data_start, meta })
     }
 
     pub fn path(&self) -> &str {
@@ -110,9 +138,9 @@ impl SafetensorsFile {
     pub fn raw(&self, name: &str) -> Result<(Dtype, Vec<usize>, &[u8])> {
         let info = self.meta.info(name).ok_or_else(|| Error::MissingTensor { name: name.to_string() })?;
         let (a, b) = info.data_offsets;
-        let bytes = self
-            .mmap
-            .get(self.data_start + a..self.data_start + b)
+        let range = self.data_start.checked_add(a).zip(self.data_start.checked_add(b));
+        let bytes = range
+            .and_then(|(a, b)| self.mmap.get(a..b))
             .ok_or_else(|| Error::Format { path: self.path.clone(), message: format!("tensor `{name}` lies outside the file") })?;
         Ok((info.dtype, info.shape.clone(), bytes))
     }
@@ -192,14 +220,14 @@ impl WeightSource for SafetensorsFile {
 
     fn release(&self, spec: &TensorSpec) {
         #[cfg(unix)]
-        if let Some(info) = self.meta.info(&spec.name) {
+        if let (Some(info), Bytes::Mapped(mmap)) = (self.meta.info(&spec.name), &self.mmap) {
             let page = 4096;
             let start = (self.data_start + info.data_offsets.0).next_multiple_of(page);
             let end = (self.data_start + info.data_offsets.1) / page * page;
             if end > start {
                 // SAFETY: a read-only, file-backed mapping: dropped pages are re-read from the
                 // file if touched again, so no data is lost.
-                let _ = unsafe { self.mmap.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, start, end - start) };
+                let _ = unsafe { mmap.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, start, end - start) };
             }
         }
         #[cfg(not(unix))]

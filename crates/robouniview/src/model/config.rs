@@ -111,12 +111,14 @@ impl Bounds<usize> {
     /// `value` of `field` within the bounds, or an error naming the field, the value and the bounds.
     pub fn check(&self, field: &str, value: usize) -> Result<()> {
         if value < self.min || value > self.max {
-            return Err(Error::Config(format!(
-                "`{field}` = {value} is outside its bounds {}..={} (docs/weights.md, \"Bounds\")",
-                self.min, self.max
-            )));
+            return Err(out_of_bounds(field, &value.to_string(), &self.describe()));
         }
         Ok(())
+    }
+
+    /// The bounds as docs/weights.md writes them: `min..=max`.
+    pub fn describe(&self) -> String {
+        format!("{}..={}", self.min, self.max)
     }
 }
 
@@ -125,13 +127,28 @@ impl Bounds<f64> {
     /// the bounds (NaN and infinities are outside every bound).
     pub fn check(&self, field: &str, value: f64) -> Result<()> {
         if !(value >= self.min && value <= self.max) {
-            return Err(Error::Config(format!(
-                "`{field}` = {value} is outside its bounds [{}, {}] (docs/weights.md, \"Bounds\")",
-                self.min, self.max
-            )));
+            return Err(out_of_bounds(field, &real(value), &self.describe()));
         }
         Ok(())
     }
+
+    /// The bounds as docs/weights.md writes them: `[min, max]`.
+    pub fn describe(&self) -> String {
+        format!("[{}, {}]", real(self.min), real(self.max))
+    }
+}
+
+/// A real as people write it: plain between 1e-4 and 1e6, else with an exponent.
+fn real(v: f64) -> String {
+    if v == 0.0 || (1e-4..1e6).contains(&v.abs()) || !v.is_finite() {
+        format!("{v}")
+    } else {
+        format!("{v:e}")
+    }
+}
+
+fn out_of_bounds(field: &str, value: &str, bounds: &str) -> Error {
+    Error::Config(format!("`{field}` = {value} is outside its bounds {bounds} (docs/weights.md, \"Bounds\")"))
 }
 
 /// `width` splits into `heads` heads whose width is a multiple of 4 and at most 128 (the
@@ -400,10 +417,11 @@ impl ModelConfig {
     /// configuration, every section with its defaults; a configuration that names sections holds
     /// only those stages (the ViT fixture names only `vision`).
     pub fn from_json(s: &str) -> Result<Self> {
-        let value: serde_json::Value = serde_json::from_str(s).map_err(|e| Error::Config(format!("invalid JSON: {e}")))?;
+        let value: serde_json::Value = serde_json::from_str(s).map_err(|e| json_error(s, e))?;
         let c = match value.as_object() {
             Some(sections) if sections.is_empty() => Self::paper(),
-            _ => serde_json::from_value(value).map_err(|e| Error::Config(format!("invalid JSON: {e}")))?,
+            // Parsed from the text (not the value) so a type error has a line and column.
+            _ => serde_json::from_str(s).map_err(|e| json_error(s, e))?,
         };
         c.validate()?;
         Ok(c)
@@ -437,6 +455,15 @@ impl ModelConfig {
         }
         Ok(())
     }
+}
+
+/// serde's message with the text just before the error (serde does not name the field of a
+/// nested value: `"window": -1` reads as "invalid value: integer `-1`, expected usize").
+fn json_error(text: &str, e: serde_json::Error) -> Error {
+    let line = text.lines().nth(e.line().saturating_sub(1)).unwrap_or("");
+    let end = line.char_indices().map(|(i, _)| i).nth(e.column()).unwrap_or(line.len());
+    let start = line[..end].char_indices().rev().map(|(i, _)| i).nth(47).unwrap_or(0);
+    Error::Config(format!("invalid JSON: {e} (near `{}`)", &line[start..end]))
 }
 
 /// The vision half's configuration: every section present.
