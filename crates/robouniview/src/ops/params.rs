@@ -220,4 +220,13 @@ kernel_params! {
         pub _p0: u32,
         pub _p1: u32,
     }
+
+    /// `check_finite`: `bit` is or-ed into the flags word when a value of
+    /// `x[offset .. offset + n]` is NaN or infinite; each invocation checks `per_invocation` values.
+    pub struct CheckFiniteParams {
+        pub n: u32,
+        pub bit: u32,
+        pub offset: u32,
+        pub per_invocation: u32,
+    }
 }
