@@ -41,14 +41,13 @@ impl Encoded {
 
 impl PromptTokenizer {
     pub fn from_file(path: &str) -> Result<Self> {
-        let inner = tokenizers::Tokenizer::from_file(path)
+        let inner = guarded(path, || tokenizers::Tokenizer::from_file(path))?
             .map_err(|e| Error::Format { path: path.into(), message: format!("not a tokenizer.json: {e}") })?;
         Self::check(inner, path)
     }
 
     pub fn from_json(json: &str) -> Result<Self> {
-        let inner = json
-            .parse::<tokenizers::Tokenizer>()
+        let inner = guarded("tokenizer", || json.parse::<tokenizers::Tokenizer>())?
             .map_err(|e| Error::Format { path: "tokenizer".into(), message: format!("not a tokenizer.json: {e}") })?;
         Self::check(inner, "tokenizer")
     }
@@ -103,9 +102,8 @@ impl PromptTokenizer {
         }
         let trimmed = python_strip(instruction);
         let prompt = format!("<image>{trimmed}<|endofchunk|><|endoftext|>");
-        let enc = self
-            .inner
-            .encode(prompt.as_str(), false)
+        let inner = &self.inner;
+        let enc = guarded("instruction", || inner.encode(prompt.as_str(), false))?
             .map_err(|e| Error::BadInput { what: "instruction".into(), message: format!("tokenizer failed: {e}") })?;
         let mut ids = enc.get_ids().to_vec();
         let truncated_from = (ids.len() > self.max_tokens).then_some(ids.len());
@@ -114,6 +112,15 @@ impl PromptTokenizer {
         self.cache = Some((instruction.to_string(), out.clone()));
         Ok(out)
     }
+}
+
+/// `f()`, with a panic inside the tokenizers library (a tokenizer.json it accepts but cannot run)
+/// turned into an error naming `what`.
+fn guarded<T>(what: &str, f: impl FnOnce() -> T) -> Result<T> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).map_err(|_| Error::BadInput {
+        what: what.into(),
+        message: "the tokenizer library failed on it (a malformed tokenizer.json?)".into(),
+    })
 }
 
 /// Python's `str.strip()`: Unicode White_Space plus the separators U+001C..U+001F, which
