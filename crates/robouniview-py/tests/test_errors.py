@@ -53,7 +53,10 @@ def test_bad_step_inputs_are_named_value_errors(policy):
     inf64 = obs.astype(np.float64)
     inf64[2] = 1e300  # beyond float32: rounds to inf
     bad(lambda: step(policy, robot_obs=inf64), ValueError, "robot state", "inf")
-    bad(lambda: step(policy, instruction="   "), ValueError, "instruction", "empty")
+    # An empty instruction runs the authors' 3-token prompt, with a warning (as the Rust API).
+    empty = step(policy, instruction="   ")
+    assert any("instruction is empty" in w for w in empty.warnings), empty.warnings
+    policy.reset()
     big = np.zeros((200, 200, 3), np.uint8)
     bad(lambda: step(policy, rgb_gripper=big), ValueError, "gripper camera", "200x200", "84x84")
     k = cs.intrinsic
