@@ -58,7 +58,7 @@ pub fn verify_path(ctx: &GpuContext, path: &str, options: &VerifyOptions) -> Res
 }
 
 /// Tensors of a fixture that none of the stages it holds reads (inputs and expected outputs
-/// aside).
+/// aside): the media, language and occupancy stages, as far as the fixture holds their inputs.
 pub fn fixture_warnings(f: &SafetensorsFile) -> Result<Vec<String>> {
     if !f.metadata().contains_key("robouniview.config") {
         return Ok(Vec::new());
@@ -73,6 +73,13 @@ pub fn fixture_warnings(f: &SafetensorsFile) -> Result<Vec<String>> {
     }
     if f.contains("input.step.0.media") {
         specs.extend(robouniview::model::expected_tensors(&cfg.language()?)?);
+    }
+    if f.contains(crate::verify_occupancy::INPUT) {
+        if let Some(grid) = cfg.uvformer.as_ref().map(|u| u.grid_config()) {
+            if let Some(occ) = robouniview::model::occupancy::OccupancyConfig::from_file(f, &grid)? {
+                specs.extend(robouniview::model::occupancy::tensor_specs(&occ)?);
+            }
+        }
     }
     let unused = robouniview::model::unused_tensors(f, &specs, cfg.decoder.as_ref());
     Ok(unused.into_iter().map(|n| format!("fixture has an unused tensor `{n}`")).collect())

@@ -6,7 +6,7 @@ mod common;
 use robouniview::gpu::PlanBuilder;
 use robouniview::model::occupancy::{OccupancyConfig, OccupancyHead};
 use robouniview::weights::SafetensorsFile;
-use robouniview_cli::verify::{rel_err, verify_file};
+use robouniview_cli::verify::{fixture_warnings, rel_err, verify_file};
 
 fn path() -> String {
     common::repo_path("tests/fixtures/occupancy_tiny.safetensors")
@@ -26,6 +26,9 @@ fn every_stage_of_the_occupancy_decoder_matches_pytorch() {
         println!("{}", r.line());
         assert!(r.pass, "{}", r.line());
     }
+    // Every decoder tensor is read: none is reported unused.
+    let warnings = fixture_warnings(&SafetensorsFile::open(path()).unwrap()).unwrap();
+    assert!(warnings.is_empty(), "{warnings:?}");
 }
 
 #[test]

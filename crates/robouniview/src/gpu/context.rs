@@ -323,11 +323,6 @@ impl GpuContext {
         Ok(pipeline)
     }
 
-    /// Number of distinct pipelines built so far.
-    pub fn pipeline_count(&self) -> usize {
-        self.pipelines.lock().map(|p| p.len()).unwrap_or(0)
-    }
-
     /// Block until all submitted work is done.
     pub fn wait(&self, submission: Option<wgpu::SubmissionIndex>) -> Result<()> {
         let polled = self.device.poll(wgpu::PollType::Wait { submission_index: submission, timeout: None });
