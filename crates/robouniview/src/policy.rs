@@ -1,5 +1,7 @@
 //! The robot-facing runtime: [`Policy::load`] once, [`Policy::step`] every control step,
-//! [`Policy::reset`] at the start of each subtask.
+//! [`Policy::reset`] at the start of each subtask. One policy serves several robots when loaded
+//! with [`PolicyOptions::max_robots`]: [`Policy::step_robot`], [`Policy::reset_robot`] and
+//! [`Policy::step_batch`] keep one LSTM history per robot.
 //!
 //! Everything GPU-side is built at load: weights, activation buffers, and the dispatch plans
 //! (one per prompt length 1..=32 for the decoder, one per history length for the LSTM head), so
@@ -48,7 +50,16 @@ pub struct PolicyOptions {
     /// memory and traffic, f32 accumulation; floats then agree with the f32 reference to
     /// [`F16_REL_TOL`], not 1e-4). Works on every adapter.
     pub weight_storage: WeightStorage,
+    /// Robot slots, each with its own LSTM history (0 or 1: one robot). Every slot past the
+    /// first costs a `[window, d]` f32 buffer (12 x 2048 x 4 = 96 KiB in the paper model).
+    pub max_robots: usize,
 }
+
+/// A robot slot of a policy loaded with [`PolicyOptions::max_robots`]: 0..max_robots.
+pub type RobotId = usize;
+
+/// Most robot slots a policy may be loaded with.
+pub const MAX_ROBOTS: usize = 1024;
 
 /// Host-side time of the last step's parts, in milliseconds.
 #[derive(Debug, Clone, Default)]
@@ -268,6 +279,9 @@ impl Policy {
         options: &PolicyOptions,
     ) -> Result<Self> {
         let start = Instant::now();
+        if options.max_robots > MAX_ROBOTS {
+            return Err(Error::BadInput { what: "max_robots".into(), message: format!("is {}, at most {MAX_ROBOTS}", options.max_robots) });
+        }
         let Checked { cfg, full, specs, warnings: load_warnings } = Checked::new(src, cfg, &tokenizer, options)?;
         let ctx = match ctx {
             Some(c) => c,
@@ -275,7 +289,7 @@ impl Policy {
         };
         let w = Loader::new(&ctx, src, options.weight_storage, &specs).with_progress().load(&full)?;
         let media = MediaEncoder::new(&ctx, w.media, &full.media)?;
-        let core = PolicyCore::new(&ctx, w.language, &full.language, media.media(), options.timestamps)?;
+        let core = PolicyCore::new(&ctx, w.language, &full.language, media.media(), options.timestamps, options.max_robots)?;
         let mut plan = if options.timestamps { PlanBuilder::new(&ctx) } else { PlanBuilder::new(&ctx).without_timestamps() };
         media.record(&mut plan)?;
         ops::check_finite(&mut plan, media.media(), 0, media.media().numel(), MEDIA_FLAG, core.flags())?;
@@ -340,9 +354,25 @@ impl Policy {
         }
     }
 
-    /// Start a new subtask: clears the LSTM history.
+    /// Start a new subtask: clears the LSTM history (robot 0's, the one [`Policy::step`] runs).
     pub fn reset(&mut self) {
-        self.core.reset();
+        // Robot 0 is always a slot.
+        let _ = self.core.reset_robot(0);
+    }
+
+    /// Robot slots, chosen at load ([`PolicyOptions::max_robots`], at least 1).
+    pub fn max_robots(&self) -> usize {
+        self.core.robots()
+    }
+
+    /// Start a new subtask for `robot`: clears its LSTM history only.
+    pub fn reset_robot(&mut self, robot: RobotId) -> Result<()> {
+        self.core.reset_robot(robot)
+    }
+
+    /// `robot`'s steps since its last reset (0 for an id that is not a slot).
+    pub fn robot_steps(&self, robot: RobotId) -> usize {
+        self.core.robot_steps(robot)
     }
 
     /// Benchmarks only: time the steady state (LSTM over a full history) without running
@@ -351,9 +381,9 @@ impl Policy {
         self.core.assume_full_history();
     }
 
-    /// Steps since the last reset.
+    /// Steps since the last reset (robot 0's).
     pub fn steps_since_reset(&self) -> usize {
-        self.core.steps_since_reset()
+        self.core.robot_steps(0)
     }
 
     /// Token ids of an instruction's prompt (cached until the instruction changes).
@@ -372,9 +402,27 @@ impl Policy {
     /// One control step. Every input is checked before anything is written (calibrations, image
     /// sizes against the calibrations and the model's `cameras`, robot state, instruction), and a
     /// step whose internals go NaN or infinite is an [`Error::NonFiniteStep`] naming the first
-    /// such stage. A step that fails leaves the history as it was.
+    /// such stage. A step that fails leaves the history as it was. This is robot 0's step.
     pub fn step(&mut self, obs: &Observation) -> Result<Action> {
+        self.step_robot(0, obs)
+    }
+
+    /// Several robots' steps, in the order given: one result per entry, so one robot's bad input
+    /// (or an id that is not a slot) is that robot's error only. A robot listed twice steps twice.
+    ///
+    /// For now the robots run one after another inside (each a [`Policy::step_robot`]: its own
+    /// submit and readback; histories are swapped with GPU buffer copies), so a batch costs the
+    /// sum of its steps; running the vision half and the decoder on the whole batch at once is a
+    /// later step. Each robot's action is bit-identical to the one it gets stepping alone.
+    pub fn step_batch(&mut self, batch: &[(RobotId, Observation)]) -> Vec<Result<Action>> {
+        batch.iter().map(|(robot, obs)| self.step_robot(*robot, obs)).collect()
+    }
+
+    /// One control step of `robot` ([`Policy::step`]'s checks and errors, and an error naming
+    /// the robot for an id that is not a slot): reads and extends that robot's history only.
+    pub fn step_robot(&mut self, robot: RobotId, obs: &Observation) -> Result<Action> {
         let start = Instant::now();
+        self.core.check_robot(robot)?;
         let cams = [(obs.calib_static, &obs.rgb_static, "static"), (obs.calib_gripper, &obs.rgb_gripper, "gripper")];
         for (cam, img, name) in cams {
             cam.validate(name)?;
@@ -393,6 +441,8 @@ impl Policy {
         }
         let t0 = Instant::now();
         let enc = self.tokenizer.encode(obs.instruction)?;
+        // Before `prepare`, which picks the head plan from the robot's history length.
+        self.core.select_robot(&self.ctx, robot)?;
         let mut warnings = enc.warnings();
         let plans = self.core.prepare(&self.ctx, &enc.ids, obs.robot_obs)?;
         let t1 = Instant::now();

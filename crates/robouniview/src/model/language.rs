@@ -67,7 +67,18 @@ fn non_finite(flags: u32) -> Error {
     Error::NonFiniteStep { stage, later: set.collect() }
 }
 
+/// A robot's LSTM state while another robot's is in the head's history buffers: its step count
+/// since its reset and, when it has stepped, a copy of its history (`[window, d]`).
+struct ParkedRobot {
+    steps: usize,
+    history: Option<GpuTensor>,
+}
+
 /// Decoder + policy head over a media tensor: the language half of a step.
+///
+/// The head's history buffers hold one robot's history at a time (the active robot's); the
+/// other robots' histories are parked in buffers of their own, allocated at load, and swapped in
+/// with GPU buffer copies when another robot steps ([`PolicyCore::select_robot`]).
 pub struct PolicyCore {
     decoder: Decoder,
     head: PolicyHead,
@@ -88,6 +99,10 @@ pub struct PolicyCore {
     out: [f32; 9],
     /// The plans the last step ran.
     last: (usize, usize),
+    /// Per robot slot: its parked state (the active robot's entry is stale while it is active).
+    robots: Vec<ParkedRobot>,
+    /// The robot whose history is in the head's buffers (`steps` and `current` are its).
+    active: usize,
 }
 
 impl PolicyCore {
@@ -95,10 +110,19 @@ impl PolicyCore {
     /// tensors validated in `src` first (the decoder fixture; a policy loads both halves together).
     pub fn load(ctx: &GpuContext, src: &dyn WeightSource, storage: WeightStorage, cfg: &LanguageConfig, media: &GpuTensor) -> Result<Self> {
         let w = Loader::load_validated(ctx, src, storage, cfg)?;
-        Self::new(ctx, w, cfg, media, false)
+        Self::new(ctx, w, cfg, media, false, 1)
     }
 
-    pub(crate) fn new(ctx: &GpuContext, w: Weights<Gpu>, cfg: &LanguageConfig, media: &GpuTensor, timestamps: bool) -> Result<Self> {
+    /// `robots` slots of LSTM history (at least one); with more than one, each gets a parking
+    /// buffer of `[window, d]` floats.
+    pub(crate) fn new(
+        ctx: &GpuContext,
+        w: Weights<Gpu>,
+        cfg: &LanguageConfig,
+        media: &GpuTensor,
+        timestamps: bool,
+        robots: usize,
+    ) -> Result<Self> {
         let builder = |ctx| if timestamps { PlanBuilder::new(ctx) } else { PlanBuilder::new(ctx).without_timestamps() };
         let (dc, pc) = (&cfg.decoder, &cfg.policy);
         let d = dc.d_model;
@@ -125,7 +149,89 @@ impl PolicyCore {
             head_plans.push(plan.finish()?);
         }
         let readback = Readback::new(ctx, "policy.readback", 9 * 4)?;
-        Ok(Self { decoder, head, decoder_plans, head_plans, flags, readback, steps: 0, current: 0, out: [0.0; 9], last: (0, 0) })
+        let robots = robots.max(1);
+        let robots = (0..robots)
+            .map(|r| {
+                let history = if robots > 1 { Some(ctx.tensor(&format!("policy.robot.{r}.history"), &[pc.window, d])?) } else { None };
+                Ok(ParkedRobot { steps: 0, history })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            decoder,
+            head,
+            decoder_plans,
+            head_plans,
+            flags,
+            readback,
+            steps: 0,
+            current: 0,
+            out: [0.0; 9],
+            last: (0, 0),
+            robots,
+            active: 0,
+        })
+    }
+
+    /// Robot slots (chosen at load).
+    pub fn robots(&self) -> usize {
+        self.robots.len()
+    }
+
+    /// An error naming `robot` when it is not a slot.
+    pub(crate) fn check_robot(&self, robot: usize) -> Result<()> {
+        if robot < self.robots.len() {
+            return Ok(());
+        }
+        Err(Error::BadInput {
+            what: "robot".into(),
+            message: format!("id {robot} is not one of the {} robot slots chosen at load (0..{})", self.robots.len(), self.robots.len()),
+        })
+    }
+
+    /// Make `robot`'s history the one the next step reads and extends: park the active robot's
+    /// history (a GPU copy of its current buffer), bring `robot`'s back into buffer 0. Nothing is
+    /// copied when `robot` is already active or a history is empty. The copies are submitted
+    /// here, so they run before the next step's commands.
+    pub(crate) fn select_robot(&mut self, ctx: &GpuContext, robot: usize) -> Result<()> {
+        self.check_robot(robot)?;
+        if robot == self.active {
+            return Ok(());
+        }
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        let parked = &mut self.robots[self.active];
+        parked.steps = self.steps;
+        if let (true, Some(buf)) = (self.steps > 0, &parked.history) {
+            self.head.save_history(&mut enc, self.current, buf);
+        }
+        let next = &self.robots[robot];
+        if let (true, Some(buf)) = (next.steps > 0, &next.history) {
+            self.head.restore_history(&mut enc, buf);
+        }
+        self.steps = next.steps;
+        self.current = 0;
+        self.active = robot;
+        ctx.queue.submit([enc.finish()]);
+        Ok(())
+    }
+
+    /// Clear `robot`'s history (its next step starts a subtask).
+    pub(crate) fn reset_robot(&mut self, robot: usize) -> Result<()> {
+        self.check_robot(robot)?;
+        if robot == self.active {
+            self.reset();
+        } else {
+            self.robots[robot].steps = 0;
+        }
+        Ok(())
+    }
+
+    /// `robot`'s steps since its reset.
+    pub(crate) fn robot_steps(&self, robot: usize) -> usize {
+        if robot == self.active {
+            self.steps
+        } else {
+            self.robots.get(robot).map_or(0, |r| r.steps)
+        }
     }
 
     /// The non-finite guard's flags word, for the plans that run before this half's (the media).
@@ -140,12 +246,13 @@ impl PolicyCore {
         Ok(v)
     }
 
+    /// Clear the active robot's history.
     pub fn reset(&mut self) {
         self.steps = 0;
         self.current = 0;
     }
 
-    /// Steps since the last reset.
+    /// The active robot's steps since its last reset.
     pub fn steps_since_reset(&self) -> usize {
         self.steps
     }
@@ -153,7 +260,11 @@ impl PolicyCore {
     /// Benchmarks: from now on run as if the history were full (the LSTM over `window`
     /// features, the steady state of a long subtask), whatever the history holds.
     pub fn assume_full_history(&mut self) {
-        self.steps = self.steps.max(self.head.window());
+        let window = self.head.window();
+        self.steps = self.steps.max(window);
+        for r in &mut self.robots {
+            r.steps = r.steps.max(window);
+        }
     }
 
     /// Upload the robot state and the prompt (each checked before it is written); returns the

@@ -159,6 +159,21 @@ impl PolicyHead {
         self.cfg.window
     }
 
+    /// The bytes of one history buffer (`[window, d]` f32).
+    pub(crate) fn history_bytes(&self) -> u64 {
+        (self.cfg.window * self.d * 4) as u64
+    }
+
+    /// Copy history buffer `current` into `dst` (a `[window, d]` tensor): park a robot's history.
+    pub(crate) fn save_history(&self, enc: &mut wgpu::CommandEncoder, current: usize, dst: &GpuTensor) {
+        enc.copy_buffer_to_buffer(&self.history[current].buffer, 0, &dst.buffer, 0, Some(self.history_bytes()));
+    }
+
+    /// Copy `src` (a `[window, d]` tensor) into history buffer 0: bring a parked history back.
+    pub(crate) fn restore_history(&self, enc: &mut wgpu::CommandEncoder, src: &GpuTensor) {
+        enc.copy_buffer_to_buffer(&src.buffer, 0, &self.history[0].buffer, 0, Some(self.history_bytes()));
+    }
+
     /// This step's LSTM input: the pooled hidden state plus the state embedding `[1, d]`.
     pub(crate) fn feature(&self) -> &GpuTensor {
         &self.feature
