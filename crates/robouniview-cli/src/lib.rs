@@ -1,11 +1,12 @@
 //! What only the `robouniview` command needs: fixture verification against the PyTorch
-//! reference outputs, recorded-episode readers, benchmarks, synthetic inputs and the soak test.
-//! The runtime itself is the `robouniview` library crate; nothing here is on a robot's hot path.
+//! reference outputs, recorded-episode readers, benchmarks, synthetic inputs, the soak test and
+//! the policy server (`serve`). The runtime itself is the `robouniview` library crate.
 
 pub mod bench;
 pub mod episode;
 pub mod output;
 pub mod report;
+pub mod serve;
 pub mod soak;
 pub mod synthetic;
 pub mod verify;

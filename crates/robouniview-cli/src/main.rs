@@ -149,6 +149,37 @@ enum Cmd {
         #[command(flatten)]
         device: DeviceArgs,
     },
+    /// Serve the policy over WebSocket (docs/server.md): msgpack requests and replies as openpi's
+    /// policy server, one robot with its own history per connection, concurrent requests
+    /// stepped together. Stops on SIGINT or SIGTERM.
+    Serve {
+        #[arg(long)]
+        weights: String,
+        /// tokenizer.json (default: the one in the weight file's metadata).
+        #[arg(long)]
+        tokenizer: Option<String>,
+        #[arg(long, default_value = "127.0.0.1")]
+        host: String,
+        /// 0 picks a free port (printed on the `listening on` line).
+        #[arg(long, default_value_t = 8000)]
+        port: u16,
+        /// Most requests stepped in one batch.
+        #[arg(long, default_value_t = 8)]
+        max_batch: usize,
+        /// How long a batch's first request waits for others, in milliseconds.
+        #[arg(long, default_value_t = 2.0)]
+        batch_wait_ms: f64,
+        /// Robot slots: the most connections served at once (each keeps its own LSTM history).
+        #[arg(long, default_value_t = 32)]
+        max_robots: usize,
+        /// Largest message accepted, in bytes; a larger one closes its connection (code 1009).
+        #[arg(long, default_value_t = robouniview_cli::serve::DEFAULT_MAX_MESSAGE_BYTES)]
+        max_message_bytes: usize,
+        #[command(flatten)]
+        storage: StorageArgs,
+        #[command(flatten)]
+        device: DeviceArgs,
+    },
     /// Per-stage latency on synthetic paper-size weights (default), or matmul GFLOP/s.
     Bench {
         /// paper, tiny, or a weight file.
@@ -338,6 +369,37 @@ fn run_episode(weights: &str, tokenizer: Option<&str>, episode: &str, storage: W
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
+fn serve(
+    weights: &str,
+    tokenizer: Option<&str>,
+    host: &str,
+    port: u16,
+    max_batch: usize,
+    batch_wait_ms: f64,
+    max_robots: usize,
+    max_message_bytes: usize,
+    storage: WeightStorage,
+    device: &DeviceArgs,
+) -> Result<()> {
+    use robouniview_cli::serve::{print_listening, serve, ServeOptions};
+    if !(0.0..=10_000.0).contains(&batch_wait_ms) {
+        return Err(robouniview::Error::BadInput { what: "--batch-wait-ms".into(), message: format!("{batch_wait_ms} (use 0 to 10000)") });
+    }
+    let options = ServeOptions {
+        host: host.to_string(),
+        port,
+        max_batch,
+        batch_wait: std::time::Duration::from_secs_f64(batch_wait_ms / 1e3),
+        max_robots,
+        max_message_bytes,
+    };
+    let policy_options = PolicyOptions { gpu: device.options()?, weight_storage: storage, ..Default::default() };
+    serve(weights, tokenizer, policy_options, options, print_listening)?;
+    outln!("server stopped");
+    Ok(())
+}
+
 fn view(req: robouniview_cli::view::ViewRequest, out: &str) -> Result<()> {
     use robouniview_cli::view::{render, write_png};
     let report = render(&req)?;
@@ -445,6 +507,19 @@ fn main() -> ExitCode {
                 view(req, out).map(|_| true)
             })
         }
+        Cmd::Serve { weights, tokenizer, host, port, max_batch, batch_wait_ms, max_robots, max_message_bytes, storage, device } => serve(
+            weights,
+            tokenizer.as_deref(),
+            host,
+            *port,
+            *max_batch,
+            *batch_wait_ms,
+            *max_robots,
+            *max_message_bytes,
+            storage.storage(),
+            device,
+        )
+        .map(|_| true),
         Cmd::Bench { model, stage, steps, warmup, matmul, seed, json, profile, storage, device } => {
             run_bench(model, stage, *steps, *warmup, matmul.as_deref(), *seed, *json, *profile, storage.storage(), device).map(|_| true)
         }
