@@ -27,9 +27,23 @@ if [ "${ROBOUNIVIEW_TEST_PYBULLET:-1}" = 1 ] && ! python -c "import pybullet" 2>
         echo "pybullet: no wheel for this Python; the PyBullet checks are skipped"
 fi
 
+# openpi's WebSocket client (optional): its test against `robouniview serve` is skipped without
+# it. Without its dependency pins (numpy < 2); it needs only websockets and msgpack here.
+if [ "${ROBOUNIVIEW_TEST_OPENPI:-1}" = 1 ] && ! python -c "import openpi_client" 2>/dev/null; then
+    pip install --quiet --no-deps openpi-client==0.1.2 ||
+        echo "openpi-client: not installed; its server test is skipped"
+fi
+
 # The README's install command, with the venv's pinned maturin and the committed Cargo.lock.
 export MATURIN_PEP517_ARGS="--locked"
 pip install --quiet --no-build-isolation --force-reinstall --no-deps ./crates/robouniview-py
+
+# The `robouniview` binary for the server tests (tests/test_server.py); built already under
+# scripts/test.sh.
+if [ -z "${ROBOUNIVIEW_BIN:-}" ]; then
+    cargo build --release --locked -p robouniview-cli --bin robouniview
+    export ROBOUNIVIEW_BIN="$PWD/target/release/robouniview"
+fi
 
 # Vulkan loaders warn when this is unset; a private mode-700 folder silences it.
 if [ -z "${XDG_RUNTIME_DIR:-}" ] || [ ! -d "${XDG_RUNTIME_DIR}" ]; then

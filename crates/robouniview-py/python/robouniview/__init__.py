@@ -5,6 +5,8 @@
     policy.reset()  # at the start of each subtask
 
 `robouniview.calvin.RoboUniViewModel` is a drop-in model for the CALVIN evaluation harness.
+`robouniview.client.PolicyClient(host, port)` steps a policy served by `robouniview serve`
+(the `client` extra: websockets and msgpack); import it from `robouniview.client`.
 """
 
 from ._robouniview import (

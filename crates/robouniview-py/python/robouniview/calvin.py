@@ -36,11 +36,14 @@ that form is accepted too.
 """
 
 import os
-from typing import Any, Optional, Sequence, Tuple, Union
+from typing import TYPE_CHECKING, Any, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
 from ._robouniview import Action, Camera, Policy
+
+if TYPE_CHECKING:
+    from .client import PolicyClient
 
 __all__ = [
     "RoboUniViewModel",
@@ -104,6 +107,13 @@ def find_cameras(env: Any) -> Tuple[Any, Any]:
     )
 
 
+def _is_policy_like(policy: Any) -> bool:
+    """A policy object other than `Policy` (a `PolicyClient`): callable `step` and `reset`."""
+    if isinstance(policy, (str, bytes, os.PathLike)):
+        return False
+    return callable(getattr(policy, "step", None)) and callable(getattr(policy, "reset", None))
+
+
 def _rgb(obs: Any, key: str) -> np.ndarray:
     try:
         return obs["rgb_obs"][key]
@@ -116,27 +126,29 @@ class RoboUniViewModel:
 
     RoboUniViewModel(policy, env=None, *, physics=None, action_dtype=np.float16, **policy_options)
 
-    - policy: a `robouniview.Policy`, or the path of a weight file (then loaded with
-      `policy_options`: tokenizer, backend, adapter, weights_f16).
+    - policy: a `robouniview.Policy`, a `robouniview.client.PolicyClient` (the policy behind
+      `robouniview serve`; any object with `step` and `reset` of `Policy`'s signature works), or
+      the path of a weight file (then loaded with `policy_options`: tokenizer, backend, adapter,
+      weights_f16).
     - env: the calvin_env environment whose cameras give the calibrations (or pass it to `step`).
     - physics: the pybullet module (imported when None), or a stand-in with `getLinkState`,
       `getMatrixFromQuaternion` and `computeViewMatrix`.
     - action_dtype: dtype of the returned action (the authors' wrapper returns float16).
 
     After each step, `last_action` holds the runtime's `Action` (gripper probability, latency,
-    warnings).
+    warnings; a `RemoteAction` through a client).
     """
 
     def __init__(
         self,
-        policy: Union[Policy, str, "os.PathLike[str]"],
+        policy: Union[Policy, "PolicyClient", str, "os.PathLike[str]"],
         env: Any = None,
         *,
         physics: Any = None,
         action_dtype: Any = np.float16,
         **policy_options: Any,
     ) -> None:
-        if isinstance(policy, Policy):
+        if isinstance(policy, Policy) or _is_policy_like(policy):
             if policy_options:
                 raise TypeError(f"RoboUniViewModel: options {sorted(policy_options)} apply only when policy is a path")
             self.policy = policy
