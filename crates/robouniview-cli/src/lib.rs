@@ -3,7 +3,9 @@
 //! the policy server (`serve`). The runtime itself is the `robouniview` library crate.
 
 pub mod bench;
+pub mod bench_batch;
 pub mod episode;
+pub mod load_test;
 pub mod output;
 pub mod report;
 pub mod serve;

@@ -180,6 +180,26 @@ enum Cmd {
         #[command(flatten)]
         device: DeviceArgs,
     },
+    /// N WebSocket clients against a running `robouniview serve`, each stepping synthetic
+    /// observations (CALVIN's cameras) as fast as replies come: steps/s, round-trip latency,
+    /// the server's step times and batch sizes.
+    LoadTest {
+        #[arg(long, default_value = "127.0.0.1")]
+        host: String,
+        #[arg(long, default_value_t = 8000)]
+        port: u16,
+        #[arg(long, default_value_t = 4)]
+        clients: usize,
+        /// Requests per client.
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+        /// Longest wait for one reply, in seconds.
+        #[arg(long, default_value_t = 120)]
+        timeout_s: u64,
+        /// One JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
     /// Per-stage latency on synthetic paper-size weights (default), or matmul GFLOP/s.
     Bench {
         /// paper, tiny, or a weight file.
@@ -209,6 +229,11 @@ enum Cmd {
         /// GPU time per kernel instead of per stage (needs timestamp queries).
         #[arg(long)]
         profile: bool,
+        /// Throughput of batched steps instead: comma-separated batch sizes (`1,2,4,8`), B robots
+        /// with their own histories per batch; steps/s and per-robot latency per size
+        /// (`--steps` timed batches per size).
+        #[arg(long)]
+        batch: Option<String>,
         #[command(flatten)]
         storage: StorageArgs,
         #[command(flatten)]
@@ -326,6 +351,28 @@ fn run_bench(
         }
     };
     print_bench(&report, json)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn bench_batch(
+    model: &str,
+    batch: &str,
+    steps: usize,
+    warmup: usize,
+    seed: u64,
+    json: bool,
+    storage: WeightStorage,
+    device: &DeviceArgs,
+) -> Result<()> {
+    use robouniview_cli::bench_batch::{bench_batches, parse_batches};
+    let batches = parse_batches(batch)?;
+    let report = bench_batches(&device.options()?, &ModelChoice::parse(model), &batches, steps, warmup, seed, storage)?;
+    if json {
+        outln!("{}", report.to_json());
+        Ok(())
+    } else {
+        robouniview_cli::output::text(&report.to_text())
+    }
 }
 
 /// The report on standard output, its warnings (unused tensors of a weight file) on standard error.
@@ -520,8 +567,21 @@ fn main() -> ExitCode {
             device,
         )
         .map(|_| true),
-        Cmd::Bench { model, stage, steps, warmup, matmul, seed, json, profile, storage, device } => {
+        Cmd::Bench { model, steps, warmup, seed, json, batch: Some(batch), storage, device, .. } => {
+            bench_batch(model, batch, *steps, *warmup, *seed, *json, storage.storage(), device).map(|_| true)
+        }
+        Cmd::Bench { model, stage, steps, warmup, matmul, seed, json, profile, batch: None, storage, device } => {
             run_bench(model, stage, *steps, *warmup, matmul.as_deref(), *seed, *json, *profile, storage.storage(), device).map(|_| true)
+        }
+        Cmd::LoadTest { host, port, clients, steps, timeout_s, json } => {
+            robouniview_cli::load_test::load_test(host, *port, *clients, *steps, std::time::Duration::from_secs(*timeout_s)).and_then(|r| {
+                if *json {
+                    outln!("{}", r.to_json());
+                    Ok(true)
+                } else {
+                    robouniview_cli::output::text(&r.to_text()).map(|_| true)
+                }
+            })
         }
     };
     match result {

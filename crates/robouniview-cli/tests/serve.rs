@@ -390,4 +390,9 @@ fn bad_messages_and_dropped_connections_leave_the_others_served() {
     assert_eq!(act, alone[0].0);
     assert_eq!(get(&reply, "robot_steps").and_then(Value::as_u64), Some(1));
     assert!(healthz(&server.addr).ends_with("OK\n"));
+
+    // The load-test command's client against the same server: every request answered.
+    let port: u16 = server.addr.rsplit(':').next().unwrap().parse().unwrap();
+    let report = robouniview_cli::load_test::load_test("127.0.0.1", port, 2, 3, REPLY_TIMEOUT).expect("load test runs");
+    assert_eq!((report.round_trip_ms.len(), report.batch_sizes.iter().filter(|b| **b >= 1.0).count()), (6, 6));
 }
