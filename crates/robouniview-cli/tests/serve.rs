@@ -33,14 +33,16 @@ struct Server {
 
 impl Server {
     fn start(extra: &[&str]) -> Server {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_robouniview"))
+        let child = Command::new(env!("CARGO_BIN_EXE_robouniview"))
             .args(["serve", "--weights", &repo_path("tests/fixtures/policy_tiny.safetensors"), "--host", "127.0.0.1", "--port", "0"])
             .args(extra)
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
             .spawn()
             .expect("the robouniview binary starts");
-        let stdout = child.stdout.take().unwrap();
+        // Killed and waited for on drop, however the start goes.
+        let mut server = Server { child, addr: String::new() };
+        let stdout = server.child.stdout.take().unwrap();
         let (tx, rx) = std::sync::mpsc::channel();
         std::thread::spawn(move || {
             for line in BufReader::new(stdout).lines().map_while(Result::ok) {
@@ -53,7 +55,8 @@ impl Server {
             if let Some(rest) = line.strip_prefix("listening on ws://") {
                 let addr = rest.split_whitespace().next().unwrap().to_string();
                 assert!(addr.starts_with("127.0.0.1:"), "{line}");
-                return Server { child, addr };
+                server.addr = addr;
+                return server;
             }
         }
     }
@@ -212,9 +215,13 @@ fn episode() -> (Episode, Vec<RecordedStep>) {
     (ep, steps)
 }
 
-/// Steps in `order` through the in-process policy (fresh history, resets as flagged).
-fn in_process(steps: &[RecordedStep], order: &[usize]) -> Vec<([f32; 7], f32)> {
-    let mut p = Policy::load(&repo_path("tests/fixtures/policy_tiny.safetensors"), None, &PolicyOptions::default()).unwrap();
+fn load_policy() -> Policy {
+    Policy::load(&repo_path("tests/fixtures/policy_tiny.safetensors"), None, &PolicyOptions::default()).unwrap()
+}
+
+/// Steps in `order` through the in-process policy (from a reset, then resets as flagged).
+fn in_process(p: &mut Policy, steps: &[RecordedStep], order: &[usize]) -> Vec<([f32; 7], f32)> {
+    p.reset();
     order
         .iter()
         .map(|&s| {
@@ -240,7 +247,7 @@ fn healthz(addr: &str) -> String {
 fn the_episode_through_the_server_gives_the_fixture_actions() {
     let (ep, steps) = episode();
     let order: Vec<usize> = (0..steps.len()).collect();
-    let alone = in_process(&steps, &order);
+    let alone = in_process(&mut load_policy(), &steps, &order);
     let server = Server::start(&[]);
     let health = healthz(&server.addr);
     assert!(health.starts_with("HTTP/1.1 200") && health.ends_with("OK\n"), "{health}");
@@ -283,7 +290,9 @@ fn four_concurrent_clients_get_their_actions_alone() {
     let n = steps.len();
     // Different episodes: the recorded steps rotated by 5 per client (each starts with a reset).
     let orders: Vec<Vec<usize>> = (0..4).map(|c| (0..n).map(|s| (s + 5 * c) % n).collect()).collect();
-    let alone: Vec<_> = orders.iter().map(|o| in_process(&steps, o)).collect();
+    let mut policy = load_policy();
+    let alone: Vec<_> = orders.iter().map(|o| in_process(&mut policy, &steps, o)).collect();
+    drop(policy);
     let server = Server::start(&["--max-batch", "4", "--batch-wait-ms", "200"]);
     let steps = Arc::new(steps);
     let barrier = Arc::new(Barrier::new(4));
@@ -331,7 +340,7 @@ fn four_concurrent_clients_get_their_actions_alone() {
 #[test]
 fn bad_messages_and_dropped_connections_leave_the_others_served() {
     let (_, steps) = episode();
-    let alone = in_process(&steps, &[0, 1, 2]);
+    let alone = in_process(&mut load_policy(), &steps, &[0, 1, 2]);
     let server = Server::start(&["--max-message-bytes", "1000000"]);
     let (mut a, _) = server.connect();
     assert_eq!(a.step(&steps[0]).0, alone[0].0);

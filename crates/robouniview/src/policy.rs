@@ -50,8 +50,8 @@ pub struct PolicyOptions {
     /// memory and traffic, f32 accumulation; floats then agree with the f32 reference to
     /// [`F16_REL_TOL`], not 1e-4). Works on every adapter.
     pub weight_storage: WeightStorage,
-    /// Robot slots, each with its own LSTM history (0 or 1: one robot). Every slot past the
-    /// first costs a `[window, d]` f32 buffer (12 x 2048 x 4 = 96 KiB in the paper model).
+    /// Robot slots, each with its own LSTM history (0 or 1: one robot). With more than one,
+    /// each slot costs a `[window, d]` f32 buffer (12 x 2048 x 4 = 96 KiB in the paper model).
     pub max_robots: usize,
 }
 
