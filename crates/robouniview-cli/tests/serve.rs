@@ -3,8 +3,9 @@
 //! <= 1e-4, the episode fixture's tolerance; gripper decisions identical) and the in-process
 //! policy's (<= 1e-5 relative; bit-identical is expected); 4 concurrent clients replaying
 //! different step orders get what each gets alone (<= 1e-5) and are stepped in shared batches; a
-//! malformed message, an oversized one and a dropped connection leave the others served; SIGTERM
-//! stops the server cleanly. Every wait is bounded (server start 180 s, each reply 120 s).
+//! malformed message, an oversized one and a dropped connection leave the others served; a
+//! connection past the robot slots is refused; SIGTERM stops the server cleanly, closing open
+//! connections. Every wait is bounded (server start 180 s, each reply 120 s).
 //!
 //! The client here encodes its requests itself, as openpi's msgpack-numpy packer does (numpy
 //! arrays as maps with bin keys), independently of the server's codec.
@@ -279,9 +280,30 @@ fn the_episode_through_the_server_gives_the_fixture_actions() {
         other => panic!("{other:?}"),
     }
     assert_eq!(c.step(&steps[0]).0, alone[0].0);
-    drop(c);
+    // SIGTERM with a connection open: it is closed with 1001 (going away), the process exits 0.
     let status = server.terminate();
     assert!(status.success(), "exit status after SIGTERM: {status:?}");
+    match c.recv() {
+        Reply::Closed(why) => assert!(why.contains("shutting down"), "{why}"),
+        other => panic!("expected the close frame, got {other:?}"),
+    }
+}
+
+#[test]
+fn connections_past_the_robot_slots_are_refused() {
+    let server = Server::start(&["--max-robots", "1"]);
+    let (_first, meta) = server.connect();
+    assert_eq!(get(&meta, "max_robots").and_then(Value::as_u64), Some(1));
+    let (mut ws, _) = tungstenite::connect(format!("ws://{}", server.addr)).expect("connects");
+    if let MaybeTlsStream::Plain(s) = ws.get_mut() {
+        s.set_read_timeout(Some(REPLY_TIMEOUT)).unwrap();
+    }
+    let mut second = Client { ws };
+    match second.recv() {
+        Reply::Text(t) => assert!(t.contains("full") && t.contains("--max-robots"), "{t}"),
+        other => panic!("expected an error frame, got {other:?}"),
+    }
+    assert!(matches!(second.recv(), Reply::Closed(_)));
 }
 
 #[test]
