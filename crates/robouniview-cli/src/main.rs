@@ -149,6 +149,57 @@ enum Cmd {
         #[command(flatten)]
         device: DeviceArgs,
     },
+    /// Serve the policy over WebSocket (docs/server.md): msgpack requests and replies as openpi's
+    /// policy server, one robot with its own history per connection, concurrent requests
+    /// stepped together. Stops on SIGINT or SIGTERM.
+    Serve {
+        #[arg(long)]
+        weights: String,
+        /// tokenizer.json (default: the one in the weight file's metadata).
+        #[arg(long)]
+        tokenizer: Option<String>,
+        #[arg(long, default_value = "127.0.0.1")]
+        host: String,
+        /// 0 picks a free port (printed on the `listening on` line).
+        #[arg(long, default_value_t = 8000)]
+        port: u16,
+        /// Most requests stepped in one batch.
+        #[arg(long, default_value_t = 8)]
+        max_batch: usize,
+        /// How long a batch's first request waits for others, in milliseconds.
+        #[arg(long, default_value_t = 2.0)]
+        batch_wait_ms: f64,
+        /// Robot slots: the most connections served at once (each keeps its own LSTM history).
+        #[arg(long, default_value_t = 32)]
+        max_robots: usize,
+        /// Largest message accepted, in bytes; a larger one closes its connection (code 1009).
+        #[arg(long, default_value_t = robouniview_cli::serve::DEFAULT_MAX_MESSAGE_BYTES)]
+        max_message_bytes: usize,
+        #[command(flatten)]
+        storage: StorageArgs,
+        #[command(flatten)]
+        device: DeviceArgs,
+    },
+    /// N WebSocket clients against a running `robouniview serve`, each stepping synthetic
+    /// observations (CALVIN's cameras) as fast as replies come: steps/s, round-trip latency,
+    /// the server's step times and batch sizes.
+    LoadTest {
+        #[arg(long, default_value = "127.0.0.1")]
+        host: String,
+        #[arg(long, default_value_t = 8000)]
+        port: u16,
+        #[arg(long, default_value_t = 4)]
+        clients: usize,
+        /// Requests per client.
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+        /// Longest wait for one reply, in seconds.
+        #[arg(long, default_value_t = 120)]
+        timeout_s: u64,
+        /// One JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
     /// Per-stage latency on synthetic paper-size weights (default), or matmul GFLOP/s.
     Bench {
         /// paper, tiny, or a weight file.
@@ -178,6 +229,11 @@ enum Cmd {
         /// GPU time per kernel instead of per stage (needs timestamp queries).
         #[arg(long)]
         profile: bool,
+        /// Throughput of batched steps instead: comma-separated batch sizes (`1,2,4,8`), B robots
+        /// with their own histories per batch; steps/s and per-robot latency per size
+        /// (`--steps` timed batches per size).
+        #[arg(long)]
+        batch: Option<String>,
         #[command(flatten)]
         storage: StorageArgs,
         #[command(flatten)]
@@ -297,6 +353,28 @@ fn run_bench(
     print_bench(&report, json)
 }
 
+#[allow(clippy::too_many_arguments)]
+fn bench_batch(
+    model: &str,
+    batch: &str,
+    steps: usize,
+    warmup: usize,
+    seed: u64,
+    json: bool,
+    storage: WeightStorage,
+    device: &DeviceArgs,
+) -> Result<()> {
+    use robouniview_cli::bench_batch::{bench_batches, parse_batches};
+    let batches = parse_batches(batch)?;
+    let report = bench_batches(&device.options()?, &ModelChoice::parse(model), &batches, steps, warmup, seed, storage)?;
+    if json {
+        outln!("{}", report.to_json());
+        Ok(())
+    } else {
+        robouniview_cli::output::text(&report.to_text())
+    }
+}
+
 /// The report on standard output, its warnings (unused tensors of a weight file) on standard error.
 fn print_bench(report: &bench::BenchReport, json: bool) -> Result<()> {
     for w in &report.warnings {
@@ -335,6 +413,37 @@ fn run_episode(weights: &str, tokenizer: Option<&str>, episode: &str, storage: W
         });
         outln!("{line}");
     }
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn serve(
+    weights: &str,
+    tokenizer: Option<&str>,
+    host: &str,
+    port: u16,
+    max_batch: usize,
+    batch_wait_ms: f64,
+    max_robots: usize,
+    max_message_bytes: usize,
+    storage: WeightStorage,
+    device: &DeviceArgs,
+) -> Result<()> {
+    use robouniview_cli::serve::{print_listening, serve, ServeOptions};
+    if !(0.0..=10_000.0).contains(&batch_wait_ms) {
+        return Err(robouniview::Error::BadInput { what: "--batch-wait-ms".into(), message: format!("{batch_wait_ms} (use 0 to 10000)") });
+    }
+    let options = ServeOptions {
+        host: host.to_string(),
+        port,
+        max_batch,
+        batch_wait: std::time::Duration::from_secs_f64(batch_wait_ms / 1e3),
+        max_robots,
+        max_message_bytes,
+    };
+    let policy_options = PolicyOptions { gpu: device.options()?, weight_storage: storage, ..Default::default() };
+    serve(weights, tokenizer, policy_options, options, print_listening)?;
+    outln!("server stopped");
     Ok(())
 }
 
@@ -445,8 +554,34 @@ fn main() -> ExitCode {
                 view(req, out).map(|_| true)
             })
         }
-        Cmd::Bench { model, stage, steps, warmup, matmul, seed, json, profile, storage, device } => {
+        Cmd::Serve { weights, tokenizer, host, port, max_batch, batch_wait_ms, max_robots, max_message_bytes, storage, device } => serve(
+            weights,
+            tokenizer.as_deref(),
+            host,
+            *port,
+            *max_batch,
+            *batch_wait_ms,
+            *max_robots,
+            *max_message_bytes,
+            storage.storage(),
+            device,
+        )
+        .map(|_| true),
+        Cmd::Bench { model, steps, warmup, seed, json, batch: Some(batch), storage, device, .. } => {
+            bench_batch(model, batch, *steps, *warmup, *seed, *json, storage.storage(), device).map(|_| true)
+        }
+        Cmd::Bench { model, stage, steps, warmup, matmul, seed, json, profile, batch: None, storage, device } => {
             run_bench(model, stage, *steps, *warmup, matmul.as_deref(), *seed, *json, *profile, storage.storage(), device).map(|_| true)
+        }
+        Cmd::LoadTest { host, port, clients, steps, timeout_s, json } => {
+            robouniview_cli::load_test::load_test(host, *port, *clients, *steps, std::time::Duration::from_secs(*timeout_s)).and_then(|r| {
+                if *json {
+                    outln!("{}", r.to_json());
+                    Ok(true)
+                } else {
+                    robouniview_cli::output::text(&r.to_text()).map(|_| true)
+                }
+            })
         }
     };
     match result {
