@@ -1,5 +1,5 @@
-//! `robouniview bench --batch 1,2,4,8`: throughput of [`Policy::step_batch`] with B robots, each
-//! with its own history (steady state: the LSTM over a full window). Per robot, the latency is the
+//! `robouniview bench --batch 1,2,4,8`: throughput of [`Policy::step_batch`] with B robots in one
+//! submission (the policy loaded with `max_batch` = the largest B), each with its own history (steady state: the LSTM over a full window). Per robot, the latency is the
 //! whole batch's wall-clock time, as a server replies to a batch's robots when it has run.
 
 use std::time::Instant;
@@ -59,7 +59,7 @@ pub fn bench_batches(
     storage: WeightStorage,
 ) -> Result<BatchReport> {
     let max_robots = batches.iter().copied().max().unwrap_or(1);
-    let options = PolicyOptions { gpu: gpu.clone(), weight_storage: storage, max_robots, ..Default::default() };
+    let options = PolicyOptions { gpu: gpu.clone(), weight_storage: storage, max_robots, max_batch: max_robots, ..Default::default() };
     let (mut policy, name) = match model {
         ModelChoice::Paper | ModelChoice::Tiny => {
             let (cfg, name) =
@@ -116,7 +116,7 @@ pub fn bench_batches(
 impl BatchReport {
     pub fn to_text(&self) -> String {
         let mut s = format!(
-            "adapter: {}\nmodel: {}, loaded in {:.0} ms\n{} timed batches per size; robots run one after another inside a batch\n{:>6} {:>12} {:>18} {:>15}\n",
+            "adapter: {}\nmodel: {}, loaded in {:.0} ms\n{} timed batches per size; each batch one submission (vision half per robot, decoder over all robots' rows, heads per robot)\n{:>6} {:>12} {:>18} {:>15}\n",
             self.adapter, self.model, self.load_ms, self.rounds, "batch", "steps/s", "robot median ms", "robot p90 ms"
         );
         for r in &self.rows {

@@ -5,7 +5,8 @@
 //!
 //! Everything GPU-side is built at load: weights, activation buffers, and the dispatch plans
 //! (one per prompt length 1..=32 for the decoder, one per history length for the LSTM head), so
-//! a step allocates no GPU buffer. A step uploads the images, reference points, prompt
+//! a step allocates no GPU buffer (a batch of [`Policy::step_batch`] records its decoder plan,
+//! one per robot count and padded prompt length, on first use). A step uploads the images, reference points, prompt
 //! embeddings and robot state, records the media, decoder and head plans into one command
 //! encoder, submits once and reads back 7 floats and the non-finite guard's flags word (the
 //! media, the decoder's hidden state, the LSTM input, its gates and the heads' hidden layers are
@@ -53,6 +54,12 @@ pub struct PolicyOptions {
     /// Robot slots, each with its own LSTM history (0 or 1: one robot). With more than one,
     /// each slot costs a `[window, d]` f32 buffer (12 x 2048 x 4 = 96 KiB in the paper model).
     pub max_robots: usize,
+    /// Robots one [`Policy::step_batch`] submission runs together (0 or 1: one at a time, as
+    /// [`Policy::step_robot`]; at most `max_robots`). With more, the decoder's activations are
+    /// sized for `max_batch` prompts of 32 tokens and its cross-attention keys for `max_batch`
+    /// media, each robot gets an input slot (its two images, reference points and state) and a
+    /// second `[window, d]` history buffer.
+    pub max_batch: usize,
 }
 
 /// A robot slot of a policy loaded with [`PolicyOptions::max_robots`]: 0..max_robots.
@@ -104,6 +111,15 @@ impl Action {
         let a = self.arm;
         [a[0], a[1], a[2], a[3], a[4], a[5], self.gripper]
     }
+}
+
+/// A batch entry whose inputs are in their slot, waiting for the batch's submission.
+struct Staged {
+    /// Its place in the caller's list.
+    index: usize,
+    robot: RobotId,
+    ids: Vec<u32>,
+    warnings: Vec<String>,
 }
 
 /// The whole policy.
@@ -288,8 +304,12 @@ impl Policy {
             None => Arc::new(GpuContext::new(&options.gpu)?),
         };
         let w = Loader::new(&ctx, src, options.weight_storage, &specs).with_progress().load(&full)?;
-        let media = MediaEncoder::new(&ctx, w.media, &full.media)?;
-        let core = PolicyCore::new(&ctx, w.language, &full.language, media.media(), options.timestamps, options.max_robots)?;
+        if options.max_batch > MAX_ROBOTS {
+            return Err(Error::BadInput { what: "max_batch".into(), message: format!("is {}, at most {MAX_ROBOTS}", options.max_batch) });
+        }
+        let batch = if options.max_robots > 1 { options.max_batch.clamp(1, options.max_robots) } else { 1 };
+        let media = MediaEncoder::with_slots(&ctx, w.media, &full.media, batch)?;
+        let core = PolicyCore::new(&ctx, w.language, &full.language, media.media(), options.timestamps, options.max_robots, batch)?;
         let mut plan = if options.timestamps { PlanBuilder::new(&ctx) } else { PlanBuilder::new(&ctx).without_timestamps() };
         media.record(&mut plan)?;
         ops::check_finite(&mut plan, media.media(), 0, media.media().numel(), MEDIA_FLAG, core.flags())?;
@@ -365,6 +385,12 @@ impl Policy {
         self.core.robots()
     }
 
+    /// Robots one [`Policy::step_batch`] submission runs together, chosen at load
+    /// ([`PolicyOptions::max_batch`], at least 1, at most the robot slots).
+    pub fn max_batch(&self) -> usize {
+        self.core.max_batch()
+    }
+
     /// Start a new subtask for `robot`: clears its LSTM history only.
     pub fn reset_robot(&mut self, robot: RobotId) -> Result<()> {
         self.core.reset_robot(robot)
@@ -410,19 +436,103 @@ impl Policy {
     /// Several robots' steps, in the order given: one result per entry, so one robot's bad input
     /// (or an id that is not a slot) is that robot's error only. A robot listed twice steps twice.
     ///
-    /// For now the robots run one after another inside (each a [`Policy::step_robot`]: its own
-    /// submit and readback; histories are swapped with GPU buffer copies), so a batch costs the
-    /// sum of its steps; running the vision half and the decoder on the whole batch at once is a
-    /// later step. Each robot's action is bit-identical to the one it gets stepping alone.
+    /// On a policy loaded with [`PolicyOptions::max_batch`] > 1, up to that many distinct robots
+    /// run as one command-buffer submission with one readback: each robot's inputs are checked
+    /// and uploaded to its own slot, the vision half (ViT, UVFormer, PETR, perceiver) runs once
+    /// per robot inside the submission into the robot's media slot, the decoder runs once over
+    /// every robot's prompt (right-padded to the longest; each prompt's rows are unchanged by
+    /// the padding, docs/model.md §6) with its matmuls over all robots' rows, and the pooling and
+    /// LSTM head run per robot over its real rows and its own history. Matmuls over more rows may
+    /// sum in another order, so an action agrees with the robot's step alone to about 1e-5
+    /// relative rather than bit for bit. A robot whose internals go non-finite gets its
+    /// [`Error::NonFiniteStep`] (its own flags word) and keeps its history; the others step.
+    /// A longer list, or a robot listed again, runs in further submissions, in order. Afterwards
+    /// [`Policy::occupancy`] decodes the unified view of the last submission's first robot.
+    ///
+    /// With `max_batch` 1 the robots run one after another ([`Policy::step_robot`] each: its own
+    /// submit and readback), bit-identical to stepping alone.
     pub fn step_batch(&mut self, batch: &[(RobotId, Observation)]) -> Vec<Result<Action>> {
-        batch.iter().map(|(robot, obs)| self.step_robot(*robot, obs)).collect()
+        let size = self.core.max_batch();
+        if size <= 1 {
+            return batch.iter().map(|(robot, obs)| self.step_robot(*robot, obs)).collect();
+        }
+        let mut results: Vec<Option<Result<Action>>> = batch.iter().map(|_| None).collect();
+        let mut staged: Vec<Staged> = Vec::with_capacity(size);
+        let start = Instant::now();
+        for (index, (robot, obs)) in batch.iter().enumerate() {
+            if staged.len() == size || staged.iter().any(|s| s.robot == *robot) {
+                self.run_staged(&mut staged, &mut results, start);
+            }
+            match self.stage(staged.len(), *robot, obs) {
+                Ok((ids, warnings)) => staged.push(Staged { index, robot: *robot, ids, warnings }),
+                Err(e) => results[index] = Some(Err(e)),
+            }
+        }
+        self.run_staged(&mut staged, &mut results, start);
+        results.into_iter().map(|r| r.unwrap_or_else(|| Err(Error::Gpu("a batch entry was not run".into())))).collect()
     }
 
-    /// One control step of `robot` ([`Policy::step`]'s checks and errors, and an error naming
-    /// the robot for an id that is not a slot): reads and extends that robot's history only.
-    pub fn step_robot(&mut self, robot: RobotId, obs: &Observation) -> Result<Action> {
-        let start = Instant::now();
-        self.core.check_robot(robot)?;
+    /// Check one batch entry and upload its inputs to batch slot `slot`; returns its prompt and
+    /// warnings. A robot that fails here has written nothing the batch reads.
+    fn stage(&mut self, slot: usize, robot: RobotId, obs: &Observation) -> Result<(Vec<u32>, Vec<String>)> {
+        self.check_cameras(obs)?;
+        let enc = self.tokenizer.encode(obs.instruction)?;
+        self.core.check_entry(robot, &enc.ids, obs.robot_obs)?;
+        let mut warnings = enc.warnings();
+        let normalized = self.pre.prepare(&[("static camera image", &obs.rgb_static), ("gripper camera image", &obs.rgb_gripper)])?;
+        warnings.extend(self.media.write_slot(&self.ctx, slot, normalized, [obs.calib_static, obs.calib_gripper])?);
+        self.core.write_state_slot(&self.ctx, slot, obs.robot_obs)?;
+        Ok((enc.ids, warnings))
+    }
+
+    /// Run the staged robots as one submission (the vision half per robot, the decoder over all,
+    /// the heads per robot) and fill their results; empties `staged`.
+    fn run_staged(&mut self, staged: &mut Vec<Staged>, results: &mut [Option<Result<Action>>], start: Instant) {
+        if staged.is_empty() {
+            return;
+        }
+        let t0 = Instant::now();
+        let mut enc = self.ctx.device.create_command_encoder(&Default::default());
+        // The first robot last: the unified view left for `occupancy` is its.
+        for slot in (0..staged.len()).rev() {
+            self.media.load_slot(&mut enc, slot);
+            self.core.clear_flags(&mut enc);
+            self.media_plan.encode(&mut enc);
+            self.core.save_media_slot(&mut enc, slot, self.media.media());
+        }
+        let entries: Vec<(usize, &[u32])> = staged.iter().map(|s| (s.robot, s.ids.as_slice())).collect();
+        let outs = self.core.step_batch(&self.ctx, enc, &entries);
+        self.stepped = true;
+        let gpu_ms = t0.elapsed().as_secs_f64() * 1e3;
+        self.timings = StepTimings { gpu_ms, ..Default::default() };
+        let latency_ms = start.elapsed().as_secs_f64() * 1e3;
+        match outs {
+            Ok(outs) => {
+                for (s, out) in staged.drain(..).zip(outs) {
+                    results[s.index] = Some(out.map(|o| Action {
+                        arm: o.arm,
+                        gripper: o.gripper,
+                        gripper_prob: o.gripper_prob,
+                        warnings: s.warnings,
+                        latency_ms,
+                    }));
+                }
+            }
+            Err(e) => {
+                let message = e.to_string();
+                let mut first = Some(e);
+                for s in staged.drain(..) {
+                    // The batch's error for its first robot, the same in words for the others.
+                    let e = first.take().unwrap_or_else(|| Error::Gpu(format!("the batch this robot ran in failed: {message}")));
+                    results[s.index] = Some(Err(e));
+                }
+            }
+        }
+    }
+
+    /// The calibrations and image sizes of an observation, against each other and the model's
+    /// `cameras`.
+    fn check_cameras(&self, obs: &Observation) -> Result<()> {
         let cams = [(obs.calib_static, &obs.rgb_static, "static"), (obs.calib_gripper, &obs.rgb_gripper, "gripper")];
         for (cam, img, name) in cams {
             cam.validate(name)?;
@@ -439,6 +549,15 @@ impl Policy {
                 });
             }
         }
+        Ok(())
+    }
+
+    /// One control step of `robot` ([`Policy::step`]'s checks and errors, and an error naming
+    /// the robot for an id that is not a slot): reads and extends that robot's history only.
+    pub fn step_robot(&mut self, robot: RobotId, obs: &Observation) -> Result<Action> {
+        let start = Instant::now();
+        self.core.check_robot(robot)?;
+        self.check_cameras(obs)?;
         let t0 = Instant::now();
         let enc = self.tokenizer.encode(obs.instruction)?;
         // Before `prepare`, which picks the head plan from the robot's history length.

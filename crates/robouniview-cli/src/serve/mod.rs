@@ -117,7 +117,8 @@ fn start_policy(
     let thread = std::thread::Builder::new()
         .name("policy".into())
         .spawn(move || {
-            let policy_options = PolicyOptions { max_robots: options.max_robots, ..policy_options };
+            // The batcher's batches run as one submission each (`Policy::step_batch`).
+            let policy_options = PolicyOptions { max_robots: options.max_robots, max_batch: options.max_batch, ..policy_options };
             match Policy::load(&weights, tokenizer.as_deref(), &policy_options) {
                 Ok(policy) => {
                     for w in policy.load_warnings() {

@@ -197,9 +197,12 @@ pub(crate) struct Decoder {
     w: Weights<Gpu>,
     /// This step's prompt embeddings (host gather from `wte`).
     embed: Vec<f32>,
-    /// The prompt length last written.
+    /// The prompt length last written (the first robot's, after a batch).
     tokens: usize,
-    /// Residual stream `[32, d]`; rows 0..T hold the prompt. After the plan: the hidden state.
+    /// Prompts one plan runs together (at least 1): the activations have `batch * 32` rows.
+    batch: usize,
+    /// Residual stream `[batch * 32, d]`; rows b*T..(b+1)*T hold robot b's prompt, right-padded
+    /// to the batch's longest, T. After the plan: the hidden state.
     x: GpuTensor,
     h: GpuTensor,
     q: GpuTensor,
@@ -216,20 +219,23 @@ pub(crate) struct Decoder {
 pub const MAX_TOKENS: usize = crate::tokenizer::MAX_TOKENS;
 
 impl Decoder {
-    pub(crate) fn new(ctx: &GpuContext, w: Weights<Gpu>, c: &DecoderConfig, media_rows: usize) -> Result<Self> {
+    /// Activations for `batch` prompts at once (at least 1), each of up to 32 tokens.
+    pub(crate) fn new(ctx: &GpuContext, w: Weights<Gpu>, c: &DecoderConfig, media_rows: usize, batch: usize) -> Result<Self> {
         let d = c.d_model;
         let inner = c.cross_heads * c.cross_dim_head;
-        let t = MAX_TOKENS;
+        let batch = batch.max(1);
+        let t = MAX_TOKENS * batch;
         Ok(Self {
             cfg: c.clone(),
             media_rows,
             w,
             embed: Vec::with_capacity(t * d),
             tokens: 0,
+            batch,
             x: ctx.tensor("decoder.x", &[t, d])?,
             h: ctx.tensor("decoder.h", &[t, d])?,
             q: ctx.tensor("decoder.q", &[t, inner])?,
-            kv: ctx.tensor("decoder.kv", &[media_rows, 2 * inner])?,
+            kv: ctx.tensor("decoder.kv", &[batch * media_rows, 2 * inner])?,
             attn: ctx.tensor("decoder.attn", &[t, d.max(inner)])?,
             ff: ctx.tensor("decoder.ff", &[t, d * c.mlp_ratio.max(c.cross_ff_mult)])?,
             qkv: ctx.tensor("decoder.qkv", &[t, 3 * d])?,
@@ -242,25 +248,47 @@ impl Decoder {
     /// Write a prompt's token embeddings (a host gather from `wte`) into rows 0..T of the
     /// residual stream. Checks the length (1..=32) and every id before writing anything.
     pub(crate) fn write_prompt(&mut self, ctx: &GpuContext, ids: &[u32]) -> Result<()> {
+        self.write_prompts(ctx, &[ids]).map(|_| ())
+    }
+
+    /// A prompt's length (1..=32) and ids (inside the vocabulary), checked without writing.
+    pub(crate) fn check_prompt(&self, ids: &[u32]) -> Result<()> {
         let t = ids.len();
         if t == 0 || t > MAX_TOKENS {
             return Err(Error::BadInput { what: "prompt".into(), message: format!("{t} tokens (1..={MAX_TOKENS})") });
         }
+        match ids.iter().find(|&&id| id as usize >= self.cfg.vocab) {
+            Some(id) => {
+                Err(Error::BadInput { what: "token id".into(), message: format!("{id} is outside the vocabulary of {}", self.cfg.vocab) })
+            }
+            None => Ok(()),
+        }
+    }
+
+    /// Write several robots' prompts (at most the batch chosen at load), each right-padded to
+    /// the longest, T, with copies of its last token: robot b's rows are b*T..(b+1)*T. Causal
+    /// attention keeps the padding out of the real rows (docs/model.md §6). Every prompt is
+    /// checked before anything is written; returns T.
+    pub(crate) fn write_prompts(&mut self, ctx: &GpuContext, prompts: &[&[u32]]) -> Result<usize> {
+        if prompts.is_empty() || prompts.len() > self.batch {
+            return Err(Error::shape("decoder", format!("{} prompts at once, the load chose 1..={}", prompts.len(), self.batch)));
+        }
+        for ids in prompts {
+            self.check_prompt(ids)?;
+        }
+        let t = prompts.iter().map(|p| p.len()).max().unwrap_or(1);
         let d = self.cfg.d_model;
         self.embed.clear();
-        for &id in ids {
-            let r = id as usize;
-            if r >= self.cfg.vocab {
-                return Err(Error::BadInput {
-                    what: "token id".into(),
-                    message: format!("{id} is outside the vocabulary of {}", self.cfg.vocab),
-                });
+        for ids in prompts {
+            let last = ids[ids.len() - 1];
+            for &id in ids.iter().chain(std::iter::repeat_n(&last, t - ids.len())) {
+                let r = id as usize;
+                self.embed.extend_from_slice(&self.w.wte[r * d..(r + 1) * d]);
             }
-            self.embed.extend_from_slice(&self.w.wte[r * d..(r + 1) * d]);
         }
         ctx.write_at(&self.x, 0, &self.embed)?;
-        self.tokens = t;
-        Ok(())
+        self.tokens = prompts[0].len();
+        Ok(t)
     }
 
     /// [`Probe::Hidden`](super::probe::Probe::Hidden): rows 0..T of the hidden state of the last prompt written.
@@ -281,9 +309,24 @@ impl Decoder {
 
     /// Every layer for a prompt of `t` tokens, attending to `media` (`media_rows` x media width).
     pub(crate) fn record(&self, plan: &mut PlanBuilder, t: usize, media: &GpuTensor) -> Result<()> {
+        self.record_batch(plan, 1, t, media)
+    }
+
+    /// Every layer for `batch` prompts of `t` tokens (padded) as `batch * t` rows, prompt b
+    /// attending to its own media, rows b*media_rows.. of `media`. The matmuls and LayerNorms
+    /// run over all rows at once (each weight read once per batch); attention per prompt.
+    pub(crate) fn record_batch(&self, plan: &mut PlanBuilder, batch: usize, t: usize, media: &GpuTensor) -> Result<()> {
         if t == 0 || t > MAX_TOKENS {
             return Err(Error::BadInput { what: "prompt".into(), message: format!("{t} tokens (1..={MAX_TOKENS})") });
         }
+        if batch == 0 || batch > self.batch || media.rows() < batch * self.media_rows {
+            return Err(Error::shape(
+                "decoder",
+                format!("{batch} prompts over media {:?} (the load chose 1..={} of {} rows)", media.shape, self.batch, self.media_rows),
+            ));
+        }
+        let (bt, seq_t) = (batch * t, t);
+        let t = bt;
         let c = &self.cfg;
         let d = c.d_model;
         let inner = c.cross_heads * c.cross_dim_head;
@@ -291,12 +334,12 @@ impl Decoder {
             // Gated cross-attention: x += tanh(g) * to_out(attn(to_q(LN x), to_kv(media))).
             ops::layernorm(plan, self.x.mat(), t, &xa.norm, self.h.mat())?;
             ops::matmul(plan, self.h.mat(), t, &xa.to_q, self.q.mat(), Activation::None, false)?;
-            ops::matmul(plan, media.mat(), self.media_rows, &xa.to_kv, self.kv.mat(), Activation::None, false)?;
+            ops::matmul(plan, media.mat(), batch * self.media_rows, &xa.to_kv, self.kv.mat(), Activation::None, false)?;
             let cross = AttentionShape {
-                batch: 1,
+                batch,
                 heads: c.cross_heads,
                 head_dim: c.cross_dim_head,
-                seq_q: t,
+                seq_q: seq_t,
                 seq_k: self.media_rows,
                 q_offset: 0,
                 q_stride: inner,
@@ -324,11 +367,11 @@ impl Decoder {
             ops::layernorm(plan, MatView { t: &self.qkv, offset: d, ld: 3 * d }, t, &b.k_ln, self.kn.mat())?;
             let hd = c.head_dim();
             let selfattn = AttentionShape {
-                batch: 1,
+                batch,
                 heads: c.heads,
                 head_dim: hd,
-                seq_q: t,
-                seq_k: t,
+                seq_q: seq_t,
+                seq_k: seq_t,
                 q_offset: 0,
                 q_stride: d,
                 k_offset: 0,

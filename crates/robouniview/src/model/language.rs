@@ -1,8 +1,11 @@
 //! The language half of a control step: the decoder over the prompt and the media, the policy
 //! head's pooling, state embedding, LSTM history and action heads. Plans are recorded at load,
-//! one per prompt length 1..=32 for the decoder and one per history length for the head.
+//! one per prompt length 1..=32 for the decoder and one per history length for the head; for
+//! batches, the decoder's plan per (robots, padded prompt length) on first use.
 
 use super::config::LanguageConfig;
+use std::collections::HashMap;
+
 use super::decoder::{self, Decoder, MAX_TOKENS};
 use super::loader::{Gpu, HasWeights, Kind, Loader, Scope};
 use super::policy_head::{self, PolicyHead, ARM_DIMS};
@@ -67,11 +70,49 @@ fn non_finite(flags: u32) -> Error {
     Error::NonFiniteStep { stage, later: set.collect() }
 }
 
+/// The action in a head's readback (6 arm values, the gripper probability, unused, the guard's
+/// flags word), or the error for a step whose internals or action are not finite.
+fn head_output(out: &[f32]) -> Result<HeadOutput> {
+    let flags = out[8].to_bits();
+    if flags != 0 {
+        return Err(non_finite(flags));
+    }
+    let mut arm = [0f32; ARM_DIMS];
+    arm.copy_from_slice(&out[..ARM_DIMS]);
+    let prob = out[ARM_DIMS];
+    if arm.iter().chain(std::iter::once(&prob)).any(|v| !v.is_finite()) {
+        return Err(Error::NonFiniteStep { stage: "action".into(), later: Vec::new() });
+    }
+    Ok(HeadOutput { arm, gripper: if prob > 0.5 { 1.0 } else { -1.0 }, gripper_prob: prob })
+}
+
 /// A robot's LSTM state while another robot's is in the head's history buffers: its step count
-/// since its reset and, when it has stepped, a copy of its history (`[window, d]`).
+/// since its reset and, when it has stepped, a copy of its history (`[window, d]`) in
+/// `history[parked]`. A policy loaded for batches has two buffers per robot: a batch writes a
+/// shifted history into the other one, so a robot whose step fails keeps the one it read.
 struct ParkedRobot {
     steps: usize,
-    history: Option<GpuTensor>,
+    history: Vec<GpuTensor>,
+    parked: usize,
+}
+
+/// What a policy loaded for batches of more than one robot adds ([`PolicyCore::step_batch`]).
+struct Batched {
+    /// Robots per batch at most.
+    size: usize,
+    /// Per robot of a batch: its media `[size * media_rows, width]`, written by the vision
+    /// half's plan run once per robot, and the guard's flags after it `[size]`.
+    media: GpuTensor,
+    flags: GpuTensor,
+    /// One robot's rows of the batch's hidden state `[32, d]`, for its pooling.
+    rows: GpuTensor,
+    /// `feature_plans[t - 1]`: the guard over `rows` and the feature pooling for t tokens.
+    feature_plans: Vec<Plan>,
+    /// The decoder over (robots, padded prompt length), recorded on first use.
+    decoder_plans: HashMap<(usize, usize), Plan>,
+    /// Per robot: the head's output (8 floats) then its flags word.
+    readback: Readback,
+    out: Vec<f32>,
 }
 
 /// Decoder + policy head over a media tensor: the language half of a step.
@@ -101,8 +142,11 @@ pub struct PolicyCore {
     last: (usize, usize),
     /// Per robot slot: its parked state (the active robot's entry is stale while it is active).
     robots: Vec<ParkedRobot>,
-    /// The robot whose history is in the head's buffers (`steps` and `current` are its).
-    active: usize,
+    /// The robot whose history is in the head's buffers (`steps` and `current` are its); none
+    /// after a batch, which leaves every history parked.
+    active: Option<usize>,
+    /// Present when loaded for batches of more than one robot.
+    batch: Option<Batched>,
 }
 
 impl PolicyCore {
@@ -110,11 +154,13 @@ impl PolicyCore {
     /// tensors validated in `src` first (the decoder fixture; a policy loads both halves together).
     pub fn load(ctx: &GpuContext, src: &dyn WeightSource, storage: WeightStorage, cfg: &LanguageConfig, media: &GpuTensor) -> Result<Self> {
         let w = Loader::load_validated(ctx, src, storage, cfg)?;
-        Self::new(ctx, w, cfg, media, false, 1)
+        Self::new(ctx, w, cfg, media, false, 1, 1)
     }
 
     /// `robots` slots of LSTM history (at least one); with more than one, each gets a parking
-    /// buffer of `[window, d]` floats.
+    /// buffer of `[window, d]` floats (two when `batch` > 1). `batch`: robots one
+    /// [`PolicyCore::step_batch`] runs together (1 without more than one robot slot).
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn new(
         ctx: &GpuContext,
         w: Weights<Gpu>,
@@ -122,12 +168,15 @@ impl PolicyCore {
         media: &GpuTensor,
         timestamps: bool,
         robots: usize,
+        batch: usize,
     ) -> Result<Self> {
+        let robots = robots.max(1);
+        let batch = if robots > 1 { batch.clamp(1, robots) } else { 1 };
         let builder = |ctx| if timestamps { PlanBuilder::new(ctx) } else { PlanBuilder::new(ctx).without_timestamps() };
         let (dc, pc) = (&cfg.decoder, &cfg.policy);
         let d = dc.d_model;
-        let decoder = Decoder::new(ctx, w.decoder, dc, media.rows())?;
-        let head = PolicyHead::new(ctx, w.head, pc, d)?;
+        let decoder = Decoder::new(ctx, w.decoder, dc, media.rows(), batch)?;
+        let head = PolicyHead::new(ctx, w.head, pc, d, batch)?;
         let flags = ctx.tensor("policy.flags", &[1])?;
         let mut decoder_plans = Vec::with_capacity(MAX_TOKENS);
         for t in 1..=MAX_TOKENS {
@@ -149,13 +198,44 @@ impl PolicyCore {
             head_plans.push(plan.finish()?);
         }
         let readback = Readback::new(ctx, "policy.readback", 9 * 4)?;
-        let robots = robots.max(1);
+        let parking = if robots == 1 {
+            0
+        } else if batch == 1 {
+            1
+        } else {
+            2
+        };
         let robots = (0..robots)
             .map(|r| {
-                let history = if robots > 1 { Some(ctx.tensor(&format!("policy.robot.{r}.history"), &[pc.window, d])?) } else { None };
-                Ok(ParkedRobot { steps: 0, history })
+                let history =
+                    (0..parking).map(|i| ctx.tensor(&format!("policy.robot.{r}.history.{i}"), &[pc.window, d])).collect::<Result<_>>()?;
+                Ok(ParkedRobot { steps: 0, history, parked: 0 })
             })
             .collect::<Result<Vec<_>>>()?;
+        let batch = if batch > 1 {
+            let rows = ctx.tensor("policy.batch.rows", &[MAX_TOKENS, d])?;
+            let mut feature_plans = Vec::with_capacity(MAX_TOKENS);
+            for t in 1..=MAX_TOKENS {
+                let mut plan = PlanBuilder::new(ctx).without_timestamps();
+                plan.stage("head");
+                ops::check_finite(&mut plan, &rows, 0, t * d, HIDDEN_FLAG, &flags)?;
+                head.record_feature(&mut plan, &rows, t)?;
+                ops::check_finite(&mut plan, head.feature(), 0, d, FEATURE_FLAG, &flags)?;
+                feature_plans.push(plan.finish()?);
+            }
+            Some(Batched {
+                size: batch,
+                media: ctx.tensor("policy.batch.media", &[batch * media.rows(), media.cols()])?,
+                flags: ctx.tensor("policy.batch.flags", &[batch])?,
+                rows,
+                feature_plans,
+                decoder_plans: HashMap::new(),
+                readback: Readback::new(ctx, "policy.batch.readback", (batch * 9 * 4) as u64)?,
+                out: vec![0.0; batch * 9],
+            })
+        } else {
+            None
+        };
         Ok(Self {
             decoder,
             head,
@@ -168,8 +248,36 @@ impl PolicyCore {
             out: [0.0; 9],
             last: (0, 0),
             robots,
-            active: 0,
+            active: Some(0),
+            batch,
         })
+    }
+
+    /// Robots one [`PolicyCore::step_batch`] runs together at most (1: no batching).
+    pub(crate) fn max_batch(&self) -> usize {
+        self.batch.as_ref().map_or(1, |b| b.size)
+    }
+
+    /// Everything a step checks of `robot`'s id, prompt and state, without writing anything.
+    pub(crate) fn check_entry(&self, robot: usize, ids: &[u32], robot_obs: &[f32]) -> Result<()> {
+        self.check_robot(robot)?;
+        self.decoder.check_prompt(ids)?;
+        policy_head::check_state(robot_obs)
+    }
+
+    /// Batch slot `slot`'s robot state (checked), uploaded before the batch's submission.
+    pub(crate) fn write_state_slot(&mut self, ctx: &GpuContext, slot: usize, robot_obs: &[f32]) -> Result<()> {
+        self.head.write_state_slot(ctx, slot, robot_obs)
+    }
+
+    /// After the vision half's plan ran for batch slot `slot`: its media and the guard's flags
+    /// into the slot (the plan's buffers are reused by the next robot's run).
+    pub(crate) fn save_media_slot(&self, enc: &mut wgpu::CommandEncoder, slot: usize, media: &GpuTensor) {
+        if let Some(b) = &self.batch {
+            let bytes = media.buffer.size().min((media.numel() * 4) as u64);
+            enc.copy_buffer_to_buffer(&media.buffer, 0, &b.media.buffer, slot as u64 * bytes, Some(bytes));
+            enc.copy_buffer_to_buffer(&self.flags.buffer, 0, &b.flags.buffer, slot as u64 * 4, Some(4));
+        }
     }
 
     /// Robot slots (chosen at load).
@@ -194,30 +302,36 @@ impl PolicyCore {
     /// here, so they run before the next step's commands.
     pub(crate) fn select_robot(&mut self, ctx: &GpuContext, robot: usize) -> Result<()> {
         self.check_robot(robot)?;
-        if robot == self.active {
+        if self.active == Some(robot) {
             return Ok(());
         }
         let mut enc = ctx.device.create_command_encoder(&Default::default());
-        let parked = &mut self.robots[self.active];
-        parked.steps = self.steps;
-        if let (true, Some(buf)) = (self.steps > 0, &parked.history) {
-            self.head.save_history(&mut enc, self.current, buf);
-        }
+        self.park_active(&mut enc);
         let next = &self.robots[robot];
-        if let (true, Some(buf)) = (next.steps > 0, &next.history) {
+        if let (true, Some(buf)) = (next.steps > 0, next.history.get(next.parked)) {
             self.head.restore_history(&mut enc, buf);
         }
         self.steps = next.steps;
         self.current = 0;
-        self.active = robot;
+        self.active = Some(robot);
         ctx.queue.submit([enc.finish()]);
         Ok(())
+    }
+
+    /// Copy the active robot's history (if any) out of the head's buffers into its parking.
+    fn park_active(&mut self, enc: &mut wgpu::CommandEncoder) {
+        let Some(active) = self.active.take() else { return };
+        let parked = &mut self.robots[active];
+        parked.steps = self.steps;
+        if let (true, Some(buf)) = (self.steps > 0, parked.history.get(parked.parked)) {
+            self.head.save_history(enc, self.current, buf);
+        }
     }
 
     /// Clear `robot`'s history (its next step starts a subtask).
     pub(crate) fn reset_robot(&mut self, robot: usize) -> Result<()> {
         self.check_robot(robot)?;
-        if robot == self.active {
+        if self.active == Some(robot) {
             self.reset();
         } else {
             self.robots[robot].steps = 0;
@@ -227,7 +341,7 @@ impl PolicyCore {
 
     /// `robot`'s steps since its reset.
     pub(crate) fn robot_steps(&self, robot: usize) -> usize {
-        if robot == self.active {
+        if self.active == Some(robot) {
             self.steps
         } else {
             self.robots.get(robot).map_or(0, |r| r.steps)
@@ -297,22 +411,94 @@ impl PolicyCore {
     /// all finite advances the history; any other returns an error and leaves it as it was.
     pub(crate) fn finish(&mut self, ctx: &GpuContext) -> Result<HeadOutput> {
         self.readback.read_into(ctx, &mut self.out)?;
-        let flags = self.out[8].to_bits();
-        if flags != 0 {
-            return Err(non_finite(flags));
-        }
-        let mut arm = [0f32; ARM_DIMS];
-        arm.copy_from_slice(&self.out[..ARM_DIMS]);
-        let prob = self.out[ARM_DIMS];
-        if arm.iter().chain(std::iter::once(&prob)).any(|v| !v.is_finite()) {
-            return Err(Error::NonFiniteStep { stage: "action".into(), later: Vec::new() });
-        }
+        let out = head_output(&self.out)?;
         if self.last.1 >= self.head.window() {
             // The shifted history was written into the other buffer.
             self.current = 1 - self.current;
         }
         self.steps += 1;
-        Ok(HeadOutput { arm, gripper: if prob > 0.5 { 1.0 } else { -1.0 }, gripper_prob: prob })
+        Ok(out)
+    }
+
+    /// The language half of a batch of distinct robots, `entries[slot] = (robot, prompt)`, their
+    /// states already in the head's slots ([`PolicyCore::write_state_slot`]) and `enc` holding
+    /// the vision half's runs, each followed by [`PolicyCore::save_media_slot`]. Records the
+    /// decoder once over every robot's padded prompt, then per robot its pooling over its real
+    /// rows and its LSTM head with its own history, submits `enc` once and reads every robot's
+    /// action and guard flags back at once. One result per robot: a robot whose flags are set
+    /// gets its error and keeps its history, the others advance. An `Err` (a bug, a lost device)
+    /// concerns the whole batch.
+    pub(crate) fn step_batch(
+        &mut self,
+        ctx: &GpuContext,
+        mut enc: wgpu::CommandEncoder,
+        entries: &[(usize, &[u32])],
+    ) -> Result<Vec<Result<HeadOutput>>> {
+        let no_batch = || Error::shape("policy", "a batch on a policy loaded for batches of 1".to_string());
+        let size = self.batch.as_ref().ok_or_else(no_batch)?.size;
+        let n = entries.len();
+        let distinct = entries.iter().enumerate().all(|(i, (r, _))| entries[..i].iter().all(|(o, _)| o != r));
+        if n == 0 || n > size || !distinct || entries.iter().any(|(r, _)| *r >= self.robots.len()) {
+            let robots: Vec<usize> = entries.iter().map(|(r, _)| *r).collect();
+            return Err(Error::shape("policy", format!("batch of robots {robots:?}: 1..={size} distinct slots")));
+        }
+        let prompts: Vec<&[u32]> = entries.iter().map(|(_, ids)| *ids).collect();
+        let t = self.decoder.write_prompts(ctx, &prompts)?;
+        if let Some(batch) = self.batch.as_mut().filter(|b| !b.decoder_plans.contains_key(&(n, t))) {
+            let mut plan = PlanBuilder::new(ctx).without_timestamps();
+            plan.stage("decoder");
+            self.decoder.record_batch(&mut plan, n, t, &batch.media)?;
+            batch.decoder_plans.insert((n, t), plan.finish()?);
+        }
+        // Nothing fails from here to the submission: every history goes to its parking.
+        self.park_active(&mut enc);
+        self.steps = 0;
+        self.current = 0;
+        let batch = self.batch.as_mut().ok_or_else(no_batch)?;
+        let Some(plan) = batch.decoder_plans.get(&(n, t)) else { return Err(no_batch()) };
+        plan.encode(&mut enc);
+        let row_bytes = (self.head.feature().numel() * 4) as u64;
+        let hidden = self.decoder.hidden();
+        let window = self.head.window();
+        for (slot, &(robot, ids)) in entries.iter().enumerate() {
+            let r = &self.robots[robot];
+            enc.copy_buffer_to_buffer(&batch.flags.buffer, slot as u64 * 4, &self.flags.buffer, 0, Some(4));
+            if r.steps > 0 {
+                self.head.restore_history(&mut enc, &r.history[r.parked]);
+            }
+            self.head.load_state_slot(&mut enc, slot);
+            let rows = ids.len() as u64;
+            enc.copy_buffer_to_buffer(&hidden.buffer, (slot * t) as u64 * row_bytes, &batch.rows.buffer, 0, Some(rows * row_bytes));
+            batch.feature_plans[ids.len() - 1].encode(&mut enc);
+            // From buffer 0, where the history was restored: appended in place before the
+            // window (the new entry lies past the parked length, so parking it back leaves a
+            // failed step's history as it was), shifted into buffer 1 once it is full.
+            let full = r.steps >= window;
+            self.head_plans[if full { window } else { r.steps }].encode(&mut enc);
+            if full {
+                self.head.save_history(&mut enc, 1, &r.history[1 - r.parked]);
+            } else {
+                self.head.save_history(&mut enc, 0, &r.history[r.parked]);
+            }
+            let at = (slot * 36) as u64;
+            batch.readback.copy_from_at(&mut enc, &self.head.output().buffer, 0, at, 32);
+            batch.readback.copy_from_at(&mut enc, &self.flags.buffer, 0, at + 32, 4);
+        }
+        ctx.queue.submit([enc.finish()]);
+        batch.readback.read_into(ctx, &mut batch.out[..n * 9])?;
+        let mut results = Vec::with_capacity(n);
+        for (slot, &(robot, _)) in entries.iter().enumerate() {
+            let out = head_output(&batch.out[slot * 9..(slot + 1) * 9]);
+            if out.is_ok() {
+                let r = &mut self.robots[robot];
+                if r.steps >= window {
+                    r.parked = 1 - r.parked;
+                }
+                r.steps += 1;
+            }
+            results.push(out);
+        }
+        Ok(results)
     }
 
     /// One step of the language half with the media already in place (the decoder fixture).

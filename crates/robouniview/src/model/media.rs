@@ -12,7 +12,7 @@ use super::reference_points::reference_points;
 use super::uvformer::{self, UvFormer, CAMERAS};
 use super::vit::{self, Vit};
 use crate::camera::Camera;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuTensor, PlanBuilder};
 use crate::ops::WeightStorage;
 use crate::ops::{self, matmul::MatView};
@@ -48,6 +48,10 @@ pub struct MediaEncoder {
     /// concat(unified view 400, gripper latents 64) `[464, D]`.
     media: GpuTensor,
     points: Vec<f32>,
+    /// Per robot of a batch: its images, reference points and valid weights, uploaded before
+    /// the batch's submission and copied into the plan's inputs before its run (empty when
+    /// the policy was loaded for batches of 1).
+    slots: Vec<[GpuTensor; 3]>,
 }
 
 impl MediaEncoder {
@@ -59,12 +63,26 @@ impl MediaEncoder {
     }
 
     pub(crate) fn new(ctx: &GpuContext, w: Weights<Gpu>, cfg: &MediaConfig) -> Result<Self> {
+        Self::with_slots(ctx, w, cfg, 1)
+    }
+
+    /// With input slots for batches of up to `batch` robots ([`MediaEncoder::write_slot`]).
+    pub(crate) fn with_slots(ctx: &GpuContext, w: Weights<Gpu>, cfg: &MediaConfig, batch: usize) -> Result<Self> {
         let vc = &cfg.vision;
         let (d, g) = (vc.width, vc.grid());
         let vit = Vit::new(ctx, w.vit, vc, CAMERAS)?;
         let uvformer = UvFormer::new(ctx, w.uvformer, &cfg.uvformer, d, g)?;
         let perceiver = Perceiver::new(ctx, w.perceiver, &cfg.perceiver, d, g * g)?;
         let petr_pe = petr::position_embedding(ctx, w.petr, &cfg.petr, d, g)?;
+        let slots = if batch > 1 {
+            let like = |t: &GpuTensor, name: &str, b: usize| ctx.tensor(&format!("media.slot.{b}.{name}"), &t.shape);
+            let [rp, vw] = uvformer.reference_buffers();
+            (0..batch)
+                .map(|b| Ok([like(vit.images(), "images", b)?, like(rp, "ref_points", b)?, like(vw, "valid_weight", b)?]))
+                .collect::<Result<_>>()?
+        } else {
+            Vec::new()
+        };
         Ok(Self {
             vit,
             uvformer,
@@ -73,6 +91,7 @@ impl MediaEncoder {
             gripper_tokens: ctx.tensor("gripper_tokens", &[g * g, d])?,
             media: ctx.tensor("media", &[cfg.media_rows(), d])?,
             points: Vec::new(),
+            slots,
         })
     }
 
@@ -100,10 +119,47 @@ impl MediaEncoder {
     /// caller can read (a camera that sees none of the grid: its levels sample nothing, and
     /// valid_weight clamps to 1, so outputs stay finite).
     pub fn set_cameras(&mut self, ctx: &GpuContext, cams: [&Camera; CAMERAS]) -> Result<Vec<String>> {
+        self.write_cameras(ctx, None, cams)
+    }
+
+    /// Batch slot `slot`'s images and reference points (what [`MediaEncoder::write_images`] and
+    /// [`MediaEncoder::set_cameras`] write for a single step); [`MediaEncoder::load_slot`] moves
+    /// them into the plan's inputs inside the batch's command encoder.
+    pub(crate) fn write_slot(
+        &mut self,
+        ctx: &GpuContext,
+        slot: usize,
+        normalized: &[f32],
+        cams: [&Camera; CAMERAS],
+    ) -> Result<Vec<String>> {
+        let Some([images, ..]) = self.slots.get(slot) else {
+            return Err(Error::shape("media", format!("input slot {slot} of {}", self.slots.len())));
+        };
+        ctx.write(images, normalized)?;
+        self.write_cameras(ctx, Some(slot), cams)
+    }
+
+    /// Copy slot `slot`'s inputs into the buffers the media plan reads.
+    pub(crate) fn load_slot(&self, enc: &mut wgpu::CommandEncoder, slot: usize) {
+        let Some(inputs) = self.slots.get(slot) else { return };
+        let [rp, vw] = self.uvformer.reference_buffers();
+        for (src, dst) in inputs.iter().zip([self.vit.images(), rp, vw]) {
+            enc.copy_buffer_to_buffer(&src.buffer, 0, &dst.buffer, 0, Some(dst.buffer.size().min(src.buffer.size())));
+        }
+    }
+
+    /// Reference points into the plan's inputs (`slot` None) or a batch slot.
+    fn write_cameras(&mut self, ctx: &GpuContext, slot: Option<usize>, cams: [&Camera; CAMERAS]) -> Result<Vec<String>> {
         let rp = reference_points(&self.uvformer.config().grid_config(), &cams);
         self.points.clear();
         self.points.extend(rp.points.iter().map(|v| *v as f32));
-        self.uvformer.write_reference_points(ctx, &self.points, &rp.valid_weight)?;
+        match slot.and_then(|s| self.slots.get(s)) {
+            Some([_, points, weights]) => {
+                ctx.write(points, &self.points)?;
+                ctx.write(weights, &rp.valid_weight)?;
+            }
+            None => self.uvformer.write_reference_points(ctx, &self.points, &rp.valid_weight)?,
+        }
         let mut warnings = Vec::new();
         for (i, name) in ["static", "gripper"].iter().enumerate() {
             if rp.seen_per_camera[i] == 0 {

@@ -129,11 +129,18 @@ pub(crate) struct PolicyHead {
     out: GpuTensor,
     /// The LSTM output of this step (last layer, newest position).
     lstm_out: GpuTensor,
+    /// Per robot of a batch: its `arm_obs` `[batch, 6]` and gripper embedding `[batch, d]`,
+    /// uploaded before the batch's submission and copied into place before its head runs
+    /// (empty for a batch of 1).
+    arm_slots: Option<GpuTensor>,
+    grip_slots: Option<GpuTensor>,
 }
 
 impl PolicyHead {
-    pub(crate) fn new(ctx: &GpuContext, w: Weights<Gpu>, c: &PolicyConfig, d: usize) -> Result<Self> {
+    /// `batch` (at least 1) robots' state slots for [`PolicyHead::write_state_slot`].
+    pub(crate) fn new(ctx: &GpuContext, w: Weights<Gpu>, c: &PolicyConfig, d: usize, batch: usize) -> Result<Self> {
         let h = c.lstm_hidden;
+        let slots = |name: &str, cols: usize| if batch > 1 { ctx.tensor(name, &[batch, cols]).map(Some) } else { Ok(None) };
         let widest = c.mlp.iter().copied().max().unwrap_or(1);
         Ok(Self {
             cfg: c.clone(),
@@ -152,6 +159,8 @@ impl PolicyHead {
             mlp_b: ctx.tensor("policy.mlp_b", &[1, widest])?,
             out: ctx.tensor("policy.out", &[8])?,
             lstm_out: ctx.tensor("policy.lstm_out", &[1, h])?,
+            arm_slots: slots("policy.arm_obs_slots", ARM_DIMS)?,
+            grip_slots: slots("policy.grip_slots", d)?,
         })
     }
 
@@ -188,18 +197,31 @@ impl PolicyHead {
     /// part into `embed_arm_state`'s input, the gripper embedding row into the second half of
     /// `embed_state`'s input. Checked before anything is written.
     pub(crate) fn write_state(&mut self, ctx: &GpuContext, robot_obs: &[f32]) -> Result<()> {
-        if robot_obs.len() != ROBOT_OBS_LEN {
-            return Err(Error::BadInput {
-                what: "robot state".into(),
-                message: format!("has {} values, expected {ROBOT_OBS_LEN}", robot_obs.len()),
-            });
-        }
-        if let Some(i) = robot_obs.iter().position(|v| !v.is_finite()) {
-            return Err(Error::BadInput { what: "robot state".into(), message: format!("value {i} is {}", robot_obs[i]) });
-        }
+        check_state(robot_obs)?;
         ctx.write(&self.arm_obs, &robot_obs[..ARM_DIMS])?;
         self.gripper_embedding(robot_obs[ROBOT_OBS_LEN - 1]);
         ctx.write_at(&self.state_in, self.d, &self.grip)
+    }
+
+    /// [`PolicyHead::write_state`] into batch slot `slot`; [`PolicyHead::load_state_slot`] moves
+    /// it into place inside the batch's command encoder.
+    pub(crate) fn write_state_slot(&mut self, ctx: &GpuContext, slot: usize, robot_obs: &[f32]) -> Result<()> {
+        check_state(robot_obs)?;
+        self.gripper_embedding(robot_obs[ROBOT_OBS_LEN - 1]);
+        let (Some(arm), Some(grip)) = (&self.arm_slots, &self.grip_slots) else {
+            return Err(Error::shape("policy_head", "state slots of a policy loaded for batches of 1".to_string()));
+        };
+        ctx.write_at(arm, slot * ARM_DIMS, &robot_obs[..ARM_DIMS])?;
+        ctx.write_at(grip, slot * self.d, &self.grip)
+    }
+
+    /// Copy slot `slot`'s state into the buffers the feature plan reads.
+    pub(crate) fn load_state_slot(&self, enc: &mut wgpu::CommandEncoder, slot: usize) {
+        if let (Some(arm), Some(grip)) = (&self.arm_slots, &self.grip_slots) {
+            let (a, g) = ((ARM_DIMS * 4) as u64, (self.d * 4) as u64);
+            enc.copy_buffer_to_buffer(&arm.buffer, slot as u64 * a, &self.arm_obs.buffer, 0, Some(a));
+            enc.copy_buffer_to_buffer(&grip.buffer, slot as u64 * g, &self.state_in.buffer, g, Some(g));
+        }
     }
 
     /// [`Probe::Pooled`], [`Probe::Feature`], [`Probe::LstmOut`].
@@ -315,4 +337,18 @@ impl PolicyHead {
         }
         Ok(())
     }
+}
+
+/// A robot state's length ([`ROBOT_OBS_LEN`]) and values (finite).
+pub(crate) fn check_state(robot_obs: &[f32]) -> Result<()> {
+    if robot_obs.len() != ROBOT_OBS_LEN {
+        return Err(Error::BadInput {
+            what: "robot state".into(),
+            message: format!("has {} values, expected {ROBOT_OBS_LEN}", robot_obs.len()),
+        });
+    }
+    if let Some(i) = robot_obs.iter().position(|v| !v.is_finite()) {
+        return Err(Error::BadInput { what: "robot state".into(), message: format!("value {i} is {}", robot_obs[i]) });
+    }
+    Ok(())
 }

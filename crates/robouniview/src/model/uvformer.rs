@@ -255,6 +255,11 @@ impl UvFormer {
         ctx.write(&self.valid_weight, valid_weight)
     }
 
+    /// The reference points and valid weights the plan reads (a batch copies each robot's into them).
+    pub(crate) fn reference_buffers(&self) -> [&GpuTensor; 2] {
+        [&self.ref_points, &self.valid_weight]
+    }
+
     /// Layer i's output tensor (valid after recording layer i).
     fn layer_output(&self, i: usize) -> &GpuTensor {
         &self.outs[i % 2]

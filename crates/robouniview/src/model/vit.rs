@@ -121,6 +121,11 @@ impl Vit {
         ctx.write(&self.images, normalized)
     }
 
+    /// The normalized images the plan reads (a batch copies each robot's into it).
+    pub(crate) fn images(&self) -> &GpuTensor {
+        &self.images
+    }
+
     pub fn rows(&self) -> usize {
         self.batch * (self.cfg.tokens() + 1)
     }
