@@ -102,7 +102,8 @@ pub struct Action {
     pub gripper_prob: f32,
     /// Things the caller should know (truncated instruction, camera that sees nothing).
     pub warnings: Vec<String>,
-    /// Wall-clock time of the step.
+    /// Wall-clock time of the step; of a batched step, from [`Policy::step_batch`]'s start to its
+    /// submission's readback (the robots of one submission share it).
     pub latency_ms: f64,
 }
 
