@@ -20,31 +20,32 @@
 // the unused row blocks are compiled out), X_ALIGNED and K_TAIL, and only uses this kernel when
 // N % 8 == 0 (w rows then start on 8-float boundaries, and stores are whole 8-column groups) and
 // the adapter has 8-lane subgroups.
-#ifdef F16
 //
-// F16: w stored as f16; x, bias, y and every sum stay f32, each half widened exactly to f32
-// before its fma. Only load_w, unpack8h and the w indexing differ from the f32 variant.
-// w layout: 64-column panels of halves, two per u32 (low 16 bits = the lower column). Panel
-// p = columns 64p .. 64p + 63, stored K rows x 64 halves (128 bytes per row), panel after panel:
-// element (k, n) is half ((n / 64) * K + k) * 64 + n % 64, N padded with zero columns to a
-// multiple of 64. A workgroup's 64 columns are its panel, so its w reads are one sequential
-// stream (1 KB per k block); a lane's 8 columns of one w row are one vec4<u32>, one load
-// instruction exactly as the f32 kernel's vec4<u64>, widened by unpack2x16float (core WGSL, no
-// shader-f16 feature). Why panels and not [K, N] rows: with rows, each k row of a workgroup's
-// strip is 128 bytes 2 N bytes after the previous one, and on lavapipe (Zen 4, 1 thread) that
-// ran at 0.55-0.7x the f32 kernel's speed for weights of 4 MB and more, though it moves half
-// the bytes; panels run at 1.15-1.6x on the ViT shapes and 1.9-4.5x at M = 12 (alternating
-// runs, one thread; the kernel otherwise the same). f32 weights in the same panels (tried, not
-// committed) ran about as fast as these: the gain is the access pattern more than the halving.
-#endif
-#variant matmul_cpu
-#variant matmul_cpu_f16 F16
+// Weight layouts (W): 0 f32 [K, N] rows; 1 f32 in 64-column panels; 2 f16 in the same panels.
+// Only load_w and the w indexing differ between them. Panels (see `ops::matmul::f32_panels` and
+// `f16_panels`): panel p = columns 64p .. 64p + 63, stored K rows x 64 values, panel after
+// panel: element (k, n) is value ((n / 64) * K + k) * 64 + n % 64, N padded with zero columns
+// to a multiple of 64; f16 holds two halves per u32 (low 16 bits = the lower column). A
+// workgroup's 64 columns are its panel, so its w reads are one sequential stream; a lane's 8
+// columns of one w row are one vec4<u64> (f32) or vec4<u32> (f16) load, the halves widened by
+// unpack2x16float (core WGSL, no shader-f16 feature) and every sum f32. Why panels and not
+// [K, N] rows: with rows, each k row of a workgroup's strip is 2 N (f16) or 4 N (f32) bytes
+// after the previous one; on lavapipe (Zen 4, 1 thread) f16 rows ran at 0.55-0.7x the f32
+// kernel's speed for weights of 4 MB and more, though they move half the bytes; f16 panels run at
+// 1.15-1.6x on the ViT shapes and 1.9-4.5x at M = 12 (alternating runs, one thread; the kernel
+// otherwise the same), and f32 panels about as fast as f16 ones: the gain is the access pattern
+// more than the halving.
+#variant matmul_cpu W=0
+#variant matmul_cpu_panels W=1
+#variant matmul_cpu_f16 W=2
 #include "common/activation.wgsl"
 #params MatmulParams
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x8: array<vec4<u64>>;   // x, 8 floats per element
-#ifdef F16
+#if W == 2
 @group(0) @binding(2) var<storage, read> w8: array<vec4<u32>>;   // w in 64-column panels, 8 halves per element
+#elif W == 1
+@group(0) @binding(2) var<storage, read> w8: array<vec4<u64>>;   // w in 64-column panels, 8 floats per element
 #else
 @group(0) @binding(2) var<storage, read> w8: array<vec4<u64>>;   // w [K, N], 8 floats per element
 #endif
@@ -69,7 +70,7 @@ fn hi(v: u64) -> f32 { return bitcast<f32>(u32(v >> 32u)); }
 fn unpack8(v: vec4<u64>) -> mat2x4<f32> {
     return mat2x4<f32>(vec4(lo(v.x), hi(v.x), lo(v.y), hi(v.y)), vec4(lo(v.z), hi(v.z), lo(v.w), hi(v.w)));
 }
-#ifdef F16
+#if W == 2
 
 // The 8 halves of one w element (memory order), widened, as two vec4.
 fn unpack8h(v: vec4<u32>) -> mat2x4<f32> {
@@ -112,16 +113,13 @@ fn load_x(xi: u32, kb: u32, valid: u32) -> mat2x4<f32> {
     return v;
 }
 
-#ifdef F16
 // One w row (this lane's 8 columns), zero past the end of K (rows past K are the next panel's
 // or lie outside w: the robust-access rules make such reads return zero or some in-bounds
 // value, never a fault).
 fn load_w(e: u32, live: bool) -> mat2x4<f32> {
+#if W == 2
     let v = unpack8h(w8[e]);
 #else
-// One w row (this lane's 8 columns), zero past the end of K (rows past K lie outside w: the
-// robust-access rules make such reads return zero or some in-bounds value, never a fault).
-fn load_w(e: u32, live: bool) -> mat2x4<f32> {
     let v = unpack8(w8[e]);
 #endif
     if (!K_TAIL) {
@@ -152,7 +150,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     let n8 = p.n / 8u;
     let col8 = wg.x * 8u + lane;        // this lane's columns: 8 * col8 ..
     let row0 = wg.y * ROWS;
-#ifdef F16
+#if W != 0
     // Lanes past N read the panel's zero padding (stores are skipped), rows past M the last row:
     // every lane must stay active for the broadcasts.
 #else
@@ -174,7 +172,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     let blocks = (p.k + 7u) / 8u;
     for (var kb = 0u; kb < blocks; kb++) {
         let valid = p.k - 8u * kb;      // k values left; only the last block has fewer than 8
-#ifdef F16
+#if W != 0
         // Row 8 kb of panel wg.x, this lane's 8 columns; panel rows are 8 elements apart.
         let wi = (wg.x * p.k + 8u * kb) * 8u + lane;
         let w = array<mat2x4<f32>, 8>(

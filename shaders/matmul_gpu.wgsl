@@ -12,21 +12,24 @@
 // columns 4 tx .. 4 tx + 3: its x reads from workgroup memory are broadcasts within a row of the
 // workgroup and its w reads are consecutive vec4s.
 //
-// F16: w stored as f16 (same tiles, same semantics), widened to f32 when staged; x, bias, y and
-// every sum stay f32. w layout: 64-column panels of halves, two per u32 (low 16 bits = the lower
-// column). Panel p = columns 64p .. 64p + 63, stored K rows x 64 halves (128 bytes per row),
-// panel after panel: element (k, n) is half ((n / 64) * K + k) * 64 + n % 64. N is padded with
-// zero columns to a multiple of 64, the tile width, so a tile's 64 columns of a k row are 32
-// consecutive u32 (128 bytes) and each invocation stages 2 u32 (4 values) per stage.
-// unpack2x16float is core WGSL: no shader-f16 feature needed.
-#variant matmul_gpu
-#variant matmul_gpu_f16 F16
+// Weight layouts (W): 0 f32 [K, N] rows; 1 f32 in 64-column panels; 2 f16 in the same panels
+// (same tiles, same semantics, widened to f32 when staged; x, bias, y and every sum stay f32).
+// Panels: panel p = columns 64p .. 64p + 63, stored K rows x 64 values, panel after panel:
+// element (k, n) is value ((n / 64) * K + k) * 64 + n % 64. N is padded with zero columns to a
+// multiple of 64, the tile width, so a tile's 64 columns of a k row are 64 consecutive floats
+// or 32 consecutive u32 (two halves each, low 16 bits = the lower column; unpack2x16float is
+// core WGSL: no shader-f16 feature needed).
+#variant matmul_gpu W=0
+#variant matmul_gpu_panels W=1
+#variant matmul_gpu_f16 W=2
 #include "common/activation.wgsl"
 #params MatmulParams
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
-#ifdef F16
+#if W == 2
 @group(0) @binding(2) var<storage, read> w: array<u32>;      // [K, N] halves in 64-column panels
+#elif W == 1
+@group(0) @binding(2) var<storage, read> w: array<f32>;      // [K, N] in 64-column panels
 #else
 @group(0) @binding(2) var<storage, read> w: array<f32>;      // [K, N]
 #endif
@@ -60,7 +63,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
             if (gr < p.m && gk < p.k) { v = x[p.x_offset + gr * p.ldx + gk]; }
             xs[r][t % 16u] = v;
         }
-#ifdef F16
+#if W == 2
         // Stage w, 16 k x 64 columns (panel wg.x): invocation t loads columns 2 (t % 32), + 1 of k
         // rows t / 32 + 8 i, one u32 each (32 consecutive invocations read 32 consecutive u32).
         // Columns past N are the panel's zero padding.
@@ -82,7 +85,11 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
             let gk = k0 + kk;
             let gc = col0 + c;
             var v = 0.0;
+#if W == 1
+            if (gk < p.k) { v = w[(wg.x * p.k + gk) * 64u + c]; }   // columns past N: the zero padding
+#else
             if (gk < p.k && gc < p.n) { v = w[gk * p.n + gc]; }
+#endif
             ws[kk][c / 4u][c % 4u] = v;
         }
 #endif

@@ -3,32 +3,42 @@
 // are tested against, and the fallback for shapes nothing else takes. Any M, N, K, offset, stride.
 // flags: bits 0-7 activation code, bit 8 has bias, bit 9 accumulate into y (fused residual).
 //
-// F16: w stored as f16 (the reference kernel of f16 weight storage); x, bias, y and the
-// accumulation stay f32. w layout: 64-column panels of halves, two per u32 (low 16 bits = the
-// lower column). Panel p = columns 64p .. 64p + 63, stored K rows x 64 halves (128 bytes per
-// row), panel after panel: element (k, n) is half ((n / 64) * K + k) * 64 + n % 64. N is padded
-// with zero columns to a multiple of 64. unpack2x16float is core WGSL: no shader-f16 feature.
-#variant matmul_naive
-#variant matmul_naive_f16 F16
+// Weight layouts (W): 0 f32 [K, N] rows; 1 f32 in 64-column panels; 2 f16 in the same panels
+// (the reference kernel of f16 weight storage; x, bias, y and the accumulation stay f32).
+// Panels: panel p = columns 64p .. 64p + 63, stored K rows x 64 values, panel after panel:
+// element (k, n) is value ((n / 64) * K + k) * 64 + n % 64, N padded with zero columns to a
+// multiple of 64; f16 holds two halves per u32 (low 16 bits = the lower column), widened with
+// unpack2x16float (core WGSL: no shader-f16 feature).
+#variant matmul_naive W=0
+#variant matmul_naive_panels W=1
+#variant matmul_naive_f16 W=2
 #include "common/activation.wgsl"
 #params MatmulParams
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
-#ifdef F16
+#if W == 2
 @group(0) @binding(2) var<storage, read> w: array<u32>;      // [K, N] halves in 64-column panels
+#elif W == 1
+@group(0) @binding(2) var<storage, read> w: array<f32>;      // [K, N] in 64-column panels
 #else
 @group(0) @binding(2) var<storage, read> w: array<f32>;      // [K, N] (transposed nn.Linear weight)
 #endif
 @group(0) @binding(3) var<storage, read> bias: array<f32>;   // [N], or a dummy
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
 
-#ifdef F16
 fn w_at(k: u32, n: u32) -> f32 {
+#if W == 0
+    return w[k * p.n + n];
+#else
     let i = ((n / 64u) * p.k + k) * 64u + n % 64u;
+#if W == 2
     let v = unpack2x16float(w[i >> 1u]);
     return select(v.x, v.y, (i & 1u) != 0u);
-}
+#else
+    return w[i];
 #endif
+#endif
+}
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -39,11 +49,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     var acc = 0.0;
     let xb = p.x_offset + row * p.ldx;
     for (var kk = 0u; kk < p.k; kk++) {
-#ifdef F16
         acc += x[xb + kk] * w_at(kk, col);
-#else
-        acc += x[xb + kk] * w[kk * p.n + col];
-#endif
     }
     if ((p.flags & {{MATMUL_HAS_BIAS}}u) != 0u) { acc += bias[col]; }
     var v = activate(acc, p.flags & {{MATMUL_ACT_MASK}}u);

@@ -94,7 +94,7 @@ fn report_base(ctx: &GpuContext, model: &str) -> BenchReport {
 
 fn storage_name(s: WeightStorage) -> &'static str {
     match s {
-        WeightStorage::F32 => "f32",
+        WeightStorage::F32 | WeightStorage::F32Panels => "f32",
         WeightStorage::F16 => "f16",
     }
 }

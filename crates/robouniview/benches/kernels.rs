@@ -1,12 +1,14 @@
 //! Matmul timing:
-//! `cargo bench --bench kernels [-- [MxKxN ...] [--naive] [--only=cpu|gpu|naive] [--storage=f32|f16]]`.
+//! `cargo bench --bench kernels [-- [MxKxN ...] [--naive] [--only=VARIANT,...] [--storage=f32|f16|rows]]`.
 //!
-//! For each shape (default: the ViT-L linear layers at batch 2, and one image; then two
-//! decoder-like M = 12 products, where weight traffic dominates), each variant and each weight
-//! storage (f32, f16), records a plan with that one matmul (bias, no activation), runs it until
-//! the pipeline is compiled and caches are warm, then times submit + wait of each run. Prints
-//! median and p90 and one greppable line per result: `matmul MxKxN variant median_ms gflops`,
-//! the variant suffixed `-f16` for f16 weights (`cpu-f16`).
+//! For each shape (default: the ViT-L linear layers at batch 2, and one image; then the
+//! decoder's M = 10 and M = 12 products, where weight traffic dominates), each variant and each
+//! weight storage (f32 and f16 panels as uploaded; `rows`: f32 `[K, N]` rows, the layout of
+//! weights other kernels write), records a plan with that one matmul (bias, no activation), runs
+//! it until the pipeline is compiled and caches are warm, then times submit + wait of each run.
+//! Prints median and p90 and one greppable line per result: `matmul MxKxN variant median_ms
+//! gflops`, the variant suffixed `-f16` for f16 weights (`cpugemv-f16`) and `-rows` for rows.
+//! Variants: cpu (the CPU family's choice), cputiles, cpugemv, gpu, naive.
 //! The naive kernel runs only for small shapes (under 0.5 GFLOP) unless `--naive` is given.
 use std::time::{Duration, Instant};
 
@@ -14,8 +16,16 @@ use robouniview::gpu::{GpuContext, GpuOptions, PlanBuilder};
 use robouniview::ops::matmul::{matmul_with, MatmulVariant};
 use robouniview::ops::{Activation, Linear, WeightStorage};
 
-const DEFAULT_SHAPES: [(usize, usize, usize); 6] =
-    [(257, 1024, 4096), (514, 1024, 3072), (514, 4096, 1024), (514, 1024, 4096), (12, 2048, 8192), (12, 8192, 2048)];
+const DEFAULT_SHAPES: [(usize, usize, usize); 8] = [
+    (257, 1024, 4096),
+    (514, 1024, 3072),
+    (514, 4096, 1024),
+    (514, 1024, 4096),
+    (10, 2048, 8192),
+    (10, 2048, 6144),
+    (12, 2048, 8192),
+    (12, 8192, 2048),
+];
 /// Timed runs per result, fewer when a run is slow (the GPU-style kernel on a CPU adapter).
 const RUNS: usize = 15;
 const MIN_RUNS: usize = 3;
@@ -56,12 +66,14 @@ fn cpu_jiffies() -> Option<(u64, u64)> {
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let force_naive = args.iter().any(|a| a == "--naive");
-    let only = args.iter().find_map(|a| a.strip_prefix("--only="));
+    let only: Option<Vec<String>> =
+        args.iter().find_map(|a| a.strip_prefix("--only=")).map(|o| o.split(',').map(str::to_lowercase).collect());
     let storages: Vec<WeightStorage> = match args.iter().find_map(|a| a.strip_prefix("--storage=")) {
-        Some("f32") => vec![WeightStorage::F32],
+        Some("f32") => vec![WeightStorage::F32Panels],
         Some("f16") => vec![WeightStorage::F16],
-        Some(other) => panic!("--storage={other}: use f32 or f16"),
-        None => vec![WeightStorage::F32, WeightStorage::F16],
+        Some("rows") => vec![WeightStorage::F32],
+        Some(other) => panic!("--storage={other}: use f32, f16 or rows"),
+        None => vec![WeightStorage::F32Panels, WeightStorage::F16],
     };
     let mut shapes: Vec<_> = args.iter().filter_map(|a| parse_shape(a)).collect();
     if shapes.is_empty() {
@@ -75,15 +87,21 @@ fn main() {
         let w = fill(k * n, 2, 1.0 / (k as f32).sqrt());
         let lins: Vec<Linear> = storages
             .iter()
-            .map(|&s| Linear::upload(&ctx, "w", k, n, &w, Some(ctx.upload("b", &[n], &fill(n, 3, 0.1)).unwrap()), s).unwrap())
+            .map(|&s| {
+                let b = Some(ctx.upload("b", &[n], &fill(n, 3, 0.1)).unwrap());
+                match s {
+                    WeightStorage::F32 => Linear { w_t: ctx.upload("w", &[k, n], &w).unwrap(), bias: b, storage: s },
+                    _ => Linear::upload(&ctx, "w", k, n, &w, b, s).unwrap(),
+                }
+            })
             .collect();
         drop(w);
         let y = ctx.tensor("y", &[m, n]).unwrap();
-        let mut variants = vec![MatmulVariant::Cpu, MatmulVariant::Gpu];
-        if force_naive || flop <= NAIVE_MAX_FLOP || only == Some("naive") {
+        let mut variants = vec![MatmulVariant::Cpu, MatmulVariant::CpuTiles, MatmulVariant::CpuGemv, MatmulVariant::Gpu];
+        if force_naive || flop <= NAIVE_MAX_FLOP || only.as_ref().is_some_and(|o| o.iter().any(|v| v == "naive")) {
             variants.push(MatmulVariant::Naive);
         }
-        variants.retain(|v| only.is_none_or(|o| format!("{v:?}").eq_ignore_ascii_case(o)));
+        variants.retain(|v| only.as_ref().is_none_or(|o| o.contains(&format!("{v:?}").to_lowercase())));
         for (variant, lin) in variants.iter().flat_map(|&v| lins.iter().map(move |l| (v, l))) {
             let mut plan = PlanBuilder::new(&ctx);
             matmul_with(&mut plan, variant, x.mat(), m, lin, y.mat(), Activation::None, false).unwrap();
@@ -112,10 +130,14 @@ fn main() {
             };
             times.sort_by(|a, b| a.total_cmp(b));
             let (med, p90) = (percentile(&times, 0.5), percentile(&times, 0.9));
-            let suffix = if lin.storage == WeightStorage::F16 { "-f16" } else { "" };
+            let suffix = match lin.storage {
+                WeightStorage::F16 => "-f16",
+                WeightStorage::F32 => "-rows",
+                WeightStorage::F32Panels => "",
+            };
             let name = format!("{variant:?}{suffix}").to_lowercase();
             println!(
-                "{m}x{k}x{n} {name:>9}: median {:8.2} ms  p90 {:8.2} ms  {:6.1} GFLOP/s  ({} runs, first run {:.2} s){}",
+                "{m}x{k}x{n} {name:>13}: median {:8.2} ms  p90 {:8.2} ms  {:6.1} GFLOP/s  ({} runs, first run {:.2} s){}",
                 med * 1e3,
                 p90 * 1e3,
                 flop / med / 1e9,

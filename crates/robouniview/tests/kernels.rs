@@ -19,6 +19,10 @@ use robouniview::ops::{self, matmul::matmul_with, matmul::MatView, Activation, A
 
 const TOL: f64 = 1e-5;
 
+/// Every matmul kernel that can be forced.
+const ALL_VARIANTS: [MatmulVariant; 5] =
+    [MatmulVariant::Naive, MatmulVariant::Cpu, MatmulVariant::CpuTiles, MatmulVariant::CpuGemv, MatmulVariant::Gpu];
+
 fn acts() -> [(Activation, u32); 6] {
     [
         (Activation::None, 0),
@@ -39,18 +43,26 @@ fn w16(w: &[f32]) -> Vec<f32> {
 /// The weights the reference multiplies by for a Linear in `storage`.
 fn stored(w: &[f32], storage: WeightStorage) -> Vec<f32> {
     match storage {
-        WeightStorage::F32 => w.to_vec(),
+        WeightStorage::F32 | WeightStorage::F32Panels => w.to_vec(),
         WeightStorage::F16 => w16(w),
     }
 }
 
-fn storages() -> [WeightStorage; 2] {
-    [WeightStorage::F32, WeightStorage::F16]
+/// Every weight layout: `[K, N]` f32 rows (weights other kernels write), f32 panels and f16
+/// panels (uploaded weights).
+fn storages() -> [WeightStorage; 3] {
+    [WeightStorage::F32, WeightStorage::F32Panels, WeightStorage::F16]
 }
 
+/// A Linear in `storage`: uploaded (panels), or for `F32` the `[K, N]` rows as they are.
 fn linear(ctx: &GpuContext, k: usize, n: usize, w: &[f32], bias: Option<&[f32]>, storage: WeightStorage) -> Linear {
     let b = bias.map(|b| ctx.upload("b", &[n], b).unwrap());
-    Linear::upload(ctx, "w", k, n, w, b, storage).unwrap()
+    if storage == WeightStorage::F32 {
+        return Linear { w_t: ctx.upload("w", &[k, n], w).unwrap(), bias: b, storage };
+    }
+    let lin = Linear::upload(ctx, "w", k, n, w, b, storage).unwrap();
+    assert_eq!(lin.storage, storage);
+    lin
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -84,6 +96,7 @@ fn check_matmul(
 
 fn matmul_family(variant: MatmulVariant) {
     matmul_family_in(variant, WeightStorage::F32);
+    matmul_family_in(variant, WeightStorage::F32Panels);
 }
 
 fn matmul_family_in(variant: MatmulVariant, storage: WeightStorage) {
@@ -108,8 +121,18 @@ fn matmul_naive_matches_reference() {
 }
 
 #[test]
-fn matmul_cpu_tiles_match_reference() {
+fn matmul_cpu_family_matches_reference() {
     matmul_family(MatmulVariant::Cpu);
+}
+
+#[test]
+fn matmul_cpu_tiles_match_reference() {
+    matmul_family(MatmulVariant::CpuTiles);
+}
+
+#[test]
+fn matmul_cpu_gemv_matches_reference() {
+    matmul_family(MatmulVariant::CpuGemv);
 }
 
 #[test]
@@ -125,7 +148,12 @@ fn matmul_naive_f16_matches_reference() {
 
 #[test]
 fn matmul_cpu_tiles_f16_match_reference() {
-    matmul_family_in(MatmulVariant::Cpu, WeightStorage::F16);
+    matmul_family_in(MatmulVariant::CpuTiles, WeightStorage::F16);
+}
+
+#[test]
+fn matmul_cpu_gemv_f16_matches_reference() {
+    matmul_family_in(MatmulVariant::CpuGemv, WeightStorage::F16);
 }
 
 #[test]
@@ -157,7 +185,7 @@ fn f16_storage_rounds_to_nearest_even() {
     let lin = linear(&ctx, 1, n, &w, None, WeightStorage::F16);
     assert_eq!(lin.w_t.buffer.size(), 128, "8 halves padded to one 64-column panel: 128 bytes");
     let x = ctx.upload("x", &[1, 1], &[1.0]).unwrap();
-    for variant in [MatmulVariant::Naive, MatmulVariant::Cpu, MatmulVariant::Gpu] {
+    for variant in ALL_VARIANTS {
         let y = ctx.tensor("y", &[1, n]).unwrap();
         let mut plan = PlanBuilder::new(&ctx);
         matmul_with(&mut plan, variant, x.mat(), 1, &lin, y.mat(), Activation::None, false).unwrap();
@@ -169,32 +197,36 @@ fn f16_storage_rounds_to_nearest_even() {
     }
 }
 
-/// The f16 layout as documented: element (k, n) at half ((n / 64) * K + k) * 64 + n % 64, the
-/// padding columns zero.
+/// The panel layouts as documented: element (k, n) at value ((n / 64) * K + k) * 64 + n % 64, the
+/// padding columns zero (f16 and f32).
 #[test]
 fn f16_panel_layout() {
     let (k, n) = (3, 70);
     let w: Vec<f32> = (0..k * n).map(|i| i as f32 + 0.25).collect();
     let p = robouniview::ops::matmul::f16_panels(&w, k, n);
-    assert_eq!(p.len(), k * 128);
+    let p32 = robouniview::ops::matmul::f32_panels(&w, k, n);
+    assert_eq!((p.len(), p32.len()), (k * 128, k * 128));
     for r in 0..k {
         for c in 0..128 {
             let want = if c < n { half::f16::from_f32(w[r * n + c]).to_bits() } else { 0 };
             assert_eq!(p[((c / 64) * k + r) * 64 + c % 64], want, "({r}, {c})");
+            let want32 = if c < n { w[r * n + c] } else { 0.0 };
+            assert_eq!(p32[((c / 64) * k + r) * 64 + c % 64], want32, "f32 ({r}, {c})");
         }
     }
 }
 
-/// f16 storage is half the bytes (N padded to 64-column panels), and the matmul refuses a weight
-/// buffer that is too small for its storage.
+/// f16 storage is half the bytes (N padded to 64-column panels), f32 uploads are f32 panels, and
+/// the matmul refuses a weight buffer that is too small for its storage.
 #[test]
 fn f16_storage_halves_weight_memory() {
     let ctx = context();
     for (k, n) in [(1024, 4096), (3, 5), (7, 1)] {
         let w = vec![0.5f32; k * n];
-        let l32 = linear(&ctx, k, n, &w, None, WeightStorage::F32);
+        let l32 = Linear::upload(&ctx, "w", k, n, &w, None, WeightStorage::F32).unwrap();
         let l16 = linear(&ctx, k, n, &w, None, WeightStorage::F16);
-        assert_eq!(l32.w_t.buffer.size(), (k * n * 4).next_multiple_of(4) as u64);
+        assert_eq!(l32.storage, WeightStorage::F32Panels);
+        assert_eq!(l32.w_t.buffer.size(), (k * n.next_multiple_of(64) * 4) as u64);
         assert_eq!(l16.w_t.buffer.size(), (k * n.next_multiple_of(64) * 2) as u64);
     }
     // A 64 x 64 f16 weight (8192 bytes) passed off as 64 x 128 in f16 (needs 16384) and as 64 x 64
@@ -217,9 +249,7 @@ fn matmul_strided_views() {
     // Input and output as column slices of wider buffers (the fused-QKV layout).
     let ctx = context();
     let mut rng = Rng::new(2);
-    for (storage, variant) in
-        storages().into_iter().flat_map(|s| [MatmulVariant::Naive, MatmulVariant::Cpu, MatmulVariant::Gpu].map(|v| (s, v)))
-    {
+    for (storage, variant) in storages().into_iter().flat_map(|s| ALL_VARIANTS.map(|v| (s, v))) {
         let (m, k, n, ldx, ldy, xo, yo) = (19, 24, 12, 40, 36, 8, 4);
         let xbuf = rng.vec(xo + m * ldx, 1.0);
         let w = rng.vec(k * n, 0.3);
@@ -252,6 +282,9 @@ fn matmul_strided_views() {
     }
 }
 
+/// The tiled kernels (everything but the naive reference).
+const TILED: [MatmulVariant; 3] = [MatmulVariant::CpuTiles, MatmulVariant::CpuGemv, MatmulVariant::Gpu];
+
 /// Shapes the CPU register-tile kernel takes (N % 8 == 0): ragged M across its 32-row blocks and
 /// 8/16/24-row remainders, ragged K (tails of 1..7), M = 1, every activation, bias, accumulate.
 /// The GPU kernel gets the same shapes (ragged against its 64x64 tiles).
@@ -275,11 +308,50 @@ fn matmul_tiled_ragged_shapes() {
         (257, 40, 64),
         (130, 1024, 24),
     ];
-    for (storage, variant) in storages().into_iter().flat_map(|s| [MatmulVariant::Cpu, MatmulVariant::Gpu].map(|v| (s, v))) {
+    for (storage, variant) in storages().into_iter().flat_map(|s| TILED.map(|v| (s, v))) {
         for (i, &(m, k, n)) in shapes.iter().enumerate() {
             let act = acts()[i % 6];
             check_matmul(&ctx, variant, storage, m, k, n, act, i % 2 == 1, i % 3 == 1, &mut rng);
         }
+    }
+}
+
+/// The row-vector kernel on every ROWS it compiles (1, 2, 4, 8, ..., 32: M = 1..=32 rounded up)
+/// with f16 weights (the decoder's), a subset with f32 panels and rows (every pipeline compiles
+/// for seconds on lavapipe); blocks of 32 rows plus a rest (M = 33, 45, 70), K tails of 1..7, N
+/// not a multiple of its 16 columns per lane, with an odd number of 64-column panels (the second
+/// half of the last workgroup reads no panel of its own) and rows layouts with N % 8 == 0; every
+/// activation, bias and accumulate.
+#[test]
+fn matmul_gemv_ragged_shapes() {
+    let ctx = context();
+    let mut rng = Rng::new(11);
+    let all = [1, 2, 3, 4, 5, 7, 8, 9, 10, 12, 13, 16, 17, 21, 24, 27, 29, 31, 32, 33, 45, 70];
+    for (storage, ms) in
+        [(WeightStorage::F16, &all[..]), (WeightStorage::F32Panels, &[1, 3, 10, 13, 32, 45]), (WeightStorage::F32, &[2, 9, 27, 70])]
+    {
+        for (i, &m) in ms.iter().enumerate() {
+            let k = [8, 17, 64, 100, 3, 128, 40][i % 7];
+            let n = if storage == WeightStorage::F32 { [8, 136, 72, 200, 64][i % 5] } else { [5, 136, 72, 200, 70, 1, 129][i % 7] };
+            check_matmul(&ctx, MatmulVariant::CpuGemv, storage, m, k, n, acts()[i % 6], i % 2 == 0, i % 3 == 0, &mut rng);
+        }
+    }
+}
+
+/// The CPU family picks the row-vector kernel for at most 32 rows and the register tiles above.
+#[test]
+fn matmul_cpu_family_picks_gemv_for_few_rows() {
+    let ctx = context_kind(AdapterKind::Cpu);
+    if !ctx.features.contains(wgpu::Features::SUBGROUP | wgpu::Features::SHADER_INT64) || ctx.info.subgroup_min_size < 8 {
+        return;
+    }
+    let lin = linear(&ctx, 64, 64, &vec![0.1; 64 * 64], None, WeightStorage::F32Panels);
+    for (m, want) in [(1, "matmul_cpu_gemv_panels"), (32, "matmul_cpu_gemv_panels"), (33, "matmul_cpu_panels")] {
+        let (x, y) = (ctx.tensor("x", &[m, 64]).unwrap(), ctx.tensor("y", &[m, 64]).unwrap());
+        let mut plan = PlanBuilder::profiling(&ctx);
+        ops::matmul(&mut plan, x.mat(), m, &lin, y.mat(), Activation::None, false).unwrap();
+        let names = plan.finish().unwrap().stage_names().iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        assert!(names.iter().all(|s| s.ends_with(&format!("/{want}"))), "M = {m}: {names:?}, want {want}");
     }
 }
 
@@ -291,7 +363,7 @@ fn matmul_strided_views_wide() {
     let mut rng = Rng::new(8);
     // (m, k, n, ldx, ldy, x offset, y offset)
     let cases = [(19, 24, 16, 40, 36, 8, 4), (45, 37, 24, 37, 30, 3, 5), (33, 20, 8, 21, 8, 1, 0), (40, 16, 32, 3072, 33, 1024, 1)];
-    for (storage, variant) in storages().into_iter().flat_map(|s| [MatmulVariant::Cpu, MatmulVariant::Gpu].map(|v| (s, v))) {
+    for (storage, variant) in storages().into_iter().flat_map(|s| TILED.map(|v| (s, v))) {
         for &(m, k, n, ldx, ldy, xo, yo) in &cases {
             let xbuf = rng.vec(xo + m * ldx, 1.0);
             let w = rng.vec(k * n, 0.3);

@@ -4,10 +4,13 @@
 //! columns are consecutive in memory and a thread can load them as vec4.
 //!
 //! Weights are stored as f32 or, optionally, f16 ([`WeightStorage`]): half the memory and half
-//! the weight traffic. Every kernel has an f16 variant (`matmul_*_f16`, the `F16` branches of
-//! `shaders/matmul_*.wgsl`) that widens the halves with `unpack2x16float` (core WGSL, so no
-//! adapter feature is needed): x, bias, y and the accumulation stay f32. f16 weights are laid out in 64-column panels (see [`f16_panels`]): the
-//! 64 columns a tile of either tiled kernel computes are then one contiguous stream.
+//! the weight traffic. Uploaded weights are laid out in 64-column panels (see [`f32_panels`],
+//! [`f16_panels`]): the columns a workgroup of the tiled kernels computes are then one
+//! contiguous stream. Weights that other kernels write (cosFormer's per-head kv) stay `[K, N]`
+//! rows ([`WeightStorage::F32`]). Every kernel has a variant per layout (`matmul_*`,
+//! `matmul_*_panels`, `matmul_*_f16`, the `W` define of `shaders/matmul_*.wgsl`); the f16 ones
+//! widen the halves with `unpack2x16float` (core WGSL, so no adapter feature is needed): x,
+//! bias, y and the accumulation stay f32.
 
 pub use super::params::Activation;
 use super::params::{MatmulParams, MATMUL_ACCUMULATE, MATMUL_HAS_BIAS};
@@ -19,12 +22,22 @@ use crate::gpu::{groups_1d, kernels, AdapterKind, GpuContext, GpuTensor, PlanBui
 pub enum MatmulVariant {
     /// One output per invocation: the reference kernel.
     Naive,
-    /// Register tiles, no workgroup memory, no barriers: for CPU adapters (lavapipe). Needs
-    /// N % 8 == 0, 64-bit integers and subgroups of 8 or more; other products run `Gpu`.
+    /// The CPU family (lavapipe): [`Self::CpuGemv`] for products of at most
+    /// [`GEMV_MAX_ROWS`] rows, [`Self::CpuTiles`] for taller ones.
     Cpu,
+    /// Register tiles, no workgroup memory, no barriers (`matmul_cpu.wgsl`). Needs 64-bit
+    /// integers, subgroups of 8 or more and, for `[K, N]` row weights, N % 8 == 0; other products
+    /// run `Gpu`.
+    CpuTiles,
+    /// Every weight read once for up to 32 rows (`matmul_cpu_gemv.wgsl`); taller products run in
+    /// blocks of 32 rows. Same requirements as `CpuTiles`.
+    CpuGemv,
     /// Workgroup-memory tiles: for GPUs. Takes any shape, offset and stride.
     Gpu,
 }
+
+/// Products of at most this many rows run the row-vector kernel on the CPU family.
+pub const GEMV_MAX_ROWS: usize = 32;
 
 impl MatmulVariant {
     pub fn for_kind(kind: AdapterKind) -> Self {
@@ -35,31 +48,46 @@ impl MatmulVariant {
     }
 }
 
-/// How a Linear layer's weight is stored on the GPU.
+/// How a Linear layer's weight is stored on the GPU. As an upload option (`PolicyOptions`,
+/// [`Linear::upload`]) it is the precision, f32 or f16; a [`Linear`] records the layout too.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum WeightStorage {
-    /// One f32 per weight.
+    /// One f32 per weight. A `Linear` with this storage holds `[K, N]` rows, the layout other
+    /// kernels write; [`Linear::upload`] lays f32 weights out as [`Self::F32Panels`].
     #[default]
     F32,
-    /// Rounded to f16 (round to nearest even), two per u32: half the memory and traffic. The
-    /// kernels widen each half to f32 and accumulate in f32.
+    /// Rounded to f16 (round to nearest even), two per u32, in 64-column panels: half the
+    /// memory and traffic. The kernels widen each half to f32 and accumulate in f32.
     F16,
+    /// One f32 per weight in 64-column panels (see [`f32_panels`]): what f32 weights are
+    /// uploaded as.
+    F32Panels,
 }
 
 impl WeightStorage {
-    /// Bytes of a `[K, N]` weight in this storage (f16: N padded to a multiple of 64, see
-    /// [`f16_panels`]).
+    /// Bytes of a `[K, N]` weight in this storage (panels: N padded to a multiple of 64).
     pub fn bytes(self, k: usize, n: usize) -> usize {
         match self {
             Self::F32 => k * n * 4,
-            Self::F16 => k * n.next_multiple_of(F16_PANEL) * 2,
+            Self::F16 => k * n.next_multiple_of(PANEL) * 2,
+            Self::F32Panels => k * n.next_multiple_of(PANEL) * 4,
+        }
+    }
+
+    /// The `W` define of the matmul templates: 0 f32 rows, 1 f32 panels, 2 f16 panels.
+    fn layout(self) -> usize {
+        match self {
+            Self::F32 => 0,
+            Self::F32Panels => 1,
+            Self::F16 => 2,
         }
     }
 }
 
-/// A linear layer on the GPU: `w_t` is `[K, N]`, `bias` `[N]` (always f32). With
-/// [`WeightStorage::F16`] `w_t.shape` is still `[K, N]` but its buffer holds halves (see the module
-/// docs): it is read by the matmul kernels only, not by [`GpuContext::read`].
+/// A linear layer on the GPU: `w_t` is `[K, N]`, `bias` `[N]` (always f32). With panel storage
+/// ([`WeightStorage::F16`], [`WeightStorage::F32Panels`]) `w_t.shape` is still `[K, N]` but its
+/// buffer holds panels (see the module docs): it is read by the matmul kernels only, not by
+/// [`GpuContext::read`].
 #[derive(Clone, Debug)]
 pub struct Linear {
     pub w_t: GpuTensor,
@@ -75,8 +103,8 @@ impl Linear {
         self.w_t.shape[1]
     }
 
-    /// Upload a `[K, N]` (already transposed) f32 weight in `storage` (f16: rounded to nearest
-    /// even, see [`round_f16`]).
+    /// Upload a `[K, N]` (already transposed) f32 weight in `storage`, in 64-column panels
+    /// (f16: rounded to nearest even, see [`round_f16`]; f32 becomes [`WeightStorage::F32Panels`]).
     pub fn upload(
         ctx: &GpuContext,
         label: &str,
@@ -92,21 +120,33 @@ impl Linear {
                 message: format!("{} values for [{k}, {n}]", w_t.len()),
             });
         }
-        let w_t = match storage {
-            WeightStorage::F32 => ctx.upload(label, &[k, n], w_t)?,
-            WeightStorage::F16 => {
-                let halves = f16_panels(w_t, k, n);
-                let buffer = ctx.upload_bytes(label, bytemuck::cast_slice(&halves))?;
-                GpuTensor { buffer, shape: vec![k, n] }
+        let (buffer, storage) = match storage {
+            WeightStorage::F32 | WeightStorage::F32Panels => {
+                (ctx.upload_bytes(label, bytemuck::cast_slice(&f32_panels(w_t, k, n)))?, WeightStorage::F32Panels)
             }
+            WeightStorage::F16 => (ctx.upload_bytes(label, bytemuck::cast_slice(&f16_panels(w_t, k, n)))?, WeightStorage::F16),
         };
-        Ok(Self { w_t, bias, storage })
+        Ok(Self { w_t: GpuTensor { buffer, shape: vec![k, n] }, bias, storage })
     }
 }
 
-/// Width of the column panels of f16 weights: the tile width of the `matmul_cpu_f16` and
-/// `matmul_gpu_f16` kernels.
-pub const F16_PANEL: usize = 64;
+/// Width of the column panels of uploaded weights: the tile width of the `matmul_cpu` and
+/// `matmul_gpu` kernels, half that of `matmul_cpu_gemv`.
+pub const PANEL: usize = 64;
+
+/// A `[K, N]` matrix in 64-column panels, panel after panel, each K rows of 64 values: element
+/// (k, n) is value `((n / 64) * K + k) * 64 + n % 64`, N padded with zero columns to a multiple
+/// of 64, each value converted by `f`.
+fn panels<T: Copy + Default>(w_t: &[f32], k: usize, n: usize, f: impl Fn(f32) -> T) -> Vec<T> {
+    let np = n.next_multiple_of(PANEL);
+    let mut out = vec![T::default(); k * np];
+    for (r, row) in w_t.chunks_exact(n.max(1)).take(k).enumerate() {
+        for (c, &v) in row.iter().enumerate() {
+            out[((c / PANEL) * k + r) * PANEL + c % PANEL] = f(v);
+        }
+    }
+    out
+}
 
 /// A `[K, N]` f32 matrix as the f16 weight layout: each half the f32 rounded to nearest even
 /// (IEEE binary16, overflow to infinity), in panels of 64 columns, panel after panel, each K rows
@@ -114,20 +154,20 @@ pub const F16_PANEL: usize = 64;
 /// columns to a multiple of 64. Two halves per u32 on the GPU (little-endian: the lower column in
 /// the low 16 bits).
 ///
-/// Why panels: a workgroup of either tiled kernel computes 64 columns, and with panels it reads
-/// its weights as one sequential stream. On lavapipe the `[K, N]` row layout (128 bytes per k row
-/// of a tile, 2N bytes apart) made the f16 CPU kernel 0.55-0.7x as fast as the f32 one for weights
-/// of 4 MB and more although it moves half the bytes; panels make it 1.15-1.6x as fast on the ViT
-/// shapes and 1.9-4.5x at M = 12 (see `shaders/matmul_cpu.wgsl`).
+/// Why panels: a workgroup of the tiled kernels computes 64 or 128 columns, and with panels it
+/// reads its weights as sequential streams. On lavapipe the `[K, N]` row layout (128 bytes per k
+/// row of a tile, 2N bytes apart) made the f16 CPU kernel 0.55-0.7x as fast as the f32 one for
+/// weights of 4 MB and more although it moves half the bytes; panels make it 1.15-1.6x as fast on
+/// the ViT shapes and 1.9-4.5x at M = 12 (see `shaders/matmul_cpu.wgsl`).
 pub fn f16_panels(w_t: &[f32], k: usize, n: usize) -> Vec<u16> {
-    let np = n.next_multiple_of(F16_PANEL);
-    let mut out = vec![0u16; k * np];
-    for (r, row) in w_t.chunks_exact(n.max(1)).take(k).enumerate() {
-        for (c, &v) in row.iter().enumerate() {
-            out[((c / F16_PANEL) * k + r) * F16_PANEL + c % F16_PANEL] = half::f16::from_f32(v).to_bits();
-        }
-    }
-    out
+    panels(w_t, k, n, |v| half::f16::from_f32(v).to_bits())
+}
+
+/// A `[K, N]` f32 matrix in the same 64-column panels as [`f16_panels`], as f32: the layout of
+/// uploaded f32 weights. With `[K, N]` rows the row-vector kernel ran 2.7x slower on the
+/// decoder's shapes (10x2048x8192, lavapipe), the access pattern again.
+pub fn f32_panels(w_t: &[f32], k: usize, n: usize) -> Vec<f32> {
+    panels(w_t, k, n, |v| v)
 }
 
 /// `v` rounded to f16 (nearest even) and widened back: the values an f16-stored weight holds.
@@ -210,58 +250,100 @@ pub fn matmul_with(
     }
     let bias = lin.bias.as_ref().map(|b| &b.buffer).unwrap_or(ctx.dummy());
     let buffers = [&x.t.buffer, &lin.w_t.buffer, bias, &y.t.buffer];
-    let f16 = lin.storage == WeightStorage::F16;
+    let w = lin.storage.layout();
+    let variant = match variant {
+        MatmulVariant::Cpu if m <= GEMV_MAX_ROWS => MatmulVariant::CpuGemv,
+        MatmulVariant::Cpu => MatmulVariant::CpuTiles,
+        v => v,
+    };
+    // Shapes the CPU kernels do not take run the portable tiled kernel.
+    let variant = match variant {
+        MatmulVariant::CpuTiles if !cpu_kernels_fit(ctx, &x, m, k, n, lin.storage, CPU_COLS) => MatmulVariant::Gpu,
+        MatmulVariant::CpuGemv if !cpu_kernels_fit(ctx, &x, m, k, n, lin.storage, GEMV_COLS) => MatmulVariant::Gpu,
+        v => v,
+    };
+    let x_aligned = x.offset.is_multiple_of(8) && x.ld.is_multiple_of(8);
+    let k_tail = if k % 8 != 0 { 1.0 } else { 0.0 };
     match variant {
         MatmulVariant::Naive => {
-            let pipeline = ctx.kernel(if f16 { &kernels::MATMUL_NAIVE_F16 } else { &kernels::MATMUL_NAIVE }, &[])?;
+            let pipeline =
+                ctx.kernel(pick(&[&kernels::MATMUL_NAIVE, &kernels::MATMUL_NAIVE_PANELS, &kernels::MATMUL_NAIVE_F16], w), &[])?;
             plan.dispatch(&pipeline, &params, &buffers, groups_1d(ctx, (m * n).div_ceil(64) as u32));
         }
-        MatmulVariant::Cpu if cpu_tiles_fit(ctx, &x, m, k, n) => {
+        MatmulVariant::CpuTiles => {
             // Rows in blocks of 32, then the remainder with the smallest block of 8, 16 or 24 that
             // covers it (257 rows: 8 x 32 + 8 instead of 9 x 32).
-            let x_aligned = x.offset.is_multiple_of(8) && x.ld.is_multiple_of(8);
+            let source = pick(&[&kernels::MATMUL_CPU, &kernels::MATMUL_CPU_PANELS, &kernels::MATMUL_CPU_F16], w);
             let bulk = m / CPU_ROWS * CPU_ROWS;
             for (start, rows, tile) in [(0, bulk, CPU_ROWS), (bulk, m - bulk, (m - bulk).next_multiple_of(8))] {
                 if rows == 0 {
                     continue;
                 }
-                let consts = [
-                    ("ROWS", tile as f64),
-                    ("X_ALIGNED", if x_aligned { 1.0 } else { 0.0 }),
-                    ("K_TAIL", if k % 8 != 0 { 1.0 } else { 0.0 }),
-                ];
-                let pipeline = ctx.kernel(if f16 { &kernels::MATMUL_CPU_F16 } else { &kernels::MATMUL_CPU }, &consts)?;
+                let consts = [("ROWS", tile as f64), ("X_ALIGNED", if x_aligned { 1.0 } else { 0.0 }), ("K_TAIL", k_tail)];
+                let pipeline = ctx.kernel(source, &consts)?;
                 dispatch_rows(plan, &pipeline, &params, &buffers, start, rows, tile, n.div_ceil(CPU_COLS))?;
             }
         }
-        // Shapes the CPU kernel does not take (N % 8 != 0, no 64-bit integers or 8-wide
-        // subgroups) run the portable tiled kernel.
+        MatmulVariant::CpuGemv => {
+            // Blocks of 32 rows, then the remainder with ROWS rounded up to 1, 2 or a multiple of 4
+            // (each ROWS is a pipeline of its own, compiled on first use: a few seconds each).
+            let source = pick(&[&kernels::MATMUL_CPU_GEMV, &kernels::MATMUL_CPU_GEMV_PANELS, &kernels::MATMUL_CPU_GEMV_F16], w);
+            let bulk = m / GEMV_MAX_ROWS * GEMV_MAX_ROWS;
+            for (start, rows, tile) in [(0, bulk, GEMV_MAX_ROWS), (bulk, m - bulk, gemv_rows(m - bulk))] {
+                if rows == 0 {
+                    continue;
+                }
+                let consts = [("ROWS", tile as f64), ("X_ALIGNED", if x_aligned { 1.0 } else { 0.0 }), ("K_TAIL", k_tail)];
+                let pipeline = ctx.kernel(source, &consts)?;
+                dispatch_rows(plan, &pipeline, &params, &buffers, start, rows, tile, n.div_ceil(GEMV_COLS))?;
+            }
+        }
         MatmulVariant::Cpu | MatmulVariant::Gpu => {
-            let pipeline = ctx.kernel(if f16 { &kernels::MATMUL_GPU_F16 } else { &kernels::MATMUL_GPU }, &[])?;
+            let pipeline = ctx.kernel(pick(&[&kernels::MATMUL_GPU, &kernels::MATMUL_GPU_PANELS, &kernels::MATMUL_GPU_F16], w), &[])?;
             dispatch_rows(plan, &pipeline, &params, &buffers, 0, m, GPU_TILE, n.div_ceil(GPU_TILE))?;
         }
     }
     Ok(())
 }
 
+/// The variant of a family for weight layout `w` (rows, f32 panels, f16 panels).
+fn pick(family: &[&'static kernels::KernelSource; 3], w: usize) -> &'static kernels::KernelSource {
+    family[w]
+}
+
 /// Output tile of `matmul_cpu.wgsl`: up to 32 rows by 64 columns (8 lanes x 8 columns).
 const CPU_ROWS: usize = 32;
 const CPU_COLS: usize = 64;
+/// Columns of a `matmul_cpu_gemv.wgsl` workgroup: 8 lanes x 16 (two panels).
+const GEMV_COLS: usize = 128;
 /// Output tile of `matmul_gpu.wgsl`: 64 x 64.
 const GPU_TILE: usize = 64;
-// The f16 kernels find a tile's weights as one panel.
-const _: () = assert!(F16_PANEL == CPU_COLS && F16_PANEL == GPU_TILE);
+// The panel kernels find a tile's weights as one or two whole panels.
+const _: () = assert!(PANEL == CPU_COLS && PANEL == GPU_TILE && 2 * PANEL == GEMV_COLS);
 
-/// Whether `matmul_cpu.wgsl` can run this product. It reads x and w as vec4<u64> (8 floats), so
-/// w rows must start on 8-float boundaries (N % 8 == 0) and every x value must lie in a whole
-/// 32-byte element of its buffer (the `F16` variant reads 8 halves of w as one vec4<u32> and
-/// needs the same N % 8 == 0, for its stores of 8 columns, and the same x conditions); it hands
-/// x values between the 8 lanes of a workgroup with subgroup broadcasts, so the adapter must have
-/// subgroups of at least 8.
-fn cpu_tiles_fit(ctx: &GpuContext, x: &MatView, m: usize, k: usize, n: usize) -> bool {
+/// The row-vector kernel's ROWS for a block of `rows` (at most 32): 1, 2, or `rows` rounded up to
+/// a multiple of 4. A padded row costs as much as a real one, and every ROWS is a pipeline of its
+/// own: multiples of 4 keep that to 10 pipelines per layout.
+pub fn gemv_rows(rows: usize) -> usize {
+    match rows {
+        0..=2 => rows.max(1),
+        _ => rows.next_multiple_of(4).min(GEMV_MAX_ROWS),
+    }
+}
+
+/// Whether a CPU kernel (`matmul_cpu.wgsl`: `cols` = 64, `matmul_cpu_gemv.wgsl`: 128) can run
+/// this product. They read x and w as vec4<u64> (8 floats), so every x value must lie in a whole
+/// 32-byte element of its buffer, and `[K, N]` row weights need N % 8 == 0 (w rows then start on
+/// 8-float boundaries; panels are padded to 64 columns); the register tiles also store whole
+/// groups of 8 columns (N % 8 == 0 whatever the layout; the row-vector kernel checks each
+/// column). They hand x values between the 8 lanes of a workgroup with subgroup broadcasts, so the
+/// adapter must have subgroups of at least 8.
+#[allow(clippy::too_many_arguments)]
+fn cpu_kernels_fit(ctx: &GpuContext, x: &MatView, m: usize, k: usize, n: usize, storage: WeightStorage, cols: usize) -> bool {
     let features = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_INT64;
     let x_end = (x.offset + (m - 1) * x.ld + k) as u64 * 4;
-    ctx.features.contains(features) && ctx.info.subgroup_min_size >= 8 && n.is_multiple_of(8) && x_end <= x.t.buffer.size() / 32 * 32
+    let n_ok = n.is_multiple_of(8) || (cols == GEMV_COLS && storage != WeightStorage::F32);
+    ctx.features.contains(features) && ctx.info.subgroup_min_size >= 8 && n_ok && x_end <= x.t.buffer.size() / 32 * 32
 }
 
 /// Dispatch `rows` output rows from row `start` in blocks of `tile` rows (workgroup y) and
