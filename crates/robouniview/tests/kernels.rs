@@ -286,7 +286,7 @@ fn matmul_strided_views() {
 const TILED: [MatmulVariant; 3] = [MatmulVariant::CpuTiles, MatmulVariant::CpuGemv, MatmulVariant::Gpu];
 
 /// Shapes the CPU register-tile kernel takes (N % 8 == 0): ragged M across its 32-row blocks and
-/// 8/16/24-row remainders, ragged K (tails of 1..7), M = 1, every activation, bias, accumulate.
+/// remainders of 1, 2 or a multiple of 4 rows, ragged K (tails of 1..7), M = 1, every activation, bias, accumulate.
 /// The GPU kernel gets the same shapes (ragged against its 64x64 tiles).
 #[test]
 fn matmul_tiled_ragged_shapes() {

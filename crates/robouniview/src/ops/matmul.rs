@@ -25,12 +25,12 @@ pub enum MatmulVariant {
     /// The CPU family (lavapipe): [`Self::CpuGemv`] for products of at most
     /// [`GEMV_MAX_ROWS`] rows, [`Self::CpuTiles`] for taller ones.
     Cpu,
-    /// Register tiles, no workgroup memory, no barriers (`matmul_cpu.wgsl`). Needs 64-bit
-    /// integers, subgroups of 8 or more and, for `[K, N]` row weights, N % 8 == 0; other products
-    /// run `Gpu`.
+    /// Register tiles, no workgroup memory, no barriers (`matmul_cpu.wgsl`, 8 columns per lane).
+    /// Needs 64-bit integers, subgroups of 8 or more and, for `[K, N]` row weights, N % 8 == 0;
+    /// other products run `Gpu`.
     CpuTiles,
-    /// Every weight read once for up to 32 rows (`matmul_cpu_gemv.wgsl`); taller products run in
-    /// blocks of 32 rows. Same requirements as `CpuTiles`.
+    /// Every weight read once for up to 32 rows (`matmul_cpu_gemv*`, 16 columns per lane); taller
+    /// products run in blocks of 32 rows. Same requirements as `CpuTiles`.
     CpuGemv,
     /// Workgroup-memory tiles: for GPUs. Takes any shape, offset and stride.
     Gpu,
@@ -258,8 +258,7 @@ pub fn matmul_with(
     };
     // Shapes the CPU kernels do not take run the portable tiled kernel.
     let variant = match variant {
-        MatmulVariant::CpuTiles if !cpu_kernels_fit(ctx, &x, m, k, n, lin.storage, CPU_COLS) => MatmulVariant::Gpu,
-        MatmulVariant::CpuGemv if !cpu_kernels_fit(ctx, &x, m, k, n, lin.storage, GEMV_COLS) => MatmulVariant::Gpu,
+        MatmulVariant::CpuTiles | MatmulVariant::CpuGemv if !cpu_kernels_fit(ctx, &x, m, k, n, lin.storage) => MatmulVariant::Gpu,
         v => v,
     };
     let x_aligned = x.offset.is_multiple_of(8) && x.ld.is_multiple_of(8);
@@ -270,32 +269,23 @@ pub fn matmul_with(
                 ctx.kernel(pick(&[&kernels::MATMUL_NAIVE, &kernels::MATMUL_NAIVE_PANELS, &kernels::MATMUL_NAIVE_F16], w), &[])?;
             plan.dispatch(&pipeline, &params, &buffers, groups_1d(ctx, (m * n).div_ceil(64) as u32));
         }
-        MatmulVariant::CpuTiles => {
-            // Rows in blocks of 32, then the remainder with the smallest block of 8, 16 or 24 that
-            // covers it (257 rows: 8 x 32 + 8 instead of 9 x 32).
-            let source = pick(&[&kernels::MATMUL_CPU, &kernels::MATMUL_CPU_PANELS, &kernels::MATMUL_CPU_F16], w);
-            let bulk = m / CPU_ROWS * CPU_ROWS;
-            for (start, rows, tile) in [(0, bulk, CPU_ROWS), (bulk, m - bulk, (m - bulk).next_multiple_of(8))] {
-                if rows == 0 {
-                    continue;
-                }
-                let consts = [("ROWS", tile as f64), ("X_ALIGNED", if x_aligned { 1.0 } else { 0.0 }), ("K_TAIL", k_tail)];
-                let pipeline = ctx.kernel(source, &consts)?;
-                dispatch_rows(plan, &pipeline, &params, &buffers, start, rows, tile, n.div_ceil(CPU_COLS))?;
-            }
-        }
-        MatmulVariant::CpuGemv => {
+        MatmulVariant::CpuTiles | MatmulVariant::CpuGemv => {
             // Blocks of 32 rows, then the remainder with ROWS rounded up to 1, 2 or a multiple of 4
-            // (each ROWS is a pipeline of its own, compiled on first use: a few seconds each).
-            let source = pick(&[&kernels::MATMUL_CPU_GEMV, &kernels::MATMUL_CPU_GEMV_PANELS, &kernels::MATMUL_CPU_GEMV_F16], w);
-            let bulk = m / GEMV_MAX_ROWS * GEMV_MAX_ROWS;
-            for (start, rows, tile) in [(0, bulk, GEMV_MAX_ROWS), (bulk, m - bulk, gemv_rows(m - bulk))] {
+            // (257 rows: 8 x 32 + 1). Each ROWS is a pipeline of its own, compiled on first use (a
+            // few seconds on lavapipe).
+            let (source, cols) = if variant == MatmulVariant::CpuTiles {
+                (pick(&[&kernels::MATMUL_CPU, &kernels::MATMUL_CPU_PANELS, &kernels::MATMUL_CPU_F16], w), CPU_COLS)
+            } else {
+                (pick(&[&kernels::MATMUL_CPU_GEMV, &kernels::MATMUL_CPU_GEMV_PANELS, &kernels::MATMUL_CPU_GEMV_F16], w), GEMV_COLS)
+            };
+            let bulk = m / CPU_ROWS * CPU_ROWS;
+            for (start, rows, tile) in [(0, bulk, CPU_ROWS), (bulk, m - bulk, cpu_rows(m - bulk))] {
                 if rows == 0 {
                     continue;
                 }
                 let consts = [("ROWS", tile as f64), ("X_ALIGNED", if x_aligned { 1.0 } else { 0.0 }), ("K_TAIL", k_tail)];
                 let pipeline = ctx.kernel(source, &consts)?;
-                dispatch_rows(plan, &pipeline, &params, &buffers, start, rows, tile, n.div_ceil(GEMV_COLS))?;
+                dispatch_rows(plan, &pipeline, &params, &buffers, start, rows, tile, n.div_ceil(cols))?;
             }
         }
         MatmulVariant::Cpu | MatmulVariant::Gpu => {
@@ -311,38 +301,36 @@ fn pick(family: &[&'static kernels::KernelSource; 3], w: usize) -> &'static kern
     family[w]
 }
 
-/// Output tile of `matmul_cpu.wgsl`: up to 32 rows by 64 columns (8 lanes x 8 columns).
+/// Rows of a `matmul_cpu.wgsl` workgroup: up to 32.
 const CPU_ROWS: usize = 32;
+/// Columns of a `matmul_cpu*` workgroup: 8 lanes x 8 (one panel); `matmul_cpu_gemv*`: 8 lanes x
+/// 16 (two panels).
 const CPU_COLS: usize = 64;
-/// Columns of a `matmul_cpu_gemv.wgsl` workgroup: 8 lanes x 16 (two panels).
 const GEMV_COLS: usize = 128;
 /// Output tile of `matmul_gpu.wgsl`: 64 x 64.
 const GPU_TILE: usize = 64;
 // The panel kernels find a tile's weights as one or two whole panels.
 const _: () = assert!(PANEL == CPU_COLS && PANEL == GPU_TILE && 2 * PANEL == GEMV_COLS);
 
-/// The row-vector kernel's ROWS for a block of `rows` (at most 32): 1, 2, or `rows` rounded up to
-/// a multiple of 4. A padded row costs as much as a real one, and every ROWS is a pipeline of its
-/// own: multiples of 4 keep that to 10 pipelines per layout.
-pub fn gemv_rows(rows: usize) -> usize {
+/// The CPU kernels' ROWS for a block of `rows` (at most 32): 1, 2, or `rows` rounded up to a
+/// multiple of 4. A padded row costs as much as a real one, and every ROWS is a pipeline of its
+/// own: multiples of 4 keep that to 10 pipelines per kernel variant.
+pub fn cpu_rows(rows: usize) -> usize {
     match rows {
         0..=2 => rows.max(1),
         _ => rows.next_multiple_of(4).min(GEMV_MAX_ROWS),
     }
 }
 
-/// Whether a CPU kernel (`matmul_cpu.wgsl`: `cols` = 64, `matmul_cpu_gemv.wgsl`: 128) can run
-/// this product. They read x and w as vec4<u64> (8 floats), so every x value must lie in a whole
-/// 32-byte element of its buffer, and `[K, N]` row weights need N % 8 == 0 (w rows then start on
-/// 8-float boundaries; panels are padded to 64 columns); the register tiles also store whole
-/// groups of 8 columns (N % 8 == 0 whatever the layout; the row-vector kernel checks each
-/// column). They hand x values between the 8 lanes of a workgroup with subgroup broadcasts, so the
-/// adapter must have subgroups of at least 8.
-#[allow(clippy::too_many_arguments)]
-fn cpu_kernels_fit(ctx: &GpuContext, x: &MatView, m: usize, k: usize, n: usize, storage: WeightStorage, cols: usize) -> bool {
+/// Whether the CPU kernels (`matmul_cpu.wgsl`) can run this product. They read x and w as
+/// vec4<u64> (8 floats), so every x value must lie in a whole 32-byte element of its buffer, and
+/// `[K, N]` row weights need N % 8 == 0 (w rows then start on 8-float boundaries; panels are
+/// padded to 64 columns, and stores check each column). They hand x values between the 8 lanes
+/// of a workgroup with subgroup broadcasts, so the adapter must have subgroups of at least 8.
+fn cpu_kernels_fit(ctx: &GpuContext, x: &MatView, m: usize, k: usize, n: usize, storage: WeightStorage) -> bool {
     let features = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_INT64;
     let x_end = (x.offset + (m - 1) * x.ld + k) as u64 * 4;
-    let n_ok = n.is_multiple_of(8) || (cols == GEMV_COLS && storage != WeightStorage::F32);
+    let n_ok = n.is_multiple_of(8) || storage != WeightStorage::F32;
     ctx.features.contains(features) && ctx.info.subgroup_min_size >= 8 && n_ok && x_end <= x.t.buffer.size() / 32 * 32
 }
 
