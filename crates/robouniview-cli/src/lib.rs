@@ -4,7 +4,14 @@
 
 pub mod bench;
 pub mod episode;
+pub mod output;
+pub mod report;
 pub mod soak;
+pub mod synthetic;
 pub mod verify;
 pub mod verify_episode;
 pub mod verify_media;
+pub mod verify_occupancy;
+pub mod verify_vision;
+pub mod view;
+pub mod view_occupancy;

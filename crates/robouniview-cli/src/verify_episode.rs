@@ -1,18 +1,32 @@
 //! `verify` for the language half and whole episodes (docs/model.md §6–§7): per step the token ids
-//! (exact), the decoder hidden state, pooled feature, LSTM input and output, the action
-//! (relative error <= 1e-4) and the gripper decision (identical at every step).
+//! and, in an episode, which reference points are valid (exact), the media, the decoder hidden
+//! state, pooled feature, LSTM input and output, the action (relative error <= 1e-4) and the
+//! gripper decision (identical at every step). An expected tensor of the wrong shape fails its
+//! stage and the rest still runs.
 
-use crate::verify::{expect_f32, StageReport};
+use crate::episode::{instruction, reset_flag, steps, tokenizer_of, u32s, Episode};
+use crate::report::{expect_f32, expect_u8, Sink, StageReport};
+use crate::verify::FileReport;
 use robouniview::error::{Error, Result};
 use robouniview::gpu::GpuContext;
+use robouniview::model::config::{LanguageConfig, ModelConfig};
 use robouniview::model::decoder::HiddenLayers;
-use robouniview::model::{Loader, WeightStorage};
-use robouniview::policy::{core_specs, PolicyCore};
-use robouniview::tokenizer::PromptTokenizer;
-use robouniview::weights::{SafetensorsFile, WeightSource};
+use robouniview::model::language::PolicyCore;
+use robouniview::model::probe::Probe;
+use robouniview::model::reference_points::INVALID;
+use robouniview::model::uvformer::CAMERAS;
+use robouniview::model::WeightStorage;
+use robouniview::policy::{Policy, PolicyOptions};
+use robouniview::weights::SafetensorsFile;
 
-/// Called after each replayed step with the core, the step index, its token ids and action.
-type StepCheck<'a> = dyn FnMut(&PolicyCore, usize, &[u32], &robouniview::policy::Action) -> Result<()> + 'a;
+/// What one replayed step produced: its token ids, the action as 7 values and the gripper
+/// probability; `probe` reads its intermediate tensors.
+pub struct StepResult<'a> {
+    pub ids: &'a [u32],
+    pub action: [f32; 7],
+    pub gripper_prob: f32,
+    pub probe: &'a dyn Fn(Probe) -> Result<Vec<f32>>,
+}
 
 /// Worst report per stage over all steps.
 #[derive(Default)]
@@ -28,111 +42,75 @@ impl Worst {
                 if let (Some(a), Some(b)) = (w.mismatches, r.mismatches) {
                     w.mismatches = Some(a + b);
                 }
+                if w.note.is_none() {
+                    w.note = r.note;
+                }
             }
             None => self.0.push(r),
         }
     }
 }
 
-pub fn steps(f: &SafetensorsFile) -> Result<usize> {
-    let (d, _, b) = f.raw("input.steps")?;
-    if d != safetensors::Dtype::U32 || b.len() != 4 {
-        return Err(Error::TensorDtype { name: "input.steps".into(), expected: "U32 [1]".into(), found: format!("{d:?}") });
-    }
-    Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
-}
-
-pub fn u32s(f: &SafetensorsFile, key: &str) -> Result<Vec<u32>> {
-    let (d, _, b) = f.raw(key)?;
-    if d != safetensors::Dtype::U32 {
-        return Err(Error::TensorDtype { name: key.into(), expected: "U32".into(), found: format!("{d:?}") });
-    }
-    Ok(b.chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
-}
-
-pub fn instruction(f: &SafetensorsFile, s: usize) -> Result<String> {
-    let key = format!("input.step.{s}.instruction");
-    let (_, bytes) = f.u8_any(&key)?;
-    String::from_utf8(bytes.to_vec()).map_err(|_| Error::Format { path: f.path().into(), message: format!("{key} is not UTF-8") })
-}
-
-pub fn reset_flag(f: &SafetensorsFile, s: usize) -> Result<bool> {
-    let key = format!("input.step.{s}.reset");
-    Ok(f.contains(&key) && f.u8_any(&key)?.1.first() == Some(&1))
-}
-
-pub fn tokenizer_of(f: &SafetensorsFile) -> Result<PromptTokenizer> {
-    match f.metadata().get("robouniview.tokenizer") {
-        Some(j) => PromptTokenizer::from_json(j),
-        None => Err(Error::Format { path: f.path().into(), message: "metadata has no robouniview.tokenizer".into() }),
+impl Sink for Worst {
+    fn add(&mut self, r: StageReport) {
+        Worst::add(self, r);
     }
 }
 
-/// Compare what a step computed with the fixture's expected values for step `s`.
-pub fn check_step(
-    ctx: &GpuContext,
-    f: &SafetensorsFile,
-    core: &PolicyCore,
-    s: usize,
-    ids: &[u32],
-    action: &robouniview::policy::Action,
-    worst: &mut Worst,
-) -> Result<()> {
-    let d = core.decoder.cfg.d_model;
-    let h = core.head.cfg.lstm_hidden;
+/// Compare what step `s` computed with the fixture's expected values for it.
+pub fn check_step(f: &SafetensorsFile, lc: &LanguageConfig, s: usize, step: &StepResult, worst: &mut Worst) -> Result<()> {
+    let d = lc.decoder.d_model;
+    let h = lc.policy.lstm_hidden;
+    let ids = step.ids;
     let t = ids.len();
     let e = |k: &str| format!("expected.step.{s}.{k}");
     if f.contains(&e("token_ids")) {
-        let want = u32s(f, &e("token_ids"))?;
-        let got: Vec<u8> = ids.iter().flat_map(|v| v.to_le_bytes()).collect();
-        let w: Vec<u8> = want.iter().flat_map(|v| v.to_le_bytes()).collect();
-        let mut r = StageReport::bytes("token_ids", &got, &w);
-        r.mismatches = Some(if want == ids { 0 } else { 1 });
-        r.pass = want == ids;
-        worst.add(r);
-    }
-    if let Some(want) = expect_f32(f, &e("hidden"), &[t, d])? {
-        worst.add(StageReport::float("hidden", &ctx.read(core.decoder.hidden())?[..t * d], &want));
-    }
-    for (key, tensor, n) in [("pooled", &core.head.pooled, d), ("feature", &core.head.feature, d), ("lstm_out", &core.head.lstm_out, h)] {
-        if let Some(want) = expect_f32(f, &e(key), &[n])? {
-            worst.add(StageReport::float(key, &ctx.read(tensor)?, &want));
+        match u32s(f, &e("token_ids")) {
+            Ok(want) => worst.add(StageReport::exact("token_ids", usize::from(want != ids), 0.0)),
+            Err(err) => worst.add(StageReport::failed("token_ids", err.to_string())),
         }
     }
-    if let Some(want) = expect_f32(f, &e("action"), &[7])? {
-        let got = action.as_array();
+    for (key, probe, shape) in [
+        ("hidden", Probe::Hidden, vec![t, d]),
+        ("pooled", Probe::Pooled, vec![d]),
+        ("feature", Probe::Feature, vec![d]),
+        ("lstm_out", Probe::LstmOut, vec![h]),
+    ] {
+        if let Some(want) = expect_f32(f, &e(key), &shape, key, worst) {
+            worst.add(StageReport::float(key, &(step.probe)(probe)?, &want));
+        }
+    }
+    if let Some(want) = expect_f32(f, &e("action"), &[7], "action.arm", worst) {
+        let got = step.action;
         worst.add(StageReport::float("action.arm", &got[..6], &want[..6]));
         let same = got[6] == want[6];
-        worst.add(StageReport {
-            stage: "action.gripper".into(),
-            max_abs: (got[6] - want[6]).abs() as f64,
-            rel: 0.0,
-            mismatches: Some(!same as usize),
-            tol: 0.0,
-            pass: same,
-        });
+        worst.add(StageReport::exact("action.gripper", usize::from(!same), (got[6] - want[6]).abs() as f64));
     }
-    if let Some(want) = expect_f32(f, &e("gripper_prob"), &[1])? {
-        worst.add(StageReport::float("gripper_prob", &[action.gripper_prob], &want));
+    if let Some(want) = expect_f32(f, &e("gripper_prob"), &[1], "gripper_prob", worst) {
+        worst.add(StageReport::float("gripper_prob", &[step.gripper_prob], &want));
     }
     Ok(())
 }
 
 /// The decoder fixture: media are inputs (`input.step.{s}.media`, carried over when absent).
 pub fn verify_decoder(ctx: &GpuContext, f: &SafetensorsFile, storage: WeightStorage) -> Result<Vec<StageReport>> {
-    let mut cfg = f.config()?;
-    let media_rows = {
-        let (shape, _) = f.f32_any("input.step.0.media")?;
-        shape[0]
+    let mut lc = ModelConfig::from_file(f)?.language()?;
+    let media_rows = match f.f32_any("input.step.0.media")?.0.as_slice() {
+        [rows, width] if *width == lc.media_width => *rows,
+        other => {
+            return Err(Error::TensorShape {
+                name: "input.step.0.media".into(),
+                expected: vec![464, lc.media_width],
+                found: other.to_vec(),
+            })
+        }
     };
-    f.validate(&core_specs(&cfg)?)?;
     let mut worst = Worst::default();
     let n = steps(f)?;
     let mut tok = tokenizer_of(f)?;
-    let loader = Loader::new(ctx, f).with_weight_storage(storage);
-    let media = ctx.tensor("media", &[media_rows, cfg.vision.width])?;
+    let media = ctx.tensor("media", &[media_rows, lc.media_width])?;
     // Both hidden-state variants replay the same inputs; `check` sees each step's result.
-    let mut replay = |core: &mut PolicyCore, check: &mut StepCheck| -> Result<()> {
+    let mut replay = |core: &mut PolicyCore, check: &mut dyn FnMut(usize, &StepResult) -> Result<()>| -> Result<()> {
         for s in 0..n {
             let key = format!("input.step.{s}.media");
             if f.contains(&key) {
@@ -143,24 +121,24 @@ pub fn verify_decoder(ctx: &GpuContext, f: &SafetensorsFile, storage: WeightStor
             }
             let ids = tok.encode(&instruction(f, s)?)?.ids;
             let (_, obs) = f.f32_any(&format!("input.step.{s}.robot_obs"))?;
-            let action = core.step_with_media(ctx, &ids, &obs)?;
-            check(core, s, &ids, &action)?;
+            let out = core.step_with_media(ctx, &ids, &obs)?;
+            let core = &*core;
+            let probe = |p: Probe| core.probe(ctx, p);
+            check(s, &StepResult { ids: &ids, action: out.as_array(), gripper_prob: out.gripper_prob, probe: &probe })?;
         }
         Ok(())
     };
-    let mut core = PolicyCore::load(ctx, &loader, &cfg, &media)?;
-    replay(&mut core, &mut |core, s, ids, action| check_step(ctx, f, core, s, ids, action, &mut worst))?;
+    let mut core = PolicyCore::load(ctx, f, storage, &lc, &media)?;
+    replay(&mut core, &mut |s, step| check_step(f, &lc, s, step, &mut worst))?;
     // The llm-foundry variant of the hidden state, where the fixture has it.
     if f.contains("expected.step.0.hidden_final_norm") {
-        if let Some(d) = cfg.decoder.as_mut() {
-            d.hidden_layers = HiddenLayers::FinalNorm;
-        }
-        f.validate(&core_specs(&cfg)?)?;
-        let mut core = PolicyCore::load(ctx, &loader, &cfg, &media)?;
-        let d = cfg.decoder.as_ref().map(|d| d.d_model).unwrap_or(0);
-        replay(&mut core, &mut |core, s, ids, _| {
-            if let Some(want) = expect_f32(f, &format!("expected.step.{s}.hidden_final_norm"), &[ids.len(), d])? {
-                worst.add(StageReport::float("hidden_final_norm", &ctx.read(core.decoder.hidden())?[..ids.len() * d], &want));
+        lc.decoder.hidden_layers = HiddenLayers::FinalNorm;
+        let mut core = PolicyCore::load(ctx, f, storage, &lc, &media)?;
+        let d = lc.decoder.d_model;
+        replay(&mut core, &mut |s, step| {
+            let key = format!("expected.step.{s}.hidden_final_norm");
+            if let Some(want) = expect_f32(f, &key, &[step.ids.len(), d], "hidden_final_norm", &mut worst) {
+                worst.add(StageReport::float("hidden_final_norm", &(step.probe)(Probe::Hidden)?, &want));
             }
             Ok(())
         })?;
@@ -174,15 +152,15 @@ pub fn verify_decoder(ctx: &GpuContext, f: &SafetensorsFile, storage: WeightStor
 
 /// A recorded episode with expected actions, replayed through the whole policy loaded from
 /// `weights` (tokenizer from the weight file's metadata unless given).
-pub fn verify_policy_episode(
-    weights: &str,
-    tokenizer: Option<&str>,
-    episode: &str,
-    options: &robouniview::policy::PolicyOptions,
-) -> Result<Vec<StageReport>> {
-    use robouniview::policy::Policy;
-    let ep = crate::episode::Episode::open(episode)?;
+pub fn verify_policy_episode(weights: &str, tokenizer: Option<&str>, episode: &str, options: &PolicyOptions) -> Result<Vec<StageReport>> {
+    Ok(verify_policy_episode_report(weights, tokenizer, episode, options)?.reports)
+}
+
+/// [`verify_policy_episode`] with the load's warnings (unused tensors, tokenizer settings).
+pub fn verify_policy_episode_report(weights: &str, tokenizer: Option<&str>, episode: &str, options: &PolicyOptions) -> Result<FileReport> {
+    let ep = Episode::open(episode)?;
     let mut policy = Policy::load(weights, tokenizer, options)?;
+    let full = policy.config().full()?;
     let mut worst = Worst::default();
     for s in 0..ep.steps {
         let st = ep.step(s)?;
@@ -191,16 +169,26 @@ pub fn verify_policy_episode(
         }
         let action = policy.step(&st.observation()?)?;
         let ids = policy.tokenize(&st.instruction)?;
-        let d = policy.cfg.vision.width;
-        if let Some(want) = expect_f32(&ep.file, &format!("expected.step.{s}.media"), &[policy.media.media_rows(), d])? {
-            worst.add(StageReport::float("media", &policy.ctx.read(&policy.media.media)?, &want));
+        let rows = full.media.media_rows();
+        let (q, levels) = (full.media.uvformer.queries(), full.media.uvformer.z_anchors * CAMERAS);
+        if let Some(want) = expect_u8(&ep.file, &format!("expected.step.{s}.valid"), Some(&[q, levels]), "valid", &mut worst) {
+            // The reference points the UVFormer sampled at: -99 marks an invalid (query, level).
+            let points = policy.probe(Probe::RefPoints)?;
+            let got: Vec<u8> = points.chunks_exact(2).map(|p| u8::from(p[0] != INVALID as f32)).collect();
+            worst.add(StageReport::bytes("valid", &got, &want));
         }
-        check_step(&policy.ctx, &ep.file, &policy.core, s, &ids, &action, &mut worst)?;
+        let key = format!("expected.step.{s}.media");
+        if let Some(want) = expect_f32(&ep.file, &key, &[rows, full.media.vision.width], "media", &mut worst) {
+            worst.add(StageReport::float("media", &policy.probe(Probe::Media)?, &want));
+        }
+        let probe = |p: Probe| policy.probe(p);
+        let step = StepResult { ids: &ids, action: action.as_array(), gripper_prob: action.gripper_prob, probe: &probe };
+        check_step(&ep.file, &full.language, s, &step, &mut worst)?;
     }
     let n = ep.steps;
     let mut out = worst.0;
     for r in &mut out {
         r.stage = format!("{} ({n} steps)", r.stage);
     }
-    Ok(out)
+    Ok(FileReport { reports: out, warnings: policy.load_warnings().to_vec() })
 }

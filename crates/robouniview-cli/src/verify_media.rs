@@ -1,17 +1,27 @@
 //! `verify` for the UVFormer / gripper-branch stages (docs/model.md §3–§5): calibration helpers,
-//! reference points (exact), every UVFormer layer, the PETR embedding, the perceiver, the media.
+//! each camera's projection of the grid (f64), reference points, validity and points behind a
+//! camera (exact), both halves of every UVFormer layer, the PETR embedding, the perceiver, the
+//! media. An expected tensor of the wrong shape fails its stage; the rest still runs.
 
-use crate::verify::{expect_f32, StageReport};
+use crate::report::{check_probe, expect_f32, expect_f64, expect_u8, StageReport};
+use crate::verify_vision::verify_vit;
 use robouniview::camera::Camera;
 use robouniview::error::{Error, Result};
-use robouniview::gpu::{GpuContext, PlanBuilder};
-use robouniview::model::perceiver::Perceiver;
-use robouniview::model::reference_points::{reference_points, roundtrip, undistort_bounds};
-use robouniview::model::uvformer::{UvFormer, CAMERAS};
-use robouniview::model::vit::Vit;
-use robouniview::model::{petr, Loader, WeightStorage};
-use robouniview::ops::{self, matmul::MatView};
-use robouniview::weights::{SafetensorsFile, WeightSource};
+use robouniview::gpu::GpuContext;
+use robouniview::model::config::{MediaConfig, ModelConfig};
+use robouniview::model::media::MediaEncoder;
+use robouniview::model::petr;
+use robouniview::model::probe::{Part, Probe, Stepwise};
+use robouniview::model::reference_points::{homogeneous, projections, reference_points, roundtrip, undistort_bounds};
+use robouniview::model::uvformer::CAMERAS;
+use robouniview::model::WeightStorage;
+use robouniview::weights::SafetensorsFile;
+
+/// Relative tolerance of the f64 camera projections (`cam.*`): the engine's and numpy's sums of
+/// four products may differ in order by a few ulp (2.2e-16), which a grid point near a camera's
+/// plane amplifies through the division by its small depth (observed: 1.3e-14 on the tiny
+/// fixtures' gripper camera); a wrong intrinsic or a swapped axis moves them by 1e-3 or more.
+pub const PROJECTION_REL_TOL: f64 = 1e-12;
 
 /// The camera `role` (static, gripper) of a fixture, and the report on its CALVIN helper.
 fn camera(f: &SafetensorsFile, role: &str, width: usize, height: usize, reports: &mut Vec<StageReport>) -> Result<Camera> {
@@ -33,11 +43,22 @@ fn camera(f: &SafetensorsFile, role: &str, width: usize, height: usize, reports:
     Ok(cam)
 }
 
-pub fn verify_media(ctx: &GpuContext, f: &SafetensorsFile, vit: &Vit, storage: WeightStorage) -> Result<Vec<StageReport>> {
-    let cfg = f.config()?;
-    let (Some(uc), Some(pc), Some(rc)) = (&cfg.uvformer, &cfg.petr, &cfg.perceiver) else { return Ok(Vec::new()) };
+/// The vision half of a UVFormer fixture, part by part: the ViT stages, the calibration helpers,
+/// reference points, every UVFormer layer, PETR, the perceiver and the media. `normalized`: the
+/// fixture's images after preprocessing.
+pub fn verify_media(
+    ctx: &GpuContext,
+    f: &SafetensorsFile,
+    cfg: &ModelConfig,
+    mc: &MediaConfig,
+    normalized: &[f32],
+    storage: WeightStorage,
+) -> Result<Vec<StageReport>> {
+    let (uc, pc) = (&mc.uvformer, &mc.petr);
     let cams_cfg = cfg.cameras.clone().unwrap_or_default();
-    let mut reports = Vec::new();
+    let mut media = MediaEncoder::load(ctx, f, storage, mc)?;
+    media.write_images(ctx, normalized)?;
+    let mut reports = verify_vit(ctx, f, &media, &mc.vision)?;
     let stat = camera(f, "static", cams_cfg.r#static.width, cams_cfg.r#static.height, &mut reports)?;
     let grip = camera(f, "gripper", cams_cfg.gripper.width, cams_cfg.gripper.height, &mut reports)?;
 
@@ -48,113 +69,94 @@ pub fn verify_media(ctx: &GpuContext, f: &SafetensorsFile, vit: &Vit, storage: W
             continue;
         }
         let (_, pts) = f.f64_any(&key)?;
-        let (_, want) = f.f64_any(&format!("expected.roundtrip.{role}.uv"))?;
+        let stage = format!("roundtrip.{role}");
+        let Some(want) = expect_f64(f, &format!("expected.roundtrip.{role}.uv"), &[pts.len() / 2, 2], &stage, &mut reports) else {
+            continue;
+        };
         let k = &cam.intrinsic;
         let got: Vec<f64> =
             pts.chunks_exact(2).flat_map(|p| [roundtrip(p[0], k[0][2], k[0][0]), roundtrip(p[1], k[1][2], k[1][1])]).collect();
         let mut diff = got.iter().zip(&want).filter(|(a, b)| a.to_bits() != b.to_bits()).count() + got.len().abs_diff(want.len());
-        let bkey = format!("expected.roundtrip.{role}.bounds");
-        if f.contains(&bkey) {
-            let (_, b) = f.f64_any(&bkey)?;
+        if let Some(b) = expect_f64(f, &format!("expected.roundtrip.{role}.bounds"), &[2], &stage, &mut reports) {
             let (lo, hi) = undistort_bounds(cam);
-            diff += (b.first() != Some(&lo)) as usize + (b.get(1) != Some(&hi)) as usize;
+            diff += usize::from(b[0] != lo) + usize::from(b[1] != hi);
         }
-        reports.push(StageReport {
-            stage: format!("roundtrip.{role}"),
-            max_abs: 0.0,
-            rel: 0.0,
-            mismatches: Some(diff),
-            tol: 0.0,
-            pass: diff == 0,
-        });
+        reports.push(StageReport::exact(&stage, diff, 0.0));
     }
 
-    // Reference points: exact.
-    let rp = reference_points(&uc.grid_config(), &[&stat, &grip]);
-    let q = uc.queries();
-    let levels = uc.z_anchors * CAMERAS;
-    if f.contains("expected.ref_points") {
-        let (shape, want) = f.f64_any("expected.ref_points")?;
-        if shape != [q, levels, 2] {
-            return Err(Error::TensorShape { name: "expected.ref_points".into(), expected: vec![q, levels, 2], found: shape });
+    // Each camera's projection of the grid points (f64; the order of the sums may differ from
+    // numpy's by a few ulp, far below any real error, which moves a pixel by 1e-3 or more).
+    let grid = uc.grid_config();
+    let (q, z) = (uc.queries(), uc.z_anchors);
+    for (role, cam) in [("static", &stat), ("gripper", &grip)] {
+        let p = projections(&grid, cam);
+        for (what, got, shape) in
+            [("depth", &p.depth, vec![q, z]), ("uv", &p.uv, vec![q, z, 2]), ("uv_roundtrip", &p.uv_roundtrip, vec![q, z, 2])]
+        {
+            let stage = format!("cam.{role}.{what}");
+            if let Some(want) = expect_f64(f, &format!("expected.cam.{role}.{what}"), &shape, &stage, &mut reports) {
+                reports.push(StageReport::float64(&stage, got, &want, PROJECTION_REL_TOL));
+            }
         }
+    }
+
+    // Reference points, validity, points behind a camera: exact.
+    let rp = reference_points(&grid, &[&stat, &grip]);
+    let levels = uc.z_anchors * CAMERAS;
+    if let Some(want) = expect_f64(f, "expected.ref_points", &[q, levels, 2], "ref_points", &mut reports) {
         let diff = rp.points.iter().zip(&want).filter(|(a, b)| a != b).count();
         let max = rp.points.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
-        reports.push(StageReport { stage: "ref_points".into(), max_abs: max, rel: max, mismatches: Some(diff), tol: 0.0, pass: diff == 0 });
+        reports.push(StageReport::exact("ref_points", diff, max));
     }
-    if f.contains("expected.valid") {
-        let (_, want) = f.u8_any("expected.valid")?;
-        reports.push(StageReport::bytes("ref_valid", &rp.valid, want));
+    if let Some(want) = expect_u8(f, "expected.valid", Some(&[q, levels]), "ref_valid", &mut reports) {
+        reports.push(StageReport::bytes("ref_valid", &rp.valid, &want));
     }
-    if let Some(want) = expect_f32(f, "expected.valid_weight", &[q])? {
-        let exact = rp.valid_weight == want;
-        let mut r = StageReport::float("valid_weight", &rp.valid_weight, &want);
-        r.mismatches = Some(rp.valid_weight.iter().zip(&want).filter(|(a, b)| a != b).count());
-        r.tol = 0.0;
-        r.pass = exact;
+    if let Some(want) = expect_u8(f, "expected.behind", Some(&[q, levels]), "behind", &mut reports) {
+        // Level l = z * 2 + cam, as the reference points.
+        let (xs, ys, zs) = grid.axes();
+        let mut got = Vec::with_capacity(q * levels);
+        for &x in &xs {
+            for &y in &ys {
+                for &zv in &zs {
+                    got.extend([&stat, &grip].map(|cam| u8::from(homogeneous(cam, x, y, zv)[2] <= 0.0)));
+                }
+            }
+        }
+        reports.push(StageReport::bytes("behind", &got, &want));
+    }
+    if let Some(want) = expect_f32(f, "expected.valid_weight", &[q], "valid_weight", &mut reports) {
+        let mut r = StageReport::exact("valid_weight", rp.valid_weight.iter().zip(&want).filter(|(a, b)| a != b).count(), 0.0);
+        r.max_abs = crate::report::rel_err(&rp.valid_weight, &want).1;
         reports.push(r);
     }
 
-    // UVFormer, layer by layer.
-    let mut specs = robouniview::model::uvformer::tensor_specs(uc, vit.cfg.width);
-    specs.extend(petr::tensor_specs(pc, vit.cfg.width));
-    specs.extend(robouniview::model::perceiver::tensor_specs(rc, vit.cfg.width));
-    f.validate(&specs)?;
-    let loader = Loader::new(ctx, f).with_weight_storage(storage);
-    let (d, g) = (vit.cfg.width, vit.cfg.grid());
-    let t = vit.cfg.tokens();
-    let uv = UvFormer::load(ctx, &loader, uc, d, g)?;
-    let points: Vec<f32> = rp.points.iter().map(|v| *v as f32).collect();
-    ctx.write(&uv.ref_points, &points)?;
-    ctx.write(&uv.valid_weight, &rp.valid_weight)?;
-    let x = vit.tokens();
-    let cam_tokens = [MatView { t: x, offset: d, ld: d }, MatView { t: x, offset: (t + 2) * d, ld: d }];
+    // UVFormer, layer by layer, then its output.
+    media.set_cameras(ctx, [&stat, &grip])?;
+    let (d, g) = (mc.vision.width, mc.vision.grid());
+    let latents = mc.perceiver.latents;
+    let check = |reports: &mut Vec<StageReport>, key: &str, shape: &[usize], probe: Probe, name: &str| {
+        check_probe(ctx, f, &media, reports, key, shape, probe, name)
+    };
     for i in 0..uc.layers {
-        let mut plan = PlanBuilder::new(ctx);
-        uv.record_layer(&mut plan, i, cam_tokens)?;
-        plan.finish()?.run(ctx)?;
-        if let Some(want) = expect_f32(f, &format!("expected.uvformer.layer.{i}"), &[q, d])? {
-            reports.push(StageReport::float(&format!("uvformer.layer.{i}"), &ctx.read(uv.layer_output(i))?, &want));
-        }
+        media.run_part(ctx, Part::UvSelf(i))?;
+        let (key, name) = (format!("expected.uvformer.layer.{i}.self"), format!("uvformer.layer.{i}.self"));
+        check(&mut reports, &key, &[q, d], Probe::UvLayer(i), &name)?;
+        media.run_part(ctx, Part::UvCross(i))?;
+        check(&mut reports, &format!("expected.uvformer.layer.{i}"), &[q, d], Probe::UvLayer(i), &format!("uvformer.layer.{i}"))?;
     }
-    let latents = rc.latents;
-    let media = ctx.tensor("media", &[q + latents, d])?;
-    let mut plan = PlanBuilder::new(ctx);
-    uv.record_output(&mut plan, media.mat())?;
-    plan.finish()?.run(ctx)?;
-    if let Some(want) = expect_f32(f, "expected.uvformer.out", &[q, d])? {
-        reports.push(StageReport::float("uvformer.out", &ctx.read(&uv.tgt_out)?, &want));
-    }
-    if let Some(want) = expect_f32(f, "expected.sine_pos", &[q, d])? {
-        reports.push(StageReport::float("sine_pos", &ctx.read(uv.sine_pos())?, &want));
-    }
-    if let Some(want) = expect_f32(f, "expected.uv_tokens", &[q, d])? {
-        reports.push(StageReport::float("uv_tokens", &ctx.read(&media)?[..q * d], &want));
-    }
+    media.run_part(ctx, Part::UvOutput)?;
+    check(&mut reports, "expected.uvformer.out", &[q, d], Probe::UvDivided, "uvformer.out")?;
+    check(&mut reports, "expected.sine_pos", &[q, d], Probe::SinePos, "sine_pos")?;
+    check(&mut reports, "expected.uv_tokens", &[q, d], Probe::UvTokens, "uv_tokens")?;
 
-    // Gripper branch: PETR embedding (constant), tokens + pe, perceiver.
-    if let Some(want) = expect_f32(f, "expected.petr_coords", &[g * g, 3 * pc.depths.len()])? {
+    // Gripper branch: PETR embedding (constant, host coordinates), tokens + pe, perceiver.
+    if let Some(want) = expect_f32(f, "expected.petr_coords", &[g * g, 3 * pc.depths.len()], "petr_coords", &mut reports) {
         reports.push(StageReport::float("petr_coords", &petr::petr_coords(pc, g), &want));
     }
-    let pe = petr::position_embedding(ctx, &loader, pc, d, g)?;
-    if let Some(want) = expect_f32(f, "expected.petr_pe", &[g * g, d])? {
-        reports.push(StageReport::float("petr_pe", &ctx.read(&pe)?, &want));
-    }
-    let gripper_tokens = ctx.tensor("gripper_tokens", &[g * g, d])?;
-    let perceiver = Perceiver::load(ctx, &loader, rc, d, g * g)?;
-    let mut plan = PlanBuilder::new(ctx);
-    ops::add_slices(&mut plan, x, (t + 2) * d, &pe, 0, g * g * d, &gripper_tokens, 0, g * g * d)?;
-    perceiver.record(&mut plan, &gripper_tokens, MatView { t: &media, offset: q * d, ld: d })?;
-    plan.finish()?.run(ctx)?;
-    if let Some(want) = expect_f32(f, "expected.gripper_tokens", &[g * g, d])? {
-        reports.push(StageReport::float("gripper_tokens", &ctx.read(&gripper_tokens)?, &want));
-    }
-    let media_v = ctx.read(&media)?;
-    if let Some(want) = expect_f32(f, "expected.perceiver", &[latents, d])? {
-        reports.push(StageReport::float("perceiver", &media_v[q * d..], &want));
-    }
-    if let Some(want) = expect_f32(f, "expected.media", &[q + latents, d])? {
-        reports.push(StageReport::float("media", &media_v, &want));
-    }
+    check(&mut reports, "expected.petr_pe", &[g * g, d], Probe::PetrPe, "petr_pe")?;
+    media.run_part(ctx, Part::Gripper)?;
+    check(&mut reports, "expected.gripper_tokens", &[g * g, d], Probe::GripperTokens, "gripper_tokens")?;
+    check(&mut reports, "expected.perceiver", &[latents, d], Probe::Perceiver, "perceiver")?;
+    check(&mut reports, "expected.media", &[q + latents, d], Probe::Media, "media")?;
     Ok(reports)
 }

@@ -1,5 +1,6 @@
 //! The robot-facing API on the tiny configuration with synthetic weights: bad input is an error
-//! naming the input (never a panic), warnings are readable, a steady loop allocates no GPU
+//! naming the input (never a panic), warnings are readable (truncation, an empty instruction, a
+//! blind camera), a steady loop allocates no GPU
 //! buffer, and the same inputs give bit-identical actions.
 mod common;
 
@@ -9,7 +10,7 @@ use robouniview::policy::{Observation, Policy, PolicyOptions};
 use robouniview::preprocess::RgbImage;
 use robouniview::tokenizer::PromptTokenizer;
 use robouniview::weights::Synthetic;
-use robouniview_cli::bench::TINY_TOKENIZER;
+use robouniview_cli::synthetic::{synthetic_image, TINY_TOKENIZER};
 
 fn policy(seed: u64) -> Policy {
     let tok = PromptTokenizer::from_json(TINY_TOKENIZER).unwrap();
@@ -28,8 +29,8 @@ fn inputs() -> Inputs {
     let mut obs = [0.1f32; 15];
     obs[14] = -1.0;
     Inputs {
-        s: robouniview_cli::bench::synthetic_image(200, 200, 0),
-        g: robouniview_cli::bench::synthetic_image(84, 84, 1),
+        s: synthetic_image(200, 200, 0),
+        g: synthetic_image(84, 84, 1),
         cs: Camera::calvin_static(),
         cg: Camera::example_gripper(),
         obs,
@@ -66,9 +67,6 @@ fn bad_inputs_are_named_errors() {
     let e = err(o, &mut p);
     assert!(e.contains("robot state") && e.contains("NaN"), "{e}");
 
-    let e = err(observe(&i, "   "), &mut p);
-    assert!(e.contains("instruction") && e.contains("empty"), "{e}");
-
     let mut o = observe(&i, "open the drawer");
     o.rgb_gripper = RgbImage::new("gripper", 200, 200, &i.s).unwrap();
     let e = err(o, &mut p);
@@ -96,6 +94,12 @@ fn warnings_for_truncation_and_blind_cameras() {
     let a = p.step(&observe(&i, &long)).unwrap();
     assert!(a.warnings.iter().any(|w| w.contains("truncated to 32")), "{:?}", a.warnings);
 
+    // A whitespace-only instruction runs the authors' 3-token prompt, with a warning.
+    let a = p.step(&observe(&i, " \t\n ")).unwrap();
+    let said = a.warnings.iter().any(|w| w.contains("instruction is empty") && w.contains("`<image><|endofchunk|><|endoftext|>`"));
+    assert!(said, "{:?}", a.warnings);
+    assert_eq!(p.tokenize("   ").unwrap().len(), 3);
+
     // A gripper camera far away from the workspace sees none of the grid.
     let far = Camera::look_at([30.0, 30.0, 0.5], [31.0, 30.0, 0.5], [0.0, 0.0, 1.0], 75.0, 84, 84);
     let mut o = observe(&i, "open the drawer");
@@ -113,14 +117,14 @@ fn steady_loop_allocates_nothing_and_is_deterministic() {
         let mut actions = Vec::new();
         let first = p.step(&observe(&i, "open the drawer")).unwrap();
         actions.push(first.as_array());
-        let before = p.ctx.buffers_created();
+        let before = p.gpu().buffers_created();
         for s in 1..steps {
             if s == 15 {
                 p.reset();
             }
             actions.push(p.step(&observe(&i, "open the drawer")).unwrap().as_array());
         }
-        (actions, before, p.ctx.buffers_created())
+        (actions, before, p.gpu().buffers_created())
     };
     let (a, before, after) = run(30);
     assert_eq!(before, after, "GPU buffers were created during steady-state steps");
@@ -138,7 +142,7 @@ fn lost_device_is_an_error_not_a_panic() {
     let mut p = policy(4);
     let i = inputs();
     p.step(&observe(&i, "open the drawer")).unwrap();
-    p.ctx.device.destroy();
+    p.gpu().device.destroy();
     let err = p.step(&observe(&i, "open the drawer")).unwrap_err();
     assert!(matches!(err, robouniview::Error::DeviceLost(_)), "{err}");
     assert!(err.to_string().contains("load it again"), "{err}");

@@ -1,9 +1,10 @@
 //! Weight sources: a memory-mapped safetensors file read by the authors' tensor names, or a
 //! seeded synthetic initializer that builds paper-size weights without a file (benchmarks).
 //!
-//! Models first declare every tensor they need ([`TensorSpec`]); [`WeightSource::validate`]
-//! checks them all (present, shape, dtype, finite) and reports every problem at once, before
-//! anything is uploaded.
+//! A source knows nothing about the model: the stages say which tensors they read (name, shape,
+//! synthetic initialisation) where they read them (`model::loader`), and
+//! [`WeightSource::validate`] checks that whole list at once (present, shape, dtype, finite),
+//! reporting every problem, before anything is uploaded.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -11,10 +12,9 @@ use std::path::Path;
 use safetensors::tensor::{Dtype, Metadata};
 
 use crate::error::{Error, Result};
-use crate::model::config::ModelConfig;
 
-/// A tensor a model needs, and how its synthetic values should look.
-#[derive(Debug, Clone)]
+/// A tensor a model reads, and how its synthetic values should look.
+#[derive(Debug, Clone, PartialEq)]
 pub struct TensorSpec {
     pub name: String,
     pub shape: Vec<usize>,
@@ -39,19 +39,9 @@ impl TensorSpec {
         Self { name: name.into(), shape: shape.to_vec(), init }
     }
 
-    /// `{prefix}.weight` of an nn.Linear without bias, `[n, k]`.
-    pub fn weight(prefix: &str, n: usize, k: usize) -> Self {
-        Self::new(format!("{prefix}.weight"), &[n, k], Init::FanIn(k))
-    }
-
-    /// `{prefix}.weight` `[n, k]` and `{prefix}.bias` `[n]` of an nn.Linear.
-    pub fn linear(prefix: &str, n: usize, k: usize) -> [Self; 2] {
-        [Self::weight(prefix, n, k), Self::new(format!("{prefix}.bias"), &[n], Init::Small)]
-    }
-
-    /// `{prefix}.weight` and `{prefix}.bias` of an nn.LayerNorm over `d`.
-    pub fn layernorm(prefix: &str, d: usize) -> [Self; 2] {
-        [Self::new(format!("{prefix}.weight"), &[d], Init::One), Self::new(format!("{prefix}.bias"), &[d], Init::Small)]
+    /// Elements (saturating: shapes come from bounded configurations, but never wrap).
+    pub fn numel(&self) -> usize {
+        self.shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)).unwrap_or(usize::MAX)
     }
 }
 
@@ -62,24 +52,40 @@ pub trait WeightSource {
     fn load(&self, spec: &TensorSpec) -> Result<Vec<f32>>;
     /// Check every spec at once, before any upload.
     fn validate(&self, specs: &[TensorSpec]) -> Result<()>;
-    /// The tensor has been uploaded: its host copy may be dropped (memory-mapped pages).
+    /// The tensor has been uploaded (or copied to the host): its source pages may be dropped.
     fn release(&self, _spec: &TensorSpec) {}
-    /// Tensor names the source holds that no spec asked for (a file: candidates for a warning).
-    fn extra(&self, _specs: &[TensorSpec]) -> Vec<String> {
+    /// Every tensor name the source holds (a file; synthetic weights hold none until asked).
+    fn names(&self) -> Vec<String> {
         Vec::new()
     }
     /// Total bytes of the specs' tensors as stored (for progress reports).
     fn bytes(&self, specs: &[TensorSpec]) -> u64 {
-        specs.iter().map(|s| s.shape.iter().product::<usize>() as u64 * 4).sum()
+        specs.iter().map(|s| (s.numel() as u64).saturating_mul(4)).fold(0, u64::saturating_add)
     }
 }
 
-/// A memory-mapped `.safetensors` file.
+/// A memory-mapped `.safetensors` file (or one held in memory, [`SafetensorsFile::from_bytes`]).
 pub struct SafetensorsFile {
     path: String,
-    mmap: memmap2::Mmap,
+    mmap: Bytes,
     data_start: usize,
     meta: Metadata,
+}
+
+/// The file's bytes: mapped from disk, or owned.
+enum Bytes {
+    Mapped(memmap2::Mmap),
+    Owned(Vec<u8>),
+}
+
+impl std::ops::Deref for Bytes {
+    type Target = [u8];
+    fn deref(&self) -> &[u8] {
+        match self {
+            Bytes::Mapped(m) => m,
+            Bytes::Owned(v) => v,
+        }
+    }
 }
 
 fn dtype_name(d: Dtype) -> String {
@@ -94,9 +100,20 @@ impl SafetensorsFile {
         // SAFETY: the file is mapped read-only; a file truncated by another process while mapped
         // is outside what any reader can defend against.
         let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(|source| Error::Io { path: path.clone(), source })?;
+        Self::parse(path, Bytes::Mapped(mmap))
+    }
+
+    /// A file's bytes held in memory (`name` names it in errors): what tests and fuzzing check
+    /// without writing files.
+    pub fn from_bytes(name: &str, bytes: Vec<u8>) -> Result<Self> {
+        Self::parse(name.to_string(), Bytes::Owned(bytes))
+    }
+
+    fn parse(path: String, mmap: Bytes) -> Result<Self> {
         let (n, meta) = safetensors::SafeTensors::read_metadata(&mmap)
             .map_err(|e| Error::Format { path: path.clone(), message: format!("not a valid safetensors file: {e}") })?;
-        Ok(Self { path, mmap, data_start: 8 + n, meta })
+        let data_start = n.checked_add(8).ok_or_else(|| Error::Format { path: path.clone(), message: "header too large".into() })?;
+        Ok(Self { path, mmap, data_start, meta })
     }
 
     pub fn path(&self) -> &str {
@@ -105,16 +122,6 @@ impl SafetensorsFile {
 
     pub fn metadata(&self) -> HashMap<String, String> {
         self.meta.metadata().clone().unwrap_or_default()
-    }
-
-    /// The model configuration from the metadata key `robouniview.config`.
-    pub fn config(&self) -> Result<ModelConfig> {
-        let md = self.metadata();
-        let json = md.get("robouniview.config").ok_or_else(|| Error::Format {
-            path: self.path.clone(),
-            message: "metadata has no `robouniview.config` (see docs/weights.md)".into(),
-        })?;
-        ModelConfig::from_json(json).map_err(|e| Error::Format { path: self.path.clone(), message: e.to_string() })
     }
 
     pub fn names(&self) -> Vec<String> {
@@ -131,9 +138,9 @@ impl SafetensorsFile {
     pub fn raw(&self, name: &str) -> Result<(Dtype, Vec<usize>, &[u8])> {
         let info = self.meta.info(name).ok_or_else(|| Error::MissingTensor { name: name.to_string() })?;
         let (a, b) = info.data_offsets;
-        let bytes = self
-            .mmap
-            .get(self.data_start + a..self.data_start + b)
+        let range = self.data_start.checked_add(a).zip(self.data_start.checked_add(b));
+        let bytes = range
+            .and_then(|(a, b)| self.mmap.get(a..b))
             .ok_or_else(|| Error::Format { path: self.path.clone(), message: format!("tensor `{name}` lies outside the file") })?;
         Ok((info.dtype, info.shape.clone(), bytes))
     }
@@ -206,29 +213,6 @@ impl SafetensorsFile {
     }
 }
 
-/// Tensors a checkpoint carries that inference never reads (docs/model.md §2, §4, §10): not warned about.
-pub fn known_unused(name: &str) -> bool {
-    const UNUSED_SUFFIXES: &[&str] = &[
-        ".norm1.weight",
-        ".norm1.bias",
-        ".norm3.weight",
-        ".norm3.bias",
-        ".linear1.weight",
-        ".linear1.bias",
-        ".linear2.weight",
-        ".linear2.bias",
-    ];
-    name.starts_with("vision_encoder.visual.ln_post.")
-        || name == "vision_encoder.visual.proj"
-        || (name.starts_with("vision_encoder.") && !name.starts_with("vision_encoder.visual."))
-        || name.starts_with("uvformer.cam_level_embed")
-        || name.starts_with("uvformer.feat_level_embed")
-        || name.starts_with("uvformer.level_embed")
-        || (name.starts_with("uvformer.") && UNUSED_SUFFIXES.iter().any(|s| name.ends_with(s)))
-        || name.starts_with("lang_encoder.transformer.ln_f.")
-        || name.starts_with("lang_encoder.transformer.norm_f.")
-}
-
 impl WeightSource for SafetensorsFile {
     fn describe(&self) -> String {
         self.path.clone()
@@ -236,32 +220,22 @@ impl WeightSource for SafetensorsFile {
 
     fn release(&self, spec: &TensorSpec) {
         #[cfg(unix)]
-        if let Some(info) = self.meta.info(&spec.name) {
+        if let (Some(info), Bytes::Mapped(mmap)) = (self.meta.info(&spec.name), &self.mmap) {
             let page = 4096;
             let start = (self.data_start + info.data_offsets.0).next_multiple_of(page);
             let end = (self.data_start + info.data_offsets.1) / page * page;
             if end > start {
                 // SAFETY: a read-only, file-backed mapping: dropped pages are re-read from the
                 // file if touched again, so no data is lost.
-                let _ = unsafe { self.mmap.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, start, end - start) };
+                let _ = unsafe { mmap.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, start, end - start) };
             }
         }
         #[cfg(not(unix))]
         let _ = spec;
     }
 
-    fn extra(&self, specs: &[TensorSpec]) -> Vec<String> {
-        let wanted: std::collections::HashSet<&str> = specs.iter().map(|s| s.name.as_str()).collect();
-        self.names()
-            .into_iter()
-            .filter(|n| {
-                !wanted.contains(n.as_str())
-                    && !known_unused(n)
-                    && !n.starts_with("input.")
-                    && !n.starts_with("expected.")
-                    && !n.starts_with("resize.")
-            })
-            .collect()
+    fn names(&self) -> Vec<String> {
+        SafetensorsFile::names(self)
     }
 
     fn bytes(&self, specs: &[TensorSpec]) -> u64 {
@@ -307,7 +281,7 @@ impl WeightSource for Synthetic {
     }
 
     fn load(&self, spec: &TensorSpec) -> Result<Vec<f32>> {
-        let n: usize = spec.shape.iter().product();
+        let n = spec.numel();
         let mut state = self.seed ^ fnv1a(&spec.name) | 1;
         // xorshift64*: fast enough to make a billion values in seconds.
         let mut next = || {

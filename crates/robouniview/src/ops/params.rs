@@ -47,9 +47,9 @@ kernel_params! {
         pub ldy: u32,
     }
 
-    /// `attention` and `attention_cpu`: offsets and strides in vec4 units; flags bit 0: a key
-    /// mask is bound. `q_first` is the first query of a dispatch (the CPU kernel's query tiles;
-    /// the generic kernel always starts at 0 and ignores it).
+    /// `attention` and `attention_cpu`: offsets and strides in vec4 units;
+    /// flags bit 0: a key mask is bound. `q_first`: the first query of a dispatch (the CPU
+    /// kernel adds it to its tiles' first rows; the host passes 0, the other kernels ignore it).
     pub struct AttentionParams {
         pub batch: u32,
         pub heads: u32,
@@ -175,5 +175,58 @@ kernel_params! {
         pub cams: u32,
         pub grid: u32,
         pub value_rows_per_cam: u32,
+    }
+
+    /// `conv3d`: flags bit 0: ReLU; bit 1: a residual is added. `k` is the cube's edge (odd).
+    pub struct Conv3dParams {
+        pub cin: u32,
+        pub cout: u32,
+        pub cout_pad: u32,
+        pub d: u32,
+        pub h: u32,
+        pub w: u32,
+        pub k: u32,
+        pub flags: u32,
+    }
+
+    /// `max_pool3d`: [c, d, h, w] -> [c, od, oh, ow].
+    pub struct MaxPool3dParams {
+        pub c: u32,
+        pub d: u32,
+        pub h: u32,
+        pub w: u32,
+        pub od: u32,
+        pub oh: u32,
+        pub ow: u32,
+        pub _p0: u32,
+    }
+
+    /// `upsample_trilinear`: [c, d, h, w] -> [c, od, oh, ow]; flags bit 0: a skip is added.
+    pub struct UpsampleTrilinearParams {
+        pub c: u32,
+        pub d: u32,
+        pub h: u32,
+        pub w: u32,
+        pub od: u32,
+        pub oh: u32,
+        pub ow: u32,
+        pub flags: u32,
+    }
+
+    /// `transpose`: y = x^T for x viewed as [rows, cols].
+    pub struct TransposeParams {
+        pub rows: u32,
+        pub cols: u32,
+        pub _p0: u32,
+        pub _p1: u32,
+    }
+
+    /// `check_finite`: `bit` is or-ed into the flags word when a value of
+    /// `x[offset .. offset + n]` is NaN or infinite; each invocation checks `per_invocation` values.
+    pub struct CheckFiniteParams {
+        pub n: u32,
+        pub bit: u32,
+        pub offset: u32,
+        pub per_invocation: u32,
     }
 }
