@@ -104,7 +104,7 @@ impl Linear {
     }
 
     /// Upload a `[K, N]` (already transposed) f32 weight in `storage`, in 64-column panels
-    /// (f16: rounded to nearest even, see [`round_f16`]; f32 becomes [`WeightStorage::F32Panels`]).
+    /// (f16: rounded to nearest even by `half`'s `f16::from_f32`; f32 becomes [`WeightStorage::F32Panels`]).
     pub fn upload(
         ctx: &GpuContext,
         label: &str,
@@ -168,11 +168,6 @@ pub fn f16_panels(w_t: &[f32], k: usize, n: usize) -> Vec<u16> {
 /// decoder's shapes (10x2048x8192, lavapipe), the access pattern again.
 pub fn f32_panels(w_t: &[f32], k: usize, n: usize) -> Vec<f32> {
     panels(w_t, k, n, |v| v)
-}
-
-/// `v` rounded to f16 (nearest even) and widened back: the values an f16-stored weight holds.
-pub fn round_f16(v: &[f32]) -> Vec<f32> {
-    v.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect()
 }
 
 /// Rows of a matrix inside a buffer: row r starts at `offset + r * ld` (in f32 elements).
