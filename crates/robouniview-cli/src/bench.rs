@@ -82,7 +82,7 @@ fn report_base(ctx: &GpuContext, model: &str) -> BenchReport {
         adapter: ctx.info.name.clone(),
         backend: format!("{:?}", ctx.info.backend),
         device_type: format!("{:?}", ctx.info.device_type),
-        kernels: format!("{:?}", ctx.kind).to_lowercase(),
+        kernels: ctx.describe_kernels(),
         model: model.into(),
         load_ms: 0.0,
         steps: 0,

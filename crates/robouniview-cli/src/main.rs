@@ -3,7 +3,7 @@
 use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
-use robouniview::gpu::{list_adapters, AdapterKind, BackendChoice, GpuContext, GpuOptions};
+use robouniview::gpu::{list_adapters, BackendChoice, GpuContext, GpuOptions, KernelTier};
 use robouniview::ops::WeightStorage;
 use robouniview::policy::PolicyOptions;
 use robouniview::Result;
@@ -26,22 +26,28 @@ struct DeviceArgs {
     /// Use the first adapter whose name contains this (case-insensitive).
     #[arg(long)]
     adapter: Option<String>,
-    /// Force a kernel family (cpu or gpu) instead of choosing by adapter type.
+    /// Force a kernel tier instead of choosing by what the adapter reports: cpu, gpu (f32
+    /// operands), gpu-f16 (f16 operands for f16 weights; needs SHADER_F16) or gpu-coop
+    /// (cooperative matrices, experimental). A tier whose feature is missing falls back.
     #[arg(long)]
     kernels: Option<String>,
 }
 
 impl DeviceArgs {
     fn options(&self) -> Result<GpuOptions> {
-        let kernel_kind = match self.kernels.as_deref() {
+        let kernel_tier = match self.kernels.as_deref() {
             None => None,
-            Some("cpu") => Some(AdapterKind::Cpu),
-            Some("gpu") => Some(AdapterKind::Gpu),
-            Some(other) => {
-                return Err(robouniview::Error::BadInput { what: "--kernels".into(), message: format!("`{other}` (use cpu or gpu)") })
-            }
+            Some(t) => Some(t.parse::<KernelTier>().map_err(|_| robouniview::Error::BadInput {
+                what: "--kernels".into(),
+                message: format!("`{t}` (use cpu, gpu, gpu-f16 or gpu-coop)"),
+            })?),
         };
-        Ok(GpuOptions { backend: self.backend.parse::<BackendChoice>()?, adapter_filter: self.adapter.clone(), kernel_kind })
+        Ok(GpuOptions {
+            backend: self.backend.parse::<BackendChoice>()?,
+            adapter_filter: self.adapter.clone(),
+            kernel_kind: None,
+            kernel_tier,
+        })
     }
 }
 
@@ -193,7 +199,8 @@ fn info(device: &DeviceArgs) -> Result<()> {
     }
     let ctx = GpuContext::new(&opts)?;
     outln!("chosen: {}", ctx.describe());
-    outln!("kernel family: {:?}", ctx.kind);
+    outln!("kernel family: {:?}, tier: {}", ctx.kind, ctx.describe_kernels());
+    outln!("cooperative matrices: {:?}", ctx.cooperative_matrices);
     outln!("features: {:?}", ctx.features);
     let l = &ctx.limits;
     outln!("limits:");

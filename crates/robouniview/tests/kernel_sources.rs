@@ -94,12 +94,21 @@ fn parse(k: &kernels::KernelSource) -> naga::Module {
 fn every_variant_is_valid_wgsl() {
     // What the kernels need beyond core WGSL: subgroups and 64-bit integers (the CPU kernels; the
     // host checks the adapter has them) and unpack2x16float (the f16 weight kernels; wgpu grants
-    // it with the downlevel flag SHADER_F16_IN_F32, which Vulkan, Metal and DX12 devices have),
-    // and f16 (attention_flash_subgroup_f16; the host uses it only on adapters with SHADER_F16).
+    // it with the downlevel flag SHADER_F16_IN_F32, which Vulkan, Metal and DX12 devices have).
+    // Only the variants that enable them get f16 arithmetic (`enable f16;`, the SHADER_F16
+    // feature) and cooperative matrices (`enable wgpu_cooperative_matrix;`, the experimental
+    // feature): the host uses those only on adapters with the feature.
     use naga::valid::Capabilities;
-    let caps = Capabilities::SUBGROUP | Capabilities::SHADER_INT64 | Capabilities::SHADER_FLOAT16_IN_FLOAT32 | Capabilities::SHADER_FLOAT16;
+    let base = Capabilities::SUBGROUP | Capabilities::SHADER_INT64 | Capabilities::SHADER_FLOAT16_IN_FLOAT32;
     for k in kernels::ALL {
         let module = parse(k);
+        let mut caps = base;
+        if k.source.contains("\nenable f16;") {
+            caps |= Capabilities::SHADER_FLOAT16;
+        }
+        if k.source.contains("\nenable wgpu_cooperative_matrix;") {
+            caps |= Capabilities::COOPERATIVE_MATRIX;
+        }
         naga::valid::Validator::new(naga::valid::ValidationFlags::all(), caps)
             .validate(&module)
             .unwrap_or_else(|e| panic!("{}: {}", k.name, e.emit_to_string(k.source)));

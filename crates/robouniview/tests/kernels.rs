@@ -13,15 +13,24 @@
 mod common;
 
 use common::*;
-use robouniview::gpu::{AdapterKind, GpuContext, PlanBuilder};
+use robouniview::gpu::{AdapterKind, GpuContext, KernelTier, PlanBuilder};
 use robouniview::ops::layernorm::LayerNormW;
 use robouniview::ops::{self, matmul::matmul_with, matmul::MatView, Activation, AttentionShape, Linear, MatmulVariant, WeightStorage};
 
 const TOL: f64 = 1e-5;
 
-/// Every matmul kernel that can be forced.
-const ALL_VARIANTS: [MatmulVariant; 5] =
-    [MatmulVariant::Naive, MatmulVariant::Cpu, MatmulVariant::CpuTiles, MatmulVariant::CpuGemv, MatmulVariant::Gpu];
+/// Every matmul kernel that can be forced (`GpuTilesF16` and `GpuCoop` need a context of their
+/// tier with the adapter's feature: see `matmul_gpu_tier_kernels_match_reference`).
+const ALL_VARIANTS: [MatmulVariant; 8] = [
+    MatmulVariant::Naive,
+    MatmulVariant::Cpu,
+    MatmulVariant::CpuTiles,
+    MatmulVariant::CpuGemv,
+    MatmulVariant::Gpu,
+    MatmulVariant::GpuTiles64,
+    MatmulVariant::GpuTiles,
+    MatmulVariant::GpuGemv,
+];
 
 fn acts() -> [(Activation, u32); 6] {
     [
@@ -79,6 +88,7 @@ fn check_matmul(
     rng: &mut Rng,
 ) {
     let x = rng.vec(m * k, 1.0);
+    let x_ref = if rounds_x_to_f16(ctx, variant, storage, m) { w16(&x) } else { x.clone() };
     let w = rng.vec(k * n, 1.0 / (k as f32).sqrt());
     let b = rng.vec(n, 0.5);
     let y0 = rng.vec(m * n, 1.0);
@@ -89,9 +99,23 @@ fn check_matmul(
     matmul_with(&mut plan, variant, xt.mat(), m, &lin, yt.mat(), act.0, acc).unwrap();
     plan.finish().unwrap().run(ctx).unwrap();
     let got = ctx.read(&yt).unwrap();
-    let want = matmul_ref(&x, &stored(&w, storage), bias.then_some(&b[..]), m, k, n, act.1, acc.then_some(&y0[..]));
+    let want = matmul_ref(&x_ref, &stored(&w, storage), bias.then_some(&b[..]), m, k, n, act.1, acc.then_some(&y0[..]));
     let (rel, abs) = rel_err(&got, &want);
     assert!(rel <= TOL, "{variant:?} {storage:?} {m}x{k}x{n} act {:?} bias {bias} acc {acc}: rel {rel:e} abs {abs:e}", act.0);
+}
+
+/// Whether this product runs `matmul_gpu_tiles_shader_f16`, which rounds x to f16 as well (f16
+/// weights with f16 operands, on an adapter with SHADER_F16, when forced or as the `gpu-f16`
+/// tier's choice for more than 32 rows): the reference then uses the same rounded x, and the
+/// products are exact in f32, so the tolerance stays 1e-5.
+fn rounds_x_to_f16(ctx: &GpuContext, variant: MatmulVariant, storage: WeightStorage, m: usize) -> bool {
+    let tier_f16 = matches!(ctx.tier, KernelTier::GpuF16 | KernelTier::GpuCoop);
+    let tiles = match variant {
+        MatmulVariant::GpuTilesF16 | MatmulVariant::GpuCoop => true,
+        MatmulVariant::Gpu => tier_f16 && (m > ops::matmul::GEMV_MAX_ROWS || !ctx.features.contains(wgpu::Features::SUBGROUP)),
+        _ => false,
+    };
+    tiles && storage == WeightStorage::F16 && ctx.features.contains(wgpu::Features::SHADER_F16)
 }
 
 fn matmul_family(variant: MatmulVariant) {
@@ -138,6 +162,65 @@ fn matmul_cpu_gemv_matches_reference() {
 #[test]
 fn matmul_gpu_tiles_match_reference() {
     matmul_family(MatmulVariant::Gpu);
+}
+
+/// The GPU family's kernels forced one by one, on a `gpu-f16` context (lavapipe offers
+/// SHADER_F16 and subgroups), in every weight layout: the shapes of `matmul_family_in` plus
+/// products across the row-vector kernel's 32-row blocks and the 128x128 tiles. `GpuCoop` needs
+/// cooperative matrices; without them it runs its fallback, `GpuTilesF16`.
+#[test]
+fn matmul_gpu_tier_kernels_match_reference() {
+    let ctx = context_tier(KernelTier::GpuF16);
+    let mut rng = Rng::new(12);
+    let shapes =
+        [(1, 1, 1), (3, 5, 7), (17, 33, 65), (32, 64, 128), (33, 100, 200), (31, 100, 129), (130, 300, 20), (257, 64, 136), (5, 1100, 3)];
+    let variants = [
+        MatmulVariant::Gpu,
+        MatmulVariant::GpuTiles64,
+        MatmulVariant::GpuTiles,
+        MatmulVariant::GpuTilesF16,
+        MatmulVariant::GpuGemv,
+        MatmulVariant::GpuCoop,
+    ];
+    for (storage, variant) in storages().into_iter().flat_map(|s| variants.map(|v| (s, v))) {
+        for (i, &(m, k, n)) in shapes.iter().enumerate() {
+            check_matmul(&ctx, variant, storage, m, k, n, acts()[i % 6], i % 2 == 0, i % 3 == 0, &mut rng);
+        }
+    }
+}
+
+/// Which kernel each GPU tier runs: the row-vector kernel for at most 32 rows, then 128x128 tiles
+/// (f16 operands for f16 weights on `gpu-f16` where SHADER_F16 is offered), `[K, N]` rows on the
+/// 64x64 tiles; `gpu-coop` without cooperative matrices runs what `gpu-f16` runs.
+#[test]
+fn matmul_gpu_tiers_pick_their_kernels() {
+    for tier in [KernelTier::Gpu, KernelTier::GpuF16, KernelTier::GpuCoop] {
+        let ctx = context_tier(tier);
+        assert_eq!(ctx.tier, tier);
+        assert_eq!(ctx.kind, AdapterKind::Gpu);
+        if !ctx.features.contains(wgpu::Features::SUBGROUP) || ctx.has_cooperative_f32_8x8() {
+            continue;
+        }
+        let f16_ops = tier != KernelTier::Gpu && ctx.features.contains(wgpu::Features::SHADER_F16);
+        let tiles_f16 = if f16_ops { "matmul_gpu_tiles_shader_f16" } else { "matmul_gpu_tiles_f16" };
+        let cases = [
+            (WeightStorage::F32Panels, 1, "matmul_gpu_gemv_panels"),
+            (WeightStorage::F32Panels, 32, "matmul_gpu_gemv_panels"),
+            (WeightStorage::F32Panels, 33, "matmul_gpu_tiles"),
+            (WeightStorage::F16, 12, "matmul_gpu_gemv_f16"),
+            (WeightStorage::F16, 33, tiles_f16),
+            (WeightStorage::F32, 12, "matmul_gpu_gemv"),
+            (WeightStorage::F32, 33, "matmul_gpu"),
+        ];
+        for (storage, m, want) in cases {
+            let lin = linear(&ctx, 64, 64, &vec![0.1; 64 * 64], None, storage);
+            let (x, y) = (ctx.tensor("x", &[m, 64]).unwrap(), ctx.tensor("y", &[m, 64]).unwrap());
+            let mut plan = PlanBuilder::profiling(&ctx);
+            ops::matmul(&mut plan, x.mat(), m, &lin, y.mat(), Activation::None, false).unwrap();
+            let names = plan.finish().unwrap().stage_names().iter().map(|s| s.to_string()).collect::<Vec<_>>();
+            assert!(names.iter().all(|s| s.ends_with(&format!("/{want}"))), "{tier:?} {storage:?} M = {m}: {names:?}, want {want}");
+        }
+    }
 }
 
 // f16 weights: the same shapes (odd and even N, the CPU variant's N % 8 != 0 fallback included).

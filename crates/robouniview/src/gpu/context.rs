@@ -53,19 +53,91 @@ pub enum AdapterKind {
     Gpu,
 }
 
+/// The matmul kernel tier: which kernels the GPU family runs, chosen per adapter at load from
+/// what it reports (see `docs/kernels.md`, "Kernel tiers"), or forced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum KernelTier {
+    /// The CPU family: register tiles and the row-vector kernel, no workgroup memory (lavapipe).
+    Cpu,
+    /// f32 operands: 128x128 workgroup tiles, and a subgroup row-vector kernel for at most 32
+    /// rows. Any adapter.
+    Gpu,
+    /// As `Gpu`, with f16 operands (f32 sums) for f16-stored weights. Needs `SHADER_F16`; f32
+    /// weights run the `Gpu` kernels, so f32 accuracy is unchanged.
+    GpuF16,
+    /// As `GpuF16`, with cooperative (tensor-core) matrices for f32-panel weights where the
+    /// adapter offers 8x8 f32 ones (`Features::EXPERIMENTAL_COOPERATIVE_MATRIX`). Experimental and
+    /// unproven (no adapter here has it): only when forced.
+    GpuCoop,
+}
+
+impl KernelTier {
+    /// The name `--kernels` takes and `robouniview info` and the bench JSON show.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Cpu => "cpu",
+            Self::Gpu => "gpu",
+            Self::GpuF16 => "gpu-f16",
+            Self::GpuCoop => "gpu-coop",
+        }
+    }
+
+    /// The kernel family of the tier's other kernels (attention, ...).
+    pub fn kind(self) -> AdapterKind {
+        match self {
+            Self::Cpu => AdapterKind::Cpu,
+            _ => AdapterKind::Gpu,
+        }
+    }
+}
+
+impl std::str::FromStr for KernelTier {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "cpu" => Ok(Self::Cpu),
+            "gpu" => Ok(Self::Gpu),
+            "gpu-f16" => Ok(Self::GpuF16),
+            "gpu-coop" => Ok(Self::GpuCoop),
+            other => Err(Error::BadInput {
+                what: "kernel tier".into(),
+                message: format!("unknown tier `{other}` (use cpu, gpu, gpu-f16 or gpu-coop)"),
+            }),
+        }
+    }
+}
+
 /// Options for [`GpuContext::new`].
 #[derive(Debug, Clone)]
 pub struct GpuOptions {
     pub backend: BackendChoice,
     /// Case-insensitive substring of the adapter name; `None` takes the best adapter.
     pub adapter_filter: Option<String>,
-    /// Force a kernel family instead of choosing by adapter type (testing both on one machine).
+    /// Force a kernel family instead of choosing by adapter type (testing both on one machine);
+    /// its tier is then the best of that family the adapter offers. `kernel_tier` overrides it.
     pub kernel_kind: Option<AdapterKind>,
+    /// Force a kernel tier. Tiers whose feature the adapter lacks fall back, kernel by kernel, to
+    /// the next tier down (`GpuCoop` to `GpuF16` to `Gpu`).
+    pub kernel_tier: Option<KernelTier>,
 }
 
 impl Default for GpuOptions {
     fn default() -> Self {
-        Self { backend: BackendChoice::Auto, adapter_filter: None, kernel_kind: None }
+        Self { backend: BackendChoice::Auto, adapter_filter: None, kernel_kind: None, kernel_tier: None }
+    }
+}
+
+/// The tier for an adapter: forced, or the family's best the adapter offers (`GpuCoop` only
+/// when forced).
+fn choose_tier(opts: &GpuOptions, device_type: wgpu::DeviceType, features: wgpu::Features) -> KernelTier {
+    if let Some(t) = opts.kernel_tier {
+        return t;
+    }
+    let kind = opts.kernel_kind.unwrap_or(if device_type == wgpu::DeviceType::Cpu { AdapterKind::Cpu } else { AdapterKind::Gpu });
+    match kind {
+        AdapterKind::Cpu => KernelTier::Cpu,
+        AdapterKind::Gpu if features.contains(wgpu::Features::SHADER_F16) => KernelTier::GpuF16,
+        AdapterKind::Gpu => KernelTier::Gpu,
     }
 }
 
@@ -77,6 +149,10 @@ pub struct GpuContext {
     pub queue: wgpu::Queue,
     pub info: wgpu::AdapterInfo,
     pub kind: AdapterKind,
+    /// The matmul kernel tier (see [`KernelTier`]); `kind` is its family.
+    pub tier: KernelTier,
+    /// The cooperative matrix configurations the adapter reports (empty without them).
+    pub cooperative_matrices: Vec<wgpu::CooperativeMatrixProperties>,
     pub features: wgpu::Features,
     pub limits: wgpu::Limits,
     pipelines: Mutex<HashMap<String, wgpu::ComputePipeline>>,
@@ -146,17 +222,31 @@ impl GpuContext {
             found,
         })?;
         let info = adapter.get_info();
-        let kind = opts.kernel_kind.unwrap_or(if info.device_type == wgpu::DeviceType::Cpu { AdapterKind::Cpu } else { AdapterKind::Gpu });
-
-        // Ask for what the model wants; everything optional is taken only when offered.
         let offered = adapter.features();
-        let wanted = wgpu::Features::TIMESTAMP_QUERY
+        let tier = choose_tier(opts, info.device_type, offered);
+        let kind = tier.kind();
+
+        // Ask for what the model wants; everything optional is taken only when offered. The
+        // experimental cooperative matrices only for the tier that uses them.
+        let mut wanted = wgpu::Features::TIMESTAMP_QUERY
             | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES
             | wgpu::Features::SHADER_F16
             | wgpu::Features::SUBGROUP
             | wgpu::Features::SHADER_INT64
             | wgpu::Features::PIPELINE_CACHE;
+        let cooperative_matrices = adapter.cooperative_matrix_properties();
+        if tier == KernelTier::GpuCoop {
+            wanted |= wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX;
+        }
         let features = offered & wanted;
+        let experimental = if features.contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX) {
+            // SAFETY: only the cooperative matrix feature is experimental here, only requested for
+            // the `GpuCoop` tier (forced, never the default), and its kernel is documented as
+            // unproven; wgpu asks callers to acknowledge that such features may have bugs.
+            unsafe { wgpu::ExperimentalFeatures::enabled() }
+        } else {
+            wgpu::ExperimentalFeatures::disabled()
+        };
         let adapter_limits = adapter.limits();
         // The model binds single weights up to 128 MiB and needs 8 storage buffers per kernel.
         let mut desired = wgpu::Limits::downlevel_defaults();
@@ -174,7 +264,7 @@ impl GpuContext {
                 label: Some("robouniview"),
                 required_features: features,
                 required_limits: limits,
-                experimental_features: wgpu::ExperimentalFeatures::disabled(),
+                experimental_features: experimental,
                 memory_hints: wgpu::MemoryHints::Performance,
                 trace: wgpu::Trace::Off,
             }))
@@ -213,6 +303,8 @@ impl GpuContext {
             queue,
             info,
             kind,
+            tier,
+            cooperative_matrices,
             features,
             limits,
             pipelines: Mutex::new(HashMap::new()),
@@ -229,6 +321,32 @@ impl GpuContext {
 
     pub fn describe(&self) -> String {
         describe_adapter(&self.info)
+    }
+
+    /// The kernel tier's name (`cpu`, `gpu`, `gpu-f16`, `gpu-coop`), for reports and the bench
+    /// JSON; a forced tier whose feature the adapter lacks says so (`gpu-f16 (no SHADER_F16:
+    /// f16 weights run the gpu kernels)`).
+    pub fn describe_kernels(&self) -> String {
+        let t = self.tier.name();
+        match self.tier {
+            KernelTier::GpuF16 | KernelTier::GpuCoop if !self.features.contains(wgpu::Features::SHADER_F16) => {
+                format!("{t} (no SHADER_F16: f16 weights run the gpu kernels)")
+            }
+            KernelTier::GpuCoop if !self.has_cooperative_f32_8x8() => {
+                format!("{t} (no 8x8 f32 cooperative matrices: f32 weights run the gpu kernels)")
+            }
+            _ => t.to_string(),
+        }
+    }
+
+    /// Whether the device has 8x8x8 f32 cooperative matrices (what `matmul_gpu_coop` uses).
+    pub fn has_cooperative_f32_8x8(&self) -> bool {
+        self.features.contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX)
+            && self.cooperative_matrices.iter().any(|c| {
+                (c.m_size, c.n_size, c.k_size) == (8, 8, 8)
+                    && c.ab_type == wgpu::CooperativeScalarType::F32
+                    && c.cr_type == wgpu::CooperativeScalarType::F32
+            })
     }
 
     pub fn has_timestamps(&self) -> bool {

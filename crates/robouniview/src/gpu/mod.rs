@@ -4,6 +4,6 @@ pub mod kernels;
 mod plan;
 mod tensor;
 
-pub use context::{describe_adapter, list_adapters, make_instance, AdapterKind, BackendChoice, GpuContext, GpuOptions};
+pub use context::{describe_adapter, list_adapters, make_instance, AdapterKind, BackendChoice, GpuContext, GpuOptions, KernelTier};
 pub use plan::{groups_1d, Plan, PlanBuilder, Stage};
 pub use tensor::{checked_numel, f32_bytes, GpuTensor, Readback};

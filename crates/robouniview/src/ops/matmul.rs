@@ -15,9 +15,11 @@
 pub use super::params::Activation;
 use super::params::{MatmulParams, MATMUL_ACCUMULATE, MATMUL_HAS_BIAS};
 use crate::error::{Error, Result};
-use crate::gpu::{groups_1d, kernels, AdapterKind, GpuContext, GpuTensor, PlanBuilder};
+use crate::gpu::{groups_1d, kernels, AdapterKind, GpuContext, GpuTensor, KernelTier, PlanBuilder};
 
-/// Which matmul kernel: chosen by adapter kind unless forced.
+/// Which matmul kernel: chosen by the context's [`KernelTier`] unless forced. A forced kernel
+/// that cannot run a product (its feature missing, a layout it does not read) falls back to the
+/// next one down, as the notes on each say; none fails.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MatmulVariant {
     /// One output per invocation: the reference kernel.
@@ -32,8 +34,26 @@ pub enum MatmulVariant {
     /// Every weight read once for up to 32 rows (`matmul_cpu_gemv*`, 16 columns per lane); taller
     /// products run in blocks of 32 rows. Same requirements as `CpuTiles`.
     CpuGemv,
-    /// Workgroup-memory tiles: for GPUs. Takes any shape, offset and stride.
+    /// The GPU family, as the context's tier picks (on a CPU-tier context, as the `gpu` tier):
+    /// [`Self::GpuGemv`] for at most [`GEMV_MAX_ROWS`] rows, then [`Self::GpuCoop`] (tier
+    /// `gpu-coop`), [`Self::GpuTilesF16`] (tiers `gpu-f16` and up, f16 weights) or
+    /// [`Self::GpuTiles`].
     Gpu,
+    /// 64x64 workgroup-memory tiles (`matmul_gpu.wgsl`): any shape, offset, stride and layout; the
+    /// fallback of every other kernel.
+    GpuTiles64,
+    /// 128x128 tiles, 8x8 per invocation, double-buffered K (`matmul_gpu_tiles.wgsl`), f32
+    /// operands. Panel weights; `[K, N]` rows run `GpuTiles64`.
+    GpuTiles,
+    /// `GpuTiles` with f16 operands (f32 sums) for f16 weights; needs SHADER_F16. Otherwise
+    /// `GpuTiles`.
+    GpuTilesF16,
+    /// One subgroup per 4 columns, lanes splitting K, `subgroupAdd` (`matmul_gpu_gemv.wgsl`);
+    /// taller products in blocks of 32 rows. Needs subgroups; otherwise `GpuTiles`.
+    GpuGemv,
+    /// Cooperative 8x8 f32 matrices (`matmul_gpu_coop.wgsl`, unproven). Panel weights and an
+    /// adapter with 8x8x8 f32 cooperative matrices; otherwise `GpuTilesF16`.
+    GpuCoop,
 }
 
 /// Products of at most this many rows run the row-vector kernel on the CPU family.
@@ -45,6 +65,10 @@ impl MatmulVariant {
             AdapterKind::Cpu => Self::Cpu,
             AdapterKind::Gpu => Self::Gpu,
         }
+    }
+
+    pub fn for_tier(tier: KernelTier) -> Self {
+        Self::for_kind(tier.kind())
     }
 }
 
@@ -203,7 +227,7 @@ fn check_view(what: &str, v: &MatView, rows: usize, cols: usize) -> Result<()> {
 
 /// Record `y[0..m] = act(x[0..m] w + b)` (`accumulate`: `y += ...`, a fused residual add).
 pub fn matmul(plan: &mut PlanBuilder, x: MatView, m: usize, lin: &Linear, y: MatView, act: Activation, accumulate: bool) -> Result<()> {
-    let v = MatmulVariant::for_kind(plan.ctx().kind);
+    let v = MatmulVariant::for_tier(plan.ctx().tier);
     matmul_with(plan, v, x, m, lin, y, act, accumulate)
 }
 
@@ -251,16 +275,7 @@ pub fn matmul_with(
     let bias = lin.bias.as_ref().map(|b| &b.buffer).unwrap_or(ctx.dummy());
     let buffers = [&x.t.buffer, &lin.w_t.buffer, bias, &y.t.buffer];
     let w = lin.storage.layout();
-    let variant = match variant {
-        MatmulVariant::Cpu if m <= GEMV_MAX_ROWS => MatmulVariant::CpuGemv,
-        MatmulVariant::Cpu => MatmulVariant::CpuTiles,
-        v => v,
-    };
-    // Shapes the CPU kernels do not take run the portable tiled kernel.
-    let variant = match variant {
-        MatmulVariant::CpuTiles | MatmulVariant::CpuGemv if !cpu_kernels_fit(ctx, &x, m, k, n, lin.storage) => MatmulVariant::Gpu,
-        v => v,
-    };
+    let variant = resolve(ctx, variant, &x, m, k, n, lin.storage);
     let x_aligned = x.offset.is_multiple_of(8) && x.ld.is_multiple_of(8);
     let k_tail = if k % 8 != 0 { 1.0 } else { 0.0 };
     match variant {
@@ -288,12 +303,69 @@ pub fn matmul_with(
                 dispatch_rows(plan, &pipeline, &params, &buffers, start, rows, tile, n.div_ceil(cols))?;
             }
         }
-        MatmulVariant::Cpu | MatmulVariant::Gpu => {
+        MatmulVariant::GpuGemv => {
+            let source = pick(&[&kernels::MATMUL_GPU_GEMV, &kernels::MATMUL_GPU_GEMV_PANELS, &kernels::MATMUL_GPU_GEMV_F16], w);
+            // 4 columns per subgroup, 64 / S subgroups per workgroup: enough workgroups for the
+            // largest subgroup size S the adapter may use.
+            let per_group = (64 / ctx.info.subgroup_max_size.max(1) as usize).max(1);
+            let groups = n.div_ceil(4).div_ceil(per_group);
+            let bulk = m / GEMV_MAX_ROWS * GEMV_MAX_ROWS;
+            for (start, rows, tile) in [(0, bulk, GEMV_MAX_ROWS), (bulk, m - bulk, cpu_rows(m - bulk))] {
+                if rows == 0 {
+                    continue;
+                }
+                let pipeline = ctx.kernel(source, &[("ROWS", tile as f64)])?;
+                dispatch_rows(plan, &pipeline, &params, &buffers, start, rows, tile, groups)?;
+            }
+        }
+        MatmulVariant::GpuTiles | MatmulVariant::GpuTilesF16 => {
+            let source = match (variant, lin.storage) {
+                (MatmulVariant::GpuTilesF16, _) => &kernels::MATMUL_GPU_TILES_SHADER_F16,
+                (_, WeightStorage::F16) => &kernels::MATMUL_GPU_TILES_F16,
+                _ => &kernels::MATMUL_GPU_TILES,
+            };
+            let pipeline = ctx.kernel(source, &[])?;
+            dispatch_rows(plan, &pipeline, &params, &buffers, 0, m, GPU_BIG_TILE, n.div_ceil(GPU_BIG_TILE))?;
+        }
+        MatmulVariant::GpuCoop => {
+            let source = if lin.storage == WeightStorage::F16 { &kernels::MATMUL_GPU_COOP_F16 } else { &kernels::MATMUL_GPU_COOP };
+            let pipeline = ctx.kernel(source, &[("WG", ctx.info.subgroup_max_size.max(1) as f64)])?;
+            dispatch_rows(plan, &pipeline, &params, &buffers, 0, m, COOP_TILE, n.div_ceil(COOP_TILE))?;
+        }
+        MatmulVariant::Cpu | MatmulVariant::Gpu | MatmulVariant::GpuTiles64 => {
             let pipeline = ctx.kernel(pick(&[&kernels::MATMUL_GPU, &kernels::MATMUL_GPU_PANELS, &kernels::MATMUL_GPU_F16], w), &[])?;
             dispatch_rows(plan, &pipeline, &params, &buffers, 0, m, GPU_TILE, n.div_ceil(GPU_TILE))?;
         }
     }
     Ok(())
+}
+
+/// The kernel that runs a product: a family (`Cpu`, `Gpu`) resolved by rows and tier, and every
+/// kernel the product or adapter does not suit replaced by its fallback.
+fn resolve(ctx: &GpuContext, variant: MatmulVariant, x: &MatView, m: usize, k: usize, n: usize, storage: WeightStorage) -> MatmulVariant {
+    use MatmulVariant as V;
+    let panels = storage != WeightStorage::F32;
+    let subgroups = ctx.features.contains(wgpu::Features::SUBGROUP);
+    let f16_ops = ctx.features.contains(wgpu::Features::SHADER_F16) && storage == WeightStorage::F16;
+    let v = match variant {
+        V::Cpu if m <= GEMV_MAX_ROWS => V::CpuGemv,
+        V::Cpu => V::CpuTiles,
+        V::Gpu if m <= GEMV_MAX_ROWS && subgroups => V::GpuGemv,
+        V::Gpu => match ctx.tier {
+            KernelTier::GpuCoop => V::GpuCoop,
+            KernelTier::GpuF16 => V::GpuTilesF16,
+            _ => V::GpuTiles,
+        },
+        v => v,
+    };
+    match v {
+        V::CpuTiles | V::CpuGemv if !cpu_kernels_fit(ctx, x, m, k, n, storage) => V::GpuTiles64,
+        V::GpuGemv if !subgroups => resolve(ctx, V::GpuTiles, x, m, k, n, storage),
+        V::GpuCoop if !(panels && ctx.has_cooperative_f32_8x8()) => resolve(ctx, V::GpuTilesF16, x, m, k, n, storage),
+        V::GpuTilesF16 if !f16_ops => resolve(ctx, V::GpuTiles, x, m, k, n, storage),
+        V::GpuTiles | V::GpuTilesF16 if !panels => V::GpuTiles64,
+        v => v,
+    }
 }
 
 /// The variant of a family for weight layout `w` (rows, f32 panels, f16 panels).
@@ -307,10 +379,13 @@ const CPU_ROWS: usize = 32;
 /// 16 (two panels).
 const CPU_COLS: usize = 64;
 const GEMV_COLS: usize = 128;
-/// Output tile of `matmul_gpu.wgsl`: 64 x 64.
+/// Output tile of `matmul_gpu.wgsl`: 64 x 64; `matmul_gpu_tiles.wgsl`: 128 x 128;
+/// `matmul_gpu_coop.wgsl`: 32 x 32.
 const GPU_TILE: usize = 64;
+const GPU_BIG_TILE: usize = 128;
+const COOP_TILE: usize = 32;
 // The panel kernels find a tile's weights as one or two whole panels.
-const _: () = assert!(PANEL == CPU_COLS && PANEL == GPU_TILE && 2 * PANEL == GEMV_COLS);
+const _: () = assert!(PANEL == CPU_COLS && PANEL == GPU_TILE && 2 * PANEL == GEMV_COLS && 2 * PANEL == GPU_BIG_TILE);
 
 /// The CPU kernels' ROWS for a block of `rows` (at most 32): 1, 2, or `rows` rounded up to a
 /// multiple of 4. A padded row costs as much as a real one, and every ROWS is a pipeline of its

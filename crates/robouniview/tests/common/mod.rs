@@ -37,6 +37,10 @@ pub fn context_kind(kind: robouniview::gpu::AdapterKind) -> GpuContext {
     GpuContext::new(&GpuOptions { kernel_kind: Some(kind), ..Default::default() }).expect("a wgpu adapter")
 }
 
+pub fn context_tier(tier: robouniview::gpu::KernelTier) -> GpuContext {
+    GpuContext::new(&GpuOptions { kernel_tier: Some(tier), ..Default::default() }).expect("a wgpu adapter")
+}
+
 /// max |a - b| / max |b|, and max |a - b| (the measure `verify` reports).
 pub fn rel_err(got: &[f32], want: &[f32]) -> (f64, f64) {
     assert_eq!(got.len(), want.len(), "length mismatch");
