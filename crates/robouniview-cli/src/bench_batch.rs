@@ -116,7 +116,7 @@ pub fn bench_batches(
 impl BatchReport {
     pub fn to_text(&self) -> String {
         let mut s = format!(
-            "adapter: {}\nmodel: {}, loaded in {:.0} ms\n{} timed batches per size; each batch one submission (vision half per robot, decoder over all robots' rows, heads per robot)\n{:>6} {:>12} {:>18} {:>15}\n",
+            "adapter: {}\nmodel: {}, loaded in {:.0} ms\n{} timed batches per size; each batch one submission (ViT over all robots' images, the rest of the vision half per robot, decoder over all robots' rows, heads per robot)\n{:>6} {:>12} {:>18} {:>15}\n",
             self.adapter, self.model, self.load_ms, self.rounds, "batch", "steps/s", "robot median ms", "robot p90 ms"
         );
         for r in &self.rows {

@@ -132,7 +132,8 @@ fn values(a: &([f32; 7], f32)) -> Vec<f32> {
 }
 
 /// Robot `r`'s version of a recorded step: its own instruction (r extra words: a longer prompt)
-/// and its static camera moved `r` centimetres along x.
+/// and its static camera moved `r` centimetres along x, its gripper camera `r` millimetres
+/// along y (each robot's UVFormer reads its own calibrations and its own cameras' ViT tokens).
 fn variant(mut st: RecordedStep, r: usize) -> RecordedStep {
     let words = ["slowly", "and", "then", "carefully"];
     for w in &words[..r] {
@@ -140,6 +141,7 @@ fn variant(mut st: RecordedStep, r: usize) -> RecordedStep {
         st.instruction.push_str(w);
     }
     st.calib_static.extrinsic[0][3] += 0.01 * r as f64;
+    st.calib_gripper.extrinsic[1][3] += 0.001 * r as f64;
     st
 }
 

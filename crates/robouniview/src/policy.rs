@@ -55,10 +55,10 @@ pub struct PolicyOptions {
     /// each slot costs a `[window, d]` f32 buffer (12 x 2048 x 4 = 96 KiB in the paper model).
     pub max_robots: usize,
     /// Robots one [`Policy::step_batch`] submission runs together (0 or 1: one at a time, as
-    /// [`Policy::step_robot`]; at most `max_robots`). With more, the decoder's activations are
-    /// sized for `max_batch` prompts of 32 tokens and its cross-attention keys for `max_batch`
-    /// media, each robot gets an input slot (its two images, reference points and state) and a
-    /// second `[window, d]` history buffer.
+    /// [`Policy::step_robot`]; at most `max_robots`). With more, the ViT's activations are sized
+    /// for `2 * max_batch` images, the decoder's for `max_batch` prompts of 32 tokens and its
+    /// cross-attention keys for `max_batch` media, each robot gets an input slot (its two images,
+    /// reference points and state) and a second `[window, d]` history buffer.
     pub max_batch: usize,
 }
 
@@ -133,6 +133,11 @@ pub struct Policy {
     media: MediaEncoder,
     core: PolicyCore,
     media_plan: Plan,
+    /// Batches (loaded with `max_batch` > 1): entry n-1 runs the ViT over n robots' cameras.
+    vit_batch_plans: Vec<Plan>,
+    /// Batches: entry b runs the rest of the vision half of batch slot b (its ViT tokens in,
+    /// the media out) and the guard over the media.
+    after_vit_plans: Vec<Plan>,
     tokenizer: PromptTokenizer,
     pre: CameraPreprocessor,
     load_ms: f64,
@@ -315,6 +320,18 @@ impl Policy {
         media.record(&mut plan)?;
         ops::check_finite(&mut plan, media.media(), 0, media.media().numel(), MEDIA_FLAG, core.flags())?;
         let media_plan = plan.finish()?;
+        let (mut vit_batch_plans, mut after_vit_plans) = (Vec::new(), Vec::new());
+        if batch > 1 {
+            for n in 1..=batch {
+                let mut plan = PlanBuilder::new(&ctx).without_timestamps();
+                media.record_vit_batch(&mut plan, n)?;
+                vit_batch_plans.push(plan.finish()?);
+                let mut plan = PlanBuilder::new(&ctx).without_timestamps();
+                media.record_after_vit(&mut plan, n - 1)?;
+                ops::check_finite(&mut plan, media.media(), 0, media.media().numel(), MEDIA_FLAG, core.flags())?;
+                after_vit_plans.push(plan.finish()?);
+            }
+        }
         let pre = cfg.vision.preprocessor(2);
         ctx.wait(None)?;
         let load_ms = start.elapsed().as_secs_f64() * 1e3;
@@ -326,6 +343,8 @@ impl Policy {
             media,
             core,
             media_plan,
+            vit_batch_plans,
+            after_vit_plans,
             tokenizer,
             pre,
             load_ms,
@@ -439,8 +458,10 @@ impl Policy {
     ///
     /// On a policy loaded with [`PolicyOptions::max_batch`] > 1, up to that many distinct robots
     /// run as one command-buffer submission with one readback: each robot's inputs are checked
-    /// and uploaded to its own slot, the vision half (ViT, UVFormer, PETR, perceiver) runs once
-    /// per robot inside the submission into the robot's media slot, the decoder runs once over
+    /// and uploaded to its own slot, the ViT runs once over all robots' camera images (2 per
+    /// robot: its matmuls over every image's rows, its attention batched per image), the rest
+    /// of the vision half (UVFormer, PETR, perceiver) runs per robot on its images' ViT tokens
+    /// into the robot's media slot, the decoder runs once over
     /// every robot's prompt (right-padded to the longest; each prompt's rows are unchanged by
     /// the padding, docs/model.md §6) with its matmuls over all robots' rows, and the pooling and
     /// LSTM head run per robot over its real rows and its own history. Matmuls over more rows may
@@ -486,19 +507,28 @@ impl Policy {
         Ok((enc.ids, warnings))
     }
 
-    /// Run the staged robots as one submission (the vision half per robot, the decoder over all,
-    /// the heads per robot) and fill their results; empties `staged`.
+    /// Run the staged robots as one submission (the ViT over all robots' cameras, the rest of
+    /// the vision half per robot, the decoder over all, the heads per robot) and fill their
+    /// results; empties `staged`.
     fn run_staged(&mut self, staged: &mut Vec<Staged>, results: &mut [Option<Result<Action>>], start: Instant) {
         if staged.is_empty() {
             return;
         }
         let t0 = Instant::now();
         let mut enc = self.ctx.device.create_command_encoder(&Default::default());
+        for slot in 0..staged.len() {
+            self.media.load_slot_images(&mut enc, slot);
+        }
+        if let Some(plan) = self.vit_batch_plans.get(staged.len() - 1) {
+            plan.encode(&mut enc);
+        }
         // The first robot last: the unified view left for `occupancy` is its.
         for slot in (0..staged.len()).rev() {
-            self.media.load_slot(&mut enc, slot);
+            self.media.load_slot_cameras(&mut enc, slot);
             self.core.clear_flags(&mut enc);
-            self.media_plan.encode(&mut enc);
+            if let Some(plan) = self.after_vit_plans.get(slot) {
+                plan.encode(&mut enc);
+            }
             self.core.save_media_slot(&mut enc, slot, self.media.media());
         }
         let entries: Vec<(usize, &[u32])> = staged.iter().map(|s| (s.robot, s.ids.as_slice())).collect();

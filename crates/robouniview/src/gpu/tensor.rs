@@ -37,6 +37,15 @@ impl GpuTensor {
     pub fn cols(&self) -> usize {
         *self.shape.last().unwrap_or(&1)
     }
+    /// The first `n` (at most all) entries of the leading dimension, on the same buffer: a plan
+    /// over fewer items than the buffer was sized for.
+    pub fn leading(&self, n: usize) -> GpuTensor {
+        let mut shape = self.shape.clone();
+        if let Some(d) = shape.first_mut() {
+            *d = n.min(*d);
+        }
+        GpuTensor { buffer: self.buffer.clone(), shape }
+    }
 }
 
 const STORAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE.union(wgpu::BufferUsages::COPY_SRC).union(wgpu::BufferUsages::COPY_DST);

@@ -100,8 +100,8 @@ struct ParkedRobot {
 struct Batched {
     /// Robots per batch at most.
     size: usize,
-    /// Per robot of a batch: its media `[size * media_rows, width]`, written by the vision
-    /// half's plan run once per robot, and the guard's flags after it `[size]`.
+    /// Per robot of a batch: its media `[size * media_rows, width]`, copied in after the
+    /// robot's UVFormer and perceiver, and the guard's flags after them `[size]`.
     media: GpuTensor,
     flags: GpuTensor,
     /// One robot's rows of the batch's hidden state `[32, d]`, for its pooling.

@@ -49,8 +49,9 @@ pub struct MediaEncoder {
     media: GpuTensor,
     points: Vec<f32>,
     /// Per robot of a batch: its images, reference points and valid weights, uploaded before
-    /// the batch's submission and copied into the plan's inputs before its run (empty when
-    /// the policy was loaded for batches of 1).
+    /// the batch's submission and copied into the plans' inputs inside it: the images into the
+    /// robot's place among the ViT's (robot b's cameras are images 2b, 2b+1), the reference
+    /// points before the robot's UVFormer (empty when the policy was loaded for batches of 1).
     slots: Vec<[GpuTensor; 3]>,
 }
 
@@ -66,11 +67,12 @@ impl MediaEncoder {
         Self::with_slots(ctx, w, cfg, 1)
     }
 
-    /// With input slots for batches of up to `batch` robots ([`MediaEncoder::write_slot`]).
+    /// With input slots for batches of up to `batch` robots ([`MediaEncoder::write_slot`]) and
+    /// the ViT's buffers sized for all their cameras.
     pub(crate) fn with_slots(ctx: &GpuContext, w: Weights<Gpu>, cfg: &MediaConfig, batch: usize) -> Result<Self> {
         let vc = &cfg.vision;
         let (d, g) = (vc.width, vc.grid());
-        let vit = Vit::new(ctx, w.vit, vc, CAMERAS)?;
+        let vit = Vit::with_capacity(ctx, w.vit, vc, CAMERAS, CAMERAS * batch.max(1))?;
         let uvformer = UvFormer::new(ctx, w.uvformer, &cfg.uvformer, d, g)?;
         let perceiver = Perceiver::new(ctx, w.perceiver, &cfg.perceiver, d, g * g)?;
         let petr_pe = petr::position_embedding(ctx, w.petr, &cfg.petr, d, g)?;
@@ -78,7 +80,7 @@ impl MediaEncoder {
             let like = |t: &GpuTensor, name: &str, b: usize| ctx.tensor(&format!("media.slot.{b}.{name}"), &t.shape);
             let [rp, vw] = uvformer.reference_buffers();
             (0..batch)
-                .map(|b| Ok([like(vit.images(), "images", b)?, like(rp, "ref_points", b)?, like(vw, "valid_weight", b)?]))
+                .map(|b| Ok([like(&vit.images().leading(CAMERAS), "images", b)?, like(rp, "ref_points", b)?, like(vw, "valid_weight", b)?]))
                 .collect::<Result<_>>()?
         } else {
             Vec::new()
@@ -139,12 +141,64 @@ impl MediaEncoder {
         self.write_cameras(ctx, Some(slot), cams)
     }
 
-    /// Copy slot `slot`'s inputs into the buffers the media plan reads.
-    pub(crate) fn load_slot(&self, enc: &mut wgpu::CommandEncoder, slot: usize) {
-        let Some(inputs) = self.slots.get(slot) else { return };
+    /// Copy slot `slot`'s images into its place among the ViT's inputs (images 2*slot, 2*slot+1).
+    pub(crate) fn load_slot_images(&self, enc: &mut wgpu::CommandEncoder, slot: usize) {
+        let (Some([src, ..]), dst) = (self.slots.get(slot), self.vit.images()) else { return };
+        let bytes = src.buffer.size();
+        let at = slot as u64 * bytes;
+        if at + bytes <= dst.buffer.size() {
+            enc.copy_buffer_to_buffer(&src.buffer, 0, &dst.buffer, at, Some(bytes));
+        }
+    }
+
+    /// Copy slot `slot`'s reference points and valid weights into the UVFormer's inputs.
+    pub(crate) fn load_slot_cameras(&self, enc: &mut wgpu::CommandEncoder, slot: usize) {
+        let Some([_, points, weights]) = self.slots.get(slot) else { return };
         let [rp, vw] = self.uvformer.reference_buffers();
-        for (src, dst) in inputs.iter().zip([self.vit.images(), rp, vw]) {
+        for (src, dst) in [(points, rp), (weights, vw)] {
             enc.copy_buffer_to_buffer(&src.buffer, 0, &dst.buffer, 0, Some(dst.buffer.size().min(src.buffer.size())));
+        }
+    }
+
+    /// The ViT over the cameras of `robots` robots (2 images each) in one pass.
+    pub(crate) fn record_vit_batch(&self, plan: &mut PlanBuilder, robots: usize) -> Result<()> {
+        self.vit.record_images(plan, CAMERAS * robots)
+    }
+
+    /// The rest of the vision half (UVFormer, PETR, perceiver) of batch slot `slot`, reading
+    /// its cameras' ViT tokens (images 2*slot, 2*slot+1) and writing [`MediaEncoder::media`].
+    pub(crate) fn record_after_vit(&self, plan: &mut PlanBuilder, slot: usize) -> Result<()> {
+        let mut stage = "";
+        for part in self.parts().into_iter().filter(|p| !matches!(p, Part::VitEmbed | Part::VitBlock(_))) {
+            if part.stage() != stage {
+                stage = part.stage();
+                plan.stage(stage);
+            }
+            self.record_part_at(plan, part, slot)?;
+        }
+        Ok(())
+    }
+
+    /// A part of the vision half; the parts after the ViT read batch slot `slot`'s ViT tokens.
+    fn record_part_at(&self, plan: &mut PlanBuilder, part: Part, slot: usize) -> Result<()> {
+        let vc = self.vit.config();
+        let (d, t) = (vc.width, vc.tokens());
+        let gg = vc.grid() * vc.grid();
+        let x = self.vit.tokens();
+        // Camera c's tokens start after its class token: rows 1.. (static), T+2.. (gripper) of
+        // the slot's images.
+        let base = slot * CAMERAS * (t + 1) * d;
+        let cam_tokens = [MatView { t: x, offset: base + d, ld: d }, MatView { t: x, offset: base + (t + 2) * d, ld: d }];
+        match part {
+            Part::VitEmbed | Part::VitBlock(_) => self.vit.record_part(plan, part),
+            Part::UvSelf(i) => self.uvformer.record_self_attention(plan, i),
+            Part::UvCross(i) => self.uvformer.record_cross_attention(plan, i, cam_tokens),
+            Part::UvOutput => self.uvformer.record_output(plan, self.media.mat()),
+            Part::Gripper => {
+                ops::add_slices(plan, x, base + (t + 2) * d, &self.petr_pe, 0, gg * d, &self.gripper_tokens, 0, gg * d)?;
+                let q = self.uvformer.config().queries();
+                self.perceiver.record(plan, &self.gripper_tokens, MatView { t: &self.media, offset: q * d, ld: d })
+            }
         }
     }
 
@@ -185,23 +239,7 @@ impl Stepwise for MediaEncoder {
     }
 
     fn record_part(&self, plan: &mut PlanBuilder, part: Part) -> Result<()> {
-        let vc = self.vit.config();
-        let (d, t) = (vc.width, vc.tokens());
-        let gg = vc.grid() * vc.grid();
-        let x = self.vit.tokens();
-        // Camera c's tokens start after its class token: rows 1.. (static), T+2.. (gripper).
-        let cam_tokens = [MatView { t: x, offset: d, ld: d }, MatView { t: x, offset: (t + 2) * d, ld: d }];
-        match part {
-            Part::VitEmbed | Part::VitBlock(_) => self.vit.record_part(plan, part),
-            Part::UvSelf(i) => self.uvformer.record_self_attention(plan, i),
-            Part::UvCross(i) => self.uvformer.record_cross_attention(plan, i, cam_tokens),
-            Part::UvOutput => self.uvformer.record_output(plan, self.media.mat()),
-            Part::Gripper => {
-                ops::add_slices(plan, x, (t + 2) * d, &self.petr_pe, 0, gg * d, &self.gripper_tokens, 0, gg * d)?;
-                let q = self.uvformer.config().queries();
-                self.perceiver.record(plan, &self.gripper_tokens, MatView { t: &self.media, offset: q * d, ld: d })
-            }
-        }
+        self.record_part_at(plan, part, 0)
     }
 
     /// Every probe of the vision half (see [`Probe`]).

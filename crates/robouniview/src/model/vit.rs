@@ -61,17 +61,20 @@ impl HasWeights for VisionConfig {
     }
 }
 
-/// The vision encoder with its weights and activation buffers for a fixed batch.
+/// The vision encoder with its weights and activation buffers for up to `capacity` images; its
+/// parts ([`Stepwise`]) run over the first `batch`.
 pub struct Vit {
     cfg: VisionConfig,
     batch: usize,
+    capacity: usize,
     w: Weights<Gpu>,
-    /// Normalized images [B, 3, S, S]: written each step ([`Vit::write_images`]).
+    /// Normalized images [capacity, 3, S, S]: written each step ([`Vit::write_images`], the
+    /// first `batch`).
     images: GpuTensor,
     cols: GpuTensor,
     /// Patch embeddings [B*T, D] (conv1 output).
     patches: GpuTensor,
-    /// The residual stream [B*(T+1), D]: after the last block, the output tokens.
+    /// The residual stream [capacity*(T+1), D]: after the last block, the output tokens.
     x: GpuTensor,
     h: GpuTensor,
     qkv: GpuTensor,
@@ -88,15 +91,23 @@ impl Vit {
     }
 
     pub(crate) fn new(ctx: &GpuContext, w: Weights<Gpu>, cfg: &VisionConfig, batch: usize) -> Result<Self> {
+        Self::with_capacity(ctx, w, cfg, batch, batch)
+    }
+
+    /// Buffers for `capacity` images (at least `batch`): [`Vit::record_images`] runs over any
+    /// number up to it (a batch of robots' cameras in one pass).
+    pub(crate) fn with_capacity(ctx: &GpuContext, w: Weights<Gpu>, cfg: &VisionConfig, batch: usize, capacity: usize) -> Result<Self> {
         let (d, t, sz) = (cfg.width, cfg.tokens(), cfg.image_size);
-        let rows = batch * (t + 1);
+        let capacity = capacity.max(batch);
+        let rows = capacity * (t + 1);
         Ok(Self {
             cfg: cfg.clone(),
             batch,
+            capacity,
             w,
-            images: ctx.tensor("vit.images", &[batch, 3, sz, sz])?,
-            cols: ctx.tensor("vit.cols", &[batch * t, 3 * cfg.patch_size * cfg.patch_size])?,
-            patches: ctx.tensor("vit.patches", &[batch * t, d])?,
+            images: ctx.tensor("vit.images", &[capacity, 3, sz, sz])?,
+            cols: ctx.tensor("vit.cols", &[capacity * t, 3 * cfg.patch_size * cfg.patch_size])?,
+            patches: ctx.tensor("vit.patches", &[capacity * t, d])?,
             x: ctx.tensor("vit.x", &[rows, d])?,
             h: ctx.tensor("vit.h", &[rows, d])?,
             qkv: ctx.tensor("vit.qkv", &[rows, 3 * d])?,
@@ -112,16 +123,18 @@ impl Vit {
     /// This step's images, normalized `[B, 3, S, S]` (what
     /// [`CameraPreprocessor::prepare`](crate::preprocess::CameraPreprocessor::prepare) returns).
     pub fn write_images(&self, ctx: &GpuContext, normalized: &[f32]) -> Result<()> {
-        if normalized.len() != self.images.numel() {
+        let images = self.images.leading(self.batch);
+        if normalized.len() != images.numel() {
             return Err(Error::BadInput {
                 what: "normalized images".into(),
-                message: format!("{} values, expected {:?} = {}", normalized.len(), self.images.shape, self.images.numel()),
+                message: format!("{} values, expected {:?} = {}", normalized.len(), images.shape, images.numel()),
             });
         }
-        ctx.write(&self.images, normalized)
+        ctx.write(&images, normalized)
     }
 
-    /// The normalized images the plan reads (a batch copies each robot's into it).
+    /// The normalized images the plans read, all `capacity` of them (a batch copies each
+    /// robot's into its place).
     pub(crate) fn images(&self) -> &GpuTensor {
         &self.images
     }
@@ -130,25 +143,37 @@ impl Vit {
         self.batch * (self.cfg.tokens() + 1)
     }
 
-    /// Patch embedding, class token, positions and `ln_pre` (result in `x`).
-    fn record_embed(&self, plan: &mut PlanBuilder) -> Result<()> {
-        let c = &self.cfg;
-        let t = c.tokens();
-        ops::patchify(plan, &self.images, self.batch, c.image_size, c.patch_size, &self.cols)?;
-        ops::matmul(plan, self.cols.mat(), self.batch * t, &self.w.conv1, self.patches.mat(), ops::Activation::None, false)?;
-        ops::vit_embed(plan, &self.patches, &self.w.class_embedding, &self.w.positional_embedding, self.batch, &self.h)?;
-        ops::layernorm(plan, self.h.mat(), self.rows(), &self.w.ln_pre, self.x.mat())
+    /// Embedding and every block over the first `n` images (at most `capacity`), under the
+    /// stage name `vit`: image i's tokens are rows `i*(T+1)..` of [`Vit::tokens`].
+    pub(crate) fn record_images(&self, plan: &mut PlanBuilder, n: usize) -> Result<()> {
+        if n == 0 || n > self.capacity {
+            return Err(Error::shape("vit", format!("{n} images for buffers of {}", self.capacity)));
+        }
+        plan.stage("vit");
+        self.record_embed(plan, n)?;
+        (0..self.w.blocks.len()).try_for_each(|i| self.record_block(plan, i, n))
     }
 
-    /// One pre-LN residual block: `x += attn(ln_1 x)`, `x += mlp(ln_2 x)`.
-    fn record_block(&self, plan: &mut PlanBuilder, i: usize) -> Result<()> {
+    /// Patch embedding, class token, positions and `ln_pre` of `n` images (result in `x`).
+    fn record_embed(&self, plan: &mut PlanBuilder, n: usize) -> Result<()> {
+        let c = &self.cfg;
+        let t = c.tokens();
+        let (cols, patches) = (self.cols.leading(n * t), self.patches.leading(n * t));
+        ops::patchify(plan, &self.images.leading(n), n, c.image_size, c.patch_size, &cols)?;
+        ops::matmul(plan, cols.mat(), n * t, &self.w.conv1, patches.mat(), ops::Activation::None, false)?;
+        ops::vit_embed(plan, &patches, &self.w.class_embedding, &self.w.positional_embedding, n, &self.h.leading(n * (t + 1)))?;
+        ops::layernorm(plan, self.h.mat(), n * (t + 1), &self.w.ln_pre, self.x.mat())
+    }
+
+    /// One pre-LN residual block over `n` images: `x += attn(ln_1 x)`, `x += mlp(ln_2 x)`.
+    fn record_block(&self, plan: &mut PlanBuilder, i: usize, n: usize) -> Result<()> {
         let c = &self.cfg;
         let b = self.w.blocks.get(i).ok_or_else(|| Error::shape("vit", format!("block {i} of {}", self.w.blocks.len())))?;
-        let rows = self.rows();
+        let rows = n * (c.tokens() + 1);
         let act = c.activation()?;
         ops::layernorm(plan, self.x.mat(), rows, &b.ln_1, self.h.mat())?;
         ops::matmul(plan, self.h.mat(), rows, &b.in_proj, self.qkv.mat(), ops::Activation::None, false)?;
-        let shape = AttentionShape::fused_qkv(self.batch, c.tokens() + 1, c.heads, c.head_dim());
+        let shape = AttentionShape::fused_qkv(n, c.tokens() + 1, c.heads, c.head_dim());
         ops::attention(plan, &shape, &self.qkv, &self.qkv, None, &self.attn)?;
         ops::matmul(plan, self.attn.mat(), rows, &b.out_proj, self.x.mat(), ops::Activation::None, true)?;
         ops::layernorm(plan, self.x.mat(), rows, &b.ln_2, self.h.mat())?;
@@ -169,8 +194,8 @@ impl Stepwise for Vit {
 
     fn record_part(&self, plan: &mut PlanBuilder, part: Part) -> Result<()> {
         match part {
-            Part::VitEmbed => self.record_embed(plan),
-            Part::VitBlock(i) => self.record_block(plan, i),
+            Part::VitEmbed => self.record_embed(plan, self.batch),
+            Part::VitBlock(i) => self.record_block(plan, i, self.batch),
             other => Err(Error::shape("vit", format!("{other:?} is not a part of the ViT"))),
         }
     }
@@ -178,11 +203,11 @@ impl Stepwise for Vit {
     /// [`Probe::PatchEmbed`], [`Probe::VitStream`], [`Probe::VitTokens`].
     fn probe(&self, ctx: &GpuContext, probe: Probe) -> Result<Vec<f32>> {
         match probe {
-            Probe::PatchEmbed => ctx.read(&self.patches),
-            Probe::VitStream => ctx.read(&self.x),
+            Probe::PatchEmbed => ctx.read(&self.patches.leading(self.batch * self.cfg.tokens())),
+            Probe::VitStream => ctx.read(&self.x.leading(self.rows())),
             Probe::VitTokens => {
                 let (d, t) = (self.cfg.width, self.cfg.tokens());
-                let x = ctx.read(&self.x)?;
+                let x = ctx.read(&self.x.leading(self.rows()))?;
                 Ok((0..self.batch).flat_map(|b| x[(b * (t + 1) + 1) * d..(b + 1) * (t + 1) * d].iter().copied()).collect())
             }
             other => Err(other.absent("the ViT")),
