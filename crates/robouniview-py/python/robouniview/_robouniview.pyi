@@ -1,7 +1,7 @@
 """Type stubs of the native module (Rust, pyo3). Re-exported by `robouniview`."""
 
 import os
-from typing import Any, Dict, List, Optional, Sequence, Union
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -12,6 +12,11 @@ ROBOT_OBS_LEN: int
 
 _Matrix = Union[npt.ArrayLike, Sequence[Sequence[float]]]
 _Path = Union[str, "os.PathLike[str]"]
+_RobotObs = Union[npt.NDArray[np.float32], npt.NDArray[np.float64], Sequence[float]]
+_StepRequest = Union[
+    Tuple[int, npt.NDArray[np.uint8], npt.NDArray[np.uint8], "Camera", "Camera", _RobotObs, str],
+    Mapping[str, Any],
+]
 
 class DeviceError(RuntimeError):
     """The GPU could not be used: no adapter matched, the device request failed, or a device
@@ -115,6 +120,8 @@ class Policy:
         backend: str = "auto",
         adapter: Optional[str] = None,
         weights_f16: bool = False,
+        max_robots: int = 1,
+        max_batch: int = 1,
     ) -> None:
         """Load a weight file (the GIL is released while it loads).
 
@@ -124,6 +131,10 @@ class Policy:
         - adapter: a case-insensitive substring of the adapter name; None takes the best one.
         - weights_f16: store the matmul weights as float16 on the GPU (half the memory; floats
           then agree with float32 weights to 5e-2 relative instead of 1e-4).
+        - max_robots: robot slots (ids 0..max_robots, at most 1024), each with its own LSTM
+          history, for `step_robot`, `reset_robot` and `step_batch`.
+        - max_batch: robots one `step_batch` submission runs together (buffers sized at load;
+          at least 1, a value above max_robots is clamped to it).
 
         Raises FileNotFoundError for a missing file, ValueError for a malformed weight file or
         tokenizer (naming the tensor or field) or an unknown backend, DeviceError when no adapter
@@ -135,10 +146,10 @@ class Policy:
         rgb_gripper: npt.NDArray[np.uint8],
         calib_static: Camera,
         calib_gripper: Camera,
-        robot_obs: Union[npt.NDArray[np.float32], npt.NDArray[np.float64], Sequence[float]],
+        robot_obs: _RobotObs,
         instruction: str,
     ) -> Action:
-        """One control step; the GIL is released while it runs.
+        """One control step (robot 0's); the GIL is released while it runs.
 
         - rgb_static, rgb_gripper: uint8 [H, W, 3], RGB, as captured (the runtime resizes); read
           in place when C-contiguous, copied once otherwise. H x W must be the size of the
@@ -154,12 +165,55 @@ class Policy:
         an argument of the wrong kind), DeviceLost / OutOfMemory for device faults. A step that
         fails does not advance the history."""
 
+    def step_robot(
+        self,
+        robot: int,
+        rgb_static: npt.NDArray[np.uint8],
+        rgb_gripper: npt.NDArray[np.uint8],
+        calib_static: Camera,
+        calib_gripper: Camera,
+        robot_obs: _RobotObs,
+        instruction: str,
+    ) -> Action:
+        """One control step of `robot` (0..max_robots): `step`'s arguments, checks and
+        exceptions, reading and extending that robot's history only. ValueError naming the robot
+        for an id that is not a slot."""
+
+    def step_batch(self, requests: Sequence[_StepRequest]) -> List[Union[Action, Exception]]:
+        """Several robots' steps, in the order given; the GIL is released while they run.
+
+        Each request is a tuple (robot, rgb_static, rgb_gripper, calib_static, calib_gripper,
+        robot_obs, instruction) or a dict with those keys (`step_robot`'s arguments). Returns one
+        entry per request: its Action, or the exception instance `step_robot` would have raised
+        for it (ValueError / TypeError for bad input, DeviceLost, ...), returned rather than
+        raised, so one robot's bad input fails only its own entry and leaves its history as it
+        was. Up to max_batch distinct robots run as one GPU submission (actions agree with each
+        robot stepping alone to about 1e-5 relative); with max_batch 1 they run one after
+        another, bit-identical to `step_robot`. A robot listed twice steps twice. Raises
+        TypeError only when `requests` is not iterable."""
+
     def reset(self) -> None:
-        """Start a new subtask: clears the LSTM state and the 12-step history."""
+        """Start a new subtask (robot 0's): clears the LSTM state and the 12-step history."""
+
+    def reset_robot(self, robot: int) -> None:
+        """Start a new subtask for `robot`: clears its history only. ValueError naming the robot
+        for an id that is not a slot."""
+
+    def robot_steps(self, robot: int) -> int:
+        """`robot`'s successful steps since its last reset (or the load); waits for a step running
+        in another thread. ValueError naming the robot for an id that is not a slot."""
+
+    @property
+    def max_robots(self) -> int:
+        """Robot slots chosen at load (ids 0..max_robots)."""
+
+    @property
+    def max_batch(self) -> int:
+        """Robots one `step_batch` submission runs together (1..max_robots)."""
 
     @property
     def steps_since_reset(self) -> int:
-        """Successful steps since the last reset (or the load)."""
+        """Robot 0's successful steps since its last reset (or the load)."""
 
     @property
     def adapter(self) -> Dict[str, str]:
