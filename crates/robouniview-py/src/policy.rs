@@ -145,7 +145,7 @@ impl<'py> Request<'py> {
         instruction: &Bound<'py, PyAny>,
     ) -> PyResult<Self> {
         let camera = |what: &str, obj: &Bound<'py, PyAny>| {
-            obj.cast::<PyCamera>().map(|c| c.clone()).map_err(|_| bad_type(what, "expected a robouniview.Camera"))
+            obj.cast::<PyCamera>().cloned().map_err(|_| bad_type(what, "expected a robouniview.Camera"))
         };
         Ok(Self {
             robot,
