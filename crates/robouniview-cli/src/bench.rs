@@ -4,7 +4,7 @@
 
 use std::time::Instant;
 
-use crate::synthetic::{synthetic_image, TINY_TOKENIZER};
+use crate::synthetic::{synthetic_image, SyntheticStep, TINY_TOKENIZER};
 use robouniview::camera::Camera;
 use robouniview::error::{Error, Result};
 use robouniview::gpu::{GpuContext, PlanBuilder};
@@ -437,7 +437,7 @@ pub fn bench_policy(
     seed: u64,
     storage: WeightStorage,
 ) -> Result<BenchReport> {
-    use robouniview::policy::{Observation, Policy, PolicyOptions};
+    use robouniview::policy::{Policy, PolicyOptions};
     let options = PolicyOptions { gpu: gpu.clone(), timestamps: true, weight_storage: storage, ..Default::default() };
     let synthetic = Synthetic { seed };
     let (mut policy, name) = match model {
@@ -453,23 +453,12 @@ pub fn bench_policy(
     report.weight_storage = storage;
     report.load_ms = policy.load_ms();
     report.warnings = policy.load_warnings().to_vec();
-    let cams = (Camera::calvin_static(), Camera::example_gripper());
-    let static_img = synthetic_image(cams.0.width, cams.0.height, 0);
-    let gripper_img = synthetic_image(cams.1.width, cams.1.height, 1);
-    let mut robot_obs = [0f32; 15];
-    robot_obs[14] = 1.0;
+    let inputs = SyntheticStep::default();
     let mut wall = Vec::new();
     let mut host: Vec<(&str, Vec<f64>)> = ["text", "preprocess", "cameras"].iter().map(|n| (*n, Vec::new())).collect();
     let mut gpu_stages: Vec<(String, Vec<f64>)> = Vec::new();
     for step in 0..warmup + steps.max(1) {
-        let obs = Observation {
-            rgb_static: RgbImage::new("static camera image", cams.0.width, cams.0.height, &static_img)?,
-            rgb_gripper: RgbImage::new("gripper camera image", cams.1.width, cams.1.height, &gripper_img)?,
-            calib_static: &cams.0,
-            calib_gripper: &cams.1,
-            robot_obs: &robot_obs,
-            instruction: "push the pink block to the left",
-        };
+        let obs = inputs.observation()?;
         if step + 1 == warmup.max(1) {
             // Time the steady state: the LSTM re-run over a full 12-step history, as every step
             // past the 12th of a subtask does (the PyTorch benchmark does the same).

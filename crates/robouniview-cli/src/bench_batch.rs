@@ -5,13 +5,11 @@
 use std::time::Instant;
 
 use crate::bench::{percentiles, ModelChoice};
-use crate::synthetic::{synthetic_image, TINY_TOKENIZER};
-use robouniview::camera::Camera;
+use crate::synthetic::{SyntheticStep, TINY_TOKENIZER};
 use robouniview::error::{Error, Result};
 use robouniview::model::config::ModelConfig;
 use robouniview::model::WeightStorage;
-use robouniview::policy::{Observation, Policy, PolicyOptions};
-use robouniview::preprocess::RgbImage;
+use robouniview::policy::{Policy, PolicyOptions};
 use robouniview::weights::Synthetic;
 
 #[derive(Debug, Clone)]
@@ -69,26 +67,12 @@ pub fn bench_batches(
         }
         ModelChoice::File(p) => (Policy::load(p, None, &options)?, p.clone()),
     };
-    let cams = (Camera::calvin_static(), Camera::example_gripper());
-    let static_img = synthetic_image(cams.0.width, cams.0.height, 0);
-    let gripper_img = synthetic_image(cams.1.width, cams.1.height, 1);
-    let mut robot_obs = [0f32; 15];
-    robot_obs[14] = 1.0;
-    let observation = || -> Result<Observation<'_>> {
-        Ok(Observation {
-            rgb_static: RgbImage::new("static camera image", cams.0.width, cams.0.height, &static_img)?,
-            rgb_gripper: RgbImage::new("gripper camera image", cams.1.width, cams.1.height, &gripper_img)?,
-            calib_static: &cams.0,
-            calib_gripper: &cams.1,
-            robot_obs: &robot_obs,
-            instruction: "push the pink block to the left",
-        })
-    };
+    let inputs = SyntheticStep::default();
     // The steady state: every robot's LSTM over a full window, as past the 12th step of a subtask.
     policy.assume_full_history();
     let mut rows = Vec::new();
     for &b in batches {
-        let batch: Vec<_> = (0..b).map(|r| Ok((r, observation()?))).collect::<Result<_>>()?;
+        let batch: Vec<_> = (0..b).map(|r| Ok((r, inputs.observation()?))).collect::<Result<_>>()?;
         let mut walls = Vec::with_capacity(rounds);
         let mut timed = 0.0;
         for round in 0..warmup + rounds.max(1) {
