@@ -17,7 +17,7 @@ use std::time::Instant;
 
 use crate::camera::Camera;
 use crate::error::{Error, Result};
-use crate::gpu::{GpuContext, GpuOptions, Plan, PlanBuilder};
+use crate::gpu::{GpuContext, GpuOptions, Plan, PlanBuilder, PlanStats};
 use crate::model::config::{CamerasConfig, FullConfig, ModelConfig};
 use crate::model::decoder::HiddenLayers;
 use crate::model::language::{PolicyCore, MEDIA_FLAG};
@@ -146,6 +146,8 @@ pub struct Policy {
     occupancy: Option<OccupancyHead>,
     /// A step has run since the load (the unified view holds something).
     stepped: bool,
+    /// What the last step's (or batch's) submission recorded.
+    step_stats: PlanStats,
 }
 
 /// What [`check_weights`] found in a weight file that passed: how many tensors the policy reads,
@@ -352,6 +354,7 @@ impl Policy {
             timings: StepTimings::default(),
             occupancy: None,
             stepped: false,
+            step_stats: PlanStats::default(),
         })
     }
 
@@ -445,6 +448,16 @@ impl Policy {
         Ok(v)
     }
 
+    /// The compute dispatches, compute passes and buffer copies the last step's submission
+    /// recorded, per stage (vit, uvformer, gripper, decoder, head, lstm) and in all
+    /// ([`PlanStats::total`]); after [`Policy::step_batch`], those of its last submission.
+    /// Empty before the first step.
+    pub fn step_stats(&self) -> PlanStats {
+        let mut stats = self.step_stats.clone();
+        stats.stages.retain(|s| (s.dispatches, s.passes, s.copies) != (0, 0, 0));
+        stats
+    }
+
     /// One control step. Every input is checked before anything is written (calibrations, image
     /// sizes against the calibrations and the model's `cameras`, robot state, instruction), and a
     /// step whose internals go NaN or infinite is an [`Error::NonFiniteStep`] naming the first
@@ -516,23 +529,25 @@ impl Policy {
         }
         let t0 = Instant::now();
         let mut enc = self.ctx.device.create_command_encoder(&Default::default());
+        let stats = &mut self.step_stats;
+        stats.clear();
         for slot in 0..staged.len() {
-            self.media.load_slot_images(&mut enc, slot);
+            stats.other_copies += self.media.load_slot_images(&mut enc, slot);
         }
         if let Some(plan) = self.vit_batch_plans.get(staged.len() - 1) {
-            plan.encode(&mut enc);
+            plan.encode_counted(&mut enc, stats);
         }
         // The first robot last: the unified view left for `occupancy` is its.
         for slot in (0..staged.len()).rev() {
-            self.media.load_slot_cameras(&mut enc, slot);
+            stats.other_copies += self.media.load_slot_cameras(&mut enc, slot);
             self.core.clear_flags(&mut enc);
             if let Some(plan) = self.after_vit_plans.get(slot) {
-                plan.encode(&mut enc);
+                plan.encode_counted(&mut enc, stats);
             }
-            self.core.save_media_slot(&mut enc, slot, self.media.media());
+            stats.other_copies += self.core.save_media_slot(&mut enc, slot, self.media.media());
         }
         let entries: Vec<(usize, &[u32])> = staged.iter().map(|s| (s.robot, s.ids.as_slice())).collect();
-        let outs = self.core.step_batch(&self.ctx, enc, &entries);
+        let outs = self.core.step_batch(&self.ctx, enc, &entries, stats);
         self.stepped = true;
         let gpu_ms = t0.elapsed().as_secs_f64() * 1e3;
         self.timings = StepTimings { gpu_ms, ..Default::default() };
@@ -603,8 +618,9 @@ impl Policy {
         let t3 = Instant::now();
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
         self.core.clear_flags(&mut encoder);
-        self.media_plan.encode(&mut encoder);
-        self.core.encode(&mut encoder, plans);
+        self.step_stats.clear();
+        self.media_plan.encode_counted(&mut encoder, &mut self.step_stats);
+        self.core.encode(&mut encoder, plans, &mut self.step_stats);
         self.ctx.queue.submit([encoder.finish()]);
         self.stepped = true;
         let out = self.core.finish(&self.ctx)?;

@@ -23,6 +23,66 @@ struct Dispatch {
     groups: [u32; 3],
 }
 
+/// What a stage records into a command encoder: compute dispatches, compute passes and
+/// buffer copies (`copy_buffer_to_buffer`).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct StageCounts {
+    pub name: String,
+    pub dispatches: usize,
+    pub passes: usize,
+    pub copies: usize,
+}
+
+/// The counts of what a submission recorded, per stage name (a stage recorded twice, as a
+/// batch's per-robot stages, counts twice), and the buffer copies outside every stage
+/// (readbacks, timestamp resolves, a batch's moves between slots).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct PlanStats {
+    pub stages: Vec<StageCounts>,
+    pub other_copies: usize,
+}
+
+impl PlanStats {
+    /// Zero every count, keeping the stage rows (a step recounts without allocating).
+    pub fn clear(&mut self) {
+        for s in &mut self.stages {
+            (s.dispatches, s.passes, s.copies) = (0, 0, 0);
+        }
+        self.other_copies = 0;
+    }
+
+    /// Add to stage `name`'s counts (a new row, in order, the first time).
+    pub fn add(&mut self, name: &str, dispatches: usize, passes: usize, copies: usize) {
+        let i = match self.stages.iter().position(|s| s.name == name) {
+            Some(i) => i,
+            None => {
+                self.stages.push(StageCounts { name: name.to_string(), ..Default::default() });
+                self.stages.len() - 1
+            }
+        };
+        let row = &mut self.stages[i];
+        row.dispatches += dispatches;
+        row.passes += passes;
+        row.copies += copies;
+    }
+
+    /// The counts of stage `name`, if it recorded anything.
+    pub fn stage(&self, name: &str) -> Option<&StageCounts> {
+        self.stages.iter().find(|s| s.name == name && (s.dispatches, s.passes, s.copies) != (0, 0, 0))
+    }
+
+    /// The whole submission: every stage and the copies outside them, named `step`.
+    pub fn total(&self) -> StageCounts {
+        let mut t = StageCounts { name: "step".into(), copies: self.other_copies, ..Default::default() };
+        for s in &self.stages {
+            t.dispatches += s.dispatches;
+            t.passes += s.passes;
+            t.copies += s.copies;
+        }
+        t
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct Stage {
     pub name: String,
@@ -204,9 +264,36 @@ impl Plan {
         self.dispatches.len()
     }
 
+    /// What one [`Plan::encode`] records, counted as [`Plan::encode_counted`] does.
+    pub fn stats(&self) -> PlanStats {
+        let mut stats = PlanStats::default();
+        self.count(0..self.stages.len(), &mut stats);
+        stats
+    }
+
     /// Record stages `range` (all: `0..n`) into `enc`, one compute pass per stage.
     pub fn encode_stages(&self, enc: &mut wgpu::CommandEncoder, range: std::ops::Range<usize>) {
-        for si in range.clone() {
+        self.record(enc, range, None);
+    }
+
+    /// [`Plan::encode`], adding what it records to `stats`.
+    pub fn encode_counted(&self, enc: &mut wgpu::CommandEncoder, stats: &mut PlanStats) {
+        self.record(enc, 0..self.stages.len(), Some(stats));
+    }
+
+    /// What [`Plan::record`] records for `range`, from the same stage spans, without an encoder.
+    fn count(&self, range: std::ops::Range<usize>, stats: &mut PlanStats) {
+        for stage in range.filter_map(|si| self.stages.get(si)) {
+            stats.add(&stage.name, self.dispatches[stage.start..stage.end].len(), 1, 0);
+        }
+        if self.timestamps.is_some() {
+            stats.other_copies += 1;
+        }
+    }
+
+    /// Record stages `range` into `enc`; `stats`: count each pass, dispatch and copy as it is recorded.
+    fn record(&self, enc: &mut wgpu::CommandEncoder, range: std::ops::Range<usize>, mut stats: Option<&mut PlanStats>) {
+        for si in range {
             let Some(stage) = self.stages.get(si) else { break };
             let timestamp_writes = self.timestamps.as_ref().map(|t| wgpu::ComputePassTimestampWrites {
                 query_set: &t.query_set,
@@ -214,16 +301,24 @@ impl Plan {
                 end_of_pass_write_index: Some(si as u32 * 2 + 1),
             });
             let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(&stage.name), timestamp_writes });
+            let mut dispatches = 0;
             for d in &self.dispatches[stage.start..stage.end] {
                 pass.set_pipeline(&d.pipeline);
                 pass.set_bind_group(0, &d.bind_group, &[]);
                 pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
+                dispatches += 1;
+            }
+            if let Some(stats) = stats.as_deref_mut() {
+                stats.add(&stage.name, dispatches, 1, 0);
             }
         }
         if let Some(t) = &self.timestamps {
             // Resolve the whole set (offsets must be 256-aligned); stages not run read 0.
             enc.resolve_query_set(&t.query_set, 0..t.count, &t.resolve, 0);
             enc.copy_buffer_to_buffer(&t.resolve, 0, &t.readback, 0, Some(t.count as u64 * 8));
+            if let Some(stats) = stats {
+                stats.other_copies += 1;
+            }
         }
     }
 

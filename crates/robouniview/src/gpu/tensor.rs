@@ -156,11 +156,15 @@ impl Readback {
         self.copy_from_at(enc, src, offset, 0, size);
     }
 
-    /// Copy `size` bytes of `src` from `offset` to byte `at` of the readback (clipped to it).
-    pub fn copy_from_at(&self, enc: &mut wgpu::CommandEncoder, src: &wgpu::Buffer, offset: u64, at: u64, size: u64) {
+    /// Copy `size` bytes of `src` from `offset` to byte `at` of the readback (clipped to it);
+    /// returns the number of copies recorded (0 when nothing is left to copy).
+    pub fn copy_from_at(&self, enc: &mut wgpu::CommandEncoder, src: &wgpu::Buffer, offset: u64, at: u64, size: u64) -> usize {
         let size = size.min(self.size.saturating_sub(at));
         if size > 0 {
             enc.copy_buffer_to_buffer(src, offset, &self.buffer, at, Some(size));
+            1
+        } else {
+            0
         }
     }
 

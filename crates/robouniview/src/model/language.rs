@@ -11,7 +11,7 @@ use super::loader::{Gpu, HasWeights, Kind, Loader, Scope};
 use super::policy_head::{self, PolicyHead, ARM_DIMS};
 use super::probe::Probe;
 use crate::error::{Error, Result};
-use crate::gpu::{GpuContext, GpuTensor, Plan, PlanBuilder, Readback};
+use crate::gpu::{GpuContext, GpuTensor, Plan, PlanBuilder, PlanStats, Readback};
 use crate::ops::{self, WeightStorage};
 use crate::weights::WeightSource;
 
@@ -272,12 +272,15 @@ impl PolicyCore {
 
     /// After the vision half's plan ran for batch slot `slot`: its media and the guard's flags
     /// into the slot (the plan's buffers are reused by the next robot's run).
-    pub(crate) fn save_media_slot(&self, enc: &mut wgpu::CommandEncoder, slot: usize, media: &GpuTensor) {
+    /// Returns the number of copies recorded.
+    pub(crate) fn save_media_slot(&self, enc: &mut wgpu::CommandEncoder, slot: usize, media: &GpuTensor) -> usize {
         if let Some(b) = &self.batch {
             let bytes = media.buffer.size().min((media.numel() * 4) as u64);
             enc.copy_buffer_to_buffer(&media.buffer, 0, &b.media.buffer, slot as u64 * bytes, Some(bytes));
             enc.copy_buffer_to_buffer(&self.flags.buffer, 0, &b.flags.buffer, slot as u64 * 4, Some(4));
+            return 2;
         }
+        0
     }
 
     /// Robot slots (chosen at load).
@@ -318,14 +321,17 @@ impl PolicyCore {
         Ok(())
     }
 
-    /// Copy the active robot's history (if any) out of the head's buffers into its parking.
-    fn park_active(&mut self, enc: &mut wgpu::CommandEncoder) {
-        let Some(active) = self.active.take() else { return };
+    /// Copy the active robot's history (if any) out of the head's buffers into its parking;
+    /// returns the number of copies recorded.
+    fn park_active(&mut self, enc: &mut wgpu::CommandEncoder) -> usize {
+        let Some(active) = self.active.take() else { return 0 };
         let parked = &mut self.robots[active];
         parked.steps = self.steps;
         if let (true, Some(buf)) = (self.steps > 0, parked.history.get(parked.parked)) {
             self.head.save_history(enc, self.current, buf);
+            return 1;
         }
+        0
     }
 
     /// Clear `robot`'s history (its next step starts a subtask).
@@ -399,12 +405,14 @@ impl PolicyCore {
         enc.clear_buffer(&self.flags.buffer, 0, None);
     }
 
-    pub(crate) fn encode(&mut self, enc: &mut wgpu::CommandEncoder, plans: (usize, usize)) {
+    /// Record the step's decoder and head plans and the readback of the action and the flags;
+    /// what is recorded is added to `stats`.
+    pub(crate) fn encode(&mut self, enc: &mut wgpu::CommandEncoder, plans: (usize, usize), stats: &mut PlanStats) {
         self.last = plans;
-        self.decoder_plans[plans.0].encode(enc);
-        self.head_plans[plans.1].encode(enc);
-        self.readback.copy_from_at(enc, &self.head.output().buffer, 0, 0, 32);
-        self.readback.copy_from_at(enc, &self.flags.buffer, 0, 32, 4);
+        self.decoder_plans[plans.0].encode_counted(enc, stats);
+        self.head_plans[plans.1].encode_counted(enc, stats);
+        stats.other_copies += self.readback.copy_from_at(enc, &self.head.output().buffer, 0, 0, 32);
+        stats.other_copies += self.readback.copy_from_at(enc, &self.flags.buffer, 0, 32, 4);
     }
 
     /// Read the action and the guard's flags back. Only a step whose internals and action are
@@ -427,12 +435,13 @@ impl PolicyCore {
     /// rows and its LSTM head with its own history, submits `enc` once and reads every robot's
     /// action and guard flags back at once. One result per robot: a robot whose flags are set
     /// gets its error and keeps its history, the others advance. An `Err` (a bug, a lost device)
-    /// concerns the whole batch.
+    /// concerns the whole batch. What is recorded into `enc` is added to `stats`.
     pub(crate) fn step_batch(
         &mut self,
         ctx: &GpuContext,
         mut enc: wgpu::CommandEncoder,
         entries: &[(usize, &[u32])],
+        stats: &mut PlanStats,
     ) -> Result<Vec<Result<HeadOutput>>> {
         let no_batch = || Error::shape("policy", "a batch on a policy loaded for batches of 1".to_string());
         let size = self.batch.as_ref().ok_or_else(no_batch)?.size;
@@ -451,12 +460,12 @@ impl PolicyCore {
             batch.decoder_plans.insert((n, t), plan.finish()?);
         }
         // Nothing fails from here to the submission: every history goes to its parking.
-        self.park_active(&mut enc);
+        stats.other_copies += self.park_active(&mut enc);
         self.steps = 0;
         self.current = 0;
         let batch = self.batch.as_mut().ok_or_else(no_batch)?;
         let Some(plan) = batch.decoder_plans.get(&(n, t)) else { return Err(no_batch()) };
-        plan.encode(&mut enc);
+        plan.encode_counted(&mut enc, stats);
         let row_bytes = (self.head.feature().numel() * 4) as u64;
         let hidden = self.decoder.hidden();
         let window = self.head.window();
@@ -465,24 +474,28 @@ impl PolicyCore {
             enc.copy_buffer_to_buffer(&batch.flags.buffer, slot as u64 * 4, &self.flags.buffer, 0, Some(4));
             if r.steps > 0 {
                 self.head.restore_history(&mut enc, &r.history[r.parked]);
+                stats.other_copies += 1;
             }
+            // The arm state and the gripper embedding row (a batch's head has both slot buffers).
             self.head.load_state_slot(&mut enc, slot);
             let rows = ids.len() as u64;
             enc.copy_buffer_to_buffer(&hidden.buffer, (slot * t) as u64 * row_bytes, &batch.rows.buffer, 0, Some(rows * row_bytes));
-            batch.feature_plans[ids.len() - 1].encode(&mut enc);
+            stats.other_copies += 4;
+            batch.feature_plans[ids.len() - 1].encode_counted(&mut enc, stats);
             // From buffer 0, where the history was restored: appended in place before the
             // window (the new entry lies past the parked length, so parking it back leaves a
             // failed step's history as it was), shifted into buffer 1 once it is full.
             let full = r.steps >= window;
-            self.head_plans[if full { window } else { r.steps }].encode(&mut enc);
+            self.head_plans[if full { window } else { r.steps }].encode_counted(&mut enc, stats);
             if full {
                 self.head.save_history(&mut enc, 1, &r.history[1 - r.parked]);
             } else {
                 self.head.save_history(&mut enc, 0, &r.history[r.parked]);
             }
+            stats.other_copies += 1;
             let at = (slot * 36) as u64;
-            batch.readback.copy_from_at(&mut enc, &self.head.output().buffer, 0, at, 32);
-            batch.readback.copy_from_at(&mut enc, &self.flags.buffer, 0, at + 32, 4);
+            stats.other_copies += batch.readback.copy_from_at(&mut enc, &self.head.output().buffer, 0, at, 32);
+            stats.other_copies += batch.readback.copy_from_at(&mut enc, &self.flags.buffer, 0, at + 32, 4);
         }
         ctx.queue.submit([enc.finish()]);
         batch.readback.read_into(ctx, &mut batch.out[..n * 9])?;
@@ -506,7 +519,7 @@ impl PolicyCore {
         let plans = self.prepare(ctx, ids, robot_obs)?;
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         self.clear_flags(&mut enc);
-        self.encode(&mut enc, plans);
+        self.encode(&mut enc, plans, &mut PlanStats::default());
         ctx.queue.submit([enc.finish()]);
         self.finish(ctx)
     }

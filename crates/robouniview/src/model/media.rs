@@ -141,23 +141,28 @@ impl MediaEncoder {
         self.write_cameras(ctx, Some(slot), cams)
     }
 
-    /// Copy slot `slot`'s images into its place among the ViT's inputs (images 2*slot, 2*slot+1).
-    pub(crate) fn load_slot_images(&self, enc: &mut wgpu::CommandEncoder, slot: usize) {
-        let (Some([src, ..]), dst) = (self.slots.get(slot), self.vit.images()) else { return };
+    /// Copy slot `slot`'s images into its place among the ViT's inputs (images 2*slot, 2*slot+1);
+    /// returns the number of copies recorded.
+    pub(crate) fn load_slot_images(&self, enc: &mut wgpu::CommandEncoder, slot: usize) -> usize {
+        let (Some([src, ..]), dst) = (self.slots.get(slot), self.vit.images()) else { return 0 };
         let bytes = src.buffer.size();
         let at = slot as u64 * bytes;
         if at + bytes <= dst.buffer.size() {
             enc.copy_buffer_to_buffer(&src.buffer, 0, &dst.buffer, at, Some(bytes));
+            return 1;
         }
+        0
     }
 
-    /// Copy slot `slot`'s reference points and valid weights into the UVFormer's inputs.
-    pub(crate) fn load_slot_cameras(&self, enc: &mut wgpu::CommandEncoder, slot: usize) {
-        let Some([_, points, weights]) = self.slots.get(slot) else { return };
+    /// Copy slot `slot`'s reference points and valid weights into the UVFormer's inputs;
+    /// returns the number of copies recorded.
+    pub(crate) fn load_slot_cameras(&self, enc: &mut wgpu::CommandEncoder, slot: usize) -> usize {
+        let Some([_, points, weights]) = self.slots.get(slot) else { return 0 };
         let [rp, vw] = self.uvformer.reference_buffers();
         for (src, dst) in [(points, rp), (weights, vw)] {
             enc.copy_buffer_to_buffer(&src.buffer, 0, &dst.buffer, 0, Some(dst.buffer.size().min(src.buffer.size())));
         }
+        2
     }
 
     /// The ViT over the cameras of `robots` robots (2 images each) in one pass.
