@@ -173,7 +173,8 @@ def stage_values(side, report):
     if report.get("matmul") is not None and not report.get("stages", {}).get("matmul"):
         vals = {"matmul": report["matmul"]["median_ms"]}  # bench_torch.py
     else:
-        vals = {k: v["median_ms"] for k, v in report["stages"].items()}
+        # Stages with counts only (an adapter without timestamps) have no time to compare.
+        vals = {k: v["median_ms"] for k, v in report["stages"].items() if "median_ms" in v}
     return vals, report.get("gflops")
 
 

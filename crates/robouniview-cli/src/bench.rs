@@ -7,7 +7,7 @@ use std::time::Instant;
 use crate::synthetic::{synthetic_image, SyntheticStep, TINY_TOKENIZER};
 use robouniview::camera::Camera;
 use robouniview::error::{Error, Result};
-use robouniview::gpu::{GpuContext, PlanBuilder};
+use robouniview::gpu::{GpuContext, PlanBuilder, PlanStats, StageCounts};
 use robouniview::model::config::ModelConfig;
 use robouniview::model::media::MediaEncoder;
 use robouniview::model::probe::Stepwise;
@@ -50,6 +50,11 @@ pub struct BenchReport {
     pub gpu_bytes: u64,
     /// What the load of a weight file noticed (unused tensors, tokenizer settings switched off).
     pub warnings: Vec<String>,
+    /// Dispatches, compute passes and buffer copies per GPU stage, as the benchmarked plans
+    /// record them; `counts_total`: the whole step's submission (only where one step is one
+    /// submission, `bench` of the whole policy).
+    pub counts: PlanStats,
+    pub counts_total: bool,
 }
 
 /// Median and 90th percentile (nearest rank).
@@ -94,6 +99,8 @@ fn report_base(ctx: &GpuContext, model: &str) -> BenchReport {
         weight_storage: WeightStorage::F32,
         gpu_bytes: ctx.bytes_allocated(),
         warnings: Vec::new(),
+        counts: PlanStats::default(),
+        counts_total: false,
     }
 }
 
@@ -142,6 +149,7 @@ pub fn bench_matmul(
     }
     let (median, p90) = percentiles(&times);
     let mut r = report_base(ctx, "matmul");
+    r.counts = plan.stats();
     r.weight_storage = storage;
     r.steps = times.len();
     let shape = format!("{m}x{k}x{n}");
@@ -239,6 +247,11 @@ pub fn bench_model(
     let mut report = report_base(ctx, &name);
     report.weight_storage = storage;
     report.load_ms = t_load.elapsed().as_secs_f64() * 1e3;
+    // Each stage asked for runs as a submission of its own here (profile mode: single kernels).
+    if !profile {
+        report.counts = plan.stats();
+        report.counts.stages.retain(|c| stages.contains(&c.name));
+    }
     if let ModelChoice::File(_) = model {
         // Unused against everything the file describes, not only the stages benchmarked.
         let specs = match (cfg.full(), cfg.media()) {
@@ -343,6 +356,19 @@ pub fn bench_model(
 }
 
 impl BenchReport {
+    /// The counts of GPU stage `name`; `step`: the whole submission, where one step is one.
+    fn counts_of(&self, name: &str) -> Option<StageCounts> {
+        match name {
+            "step" if self.counts_total => Some(self.counts.total()),
+            _ => self.counts.stage(name).cloned(),
+        }
+    }
+
+    /// Counted stages without a timing row.
+    fn untimed_counts(&self) -> impl Iterator<Item = &StageCounts> {
+        self.counts.stages.iter().filter(|c| c.passes > 0 && !self.stages.iter().any(|t| t.name == c.name))
+    }
+
     pub fn to_json(&self) -> String {
         let mut stages = serde_json::Map::new();
         for s in &self.stages {
@@ -350,7 +376,16 @@ impl BenchReport {
             if let Some(g) = s.gpu_median_ms {
                 o["gpu_median_ms"] = serde_json::json!(g);
             }
+            if let Some(c) = self.counts_of(&s.name) {
+                o["dispatches"] = serde_json::json!(c.dispatches);
+                o["passes"] = serde_json::json!(c.passes);
+                o["copies"] = serde_json::json!(c.copies);
+            }
             stages.insert(s.name.clone(), o);
+        }
+        // Stages counted but not timed (an adapter without timestamps): their counts alone.
+        for c in self.untimed_counts() {
+            stages.insert(c.name.clone(), serde_json::json!({"dispatches": c.dispatches, "passes": c.passes, "copies": c.copies}));
         }
         let mut j = serde_json::json!({
             "adapter": self.adapter,
@@ -406,10 +441,23 @@ impl BenchReport {
                 self.peak_rss_bytes as f64 / self.weight_bytes.max(1) as f64
             ));
         }
-        s.push_str(&format!("{} timed steps\n{:<12} {:>12} {:>12} {:>14}\n", self.steps, "stage", "median ms", "p90 ms", "gpu median ms"));
+        s.push_str(&format!(
+            "{} timed steps\n{:<12} {:>12} {:>12} {:>14} {:>11}\n",
+            self.steps, "stage", "median ms", "p90 ms", "gpu median ms", "dispatches"
+        ));
         for t in &self.stages {
             let g = t.gpu_median_ms.map(|g| format!("{g:.3}")).unwrap_or_else(|| "-".into());
-            s.push_str(&format!("{:<12} {:>12.3} {:>12.3} {:>14}\n", t.name, t.median_ms, t.p90_ms, g));
+            let d = self.counts_of(&t.name).map(|c| c.dispatches.to_string()).unwrap_or_else(|| "-".into());
+            s.push_str(&format!("{:<12} {:>12.3} {:>12.3} {:>14} {:>11}\n", t.name, t.median_ms, t.p90_ms, g, d));
+        }
+        for c in self.untimed_counts() {
+            s.push_str(&format!("{:<12} {:>12} {:>12} {:>14} {:>11}\n", c.name, "-", "-", "-", c.dispatches));
+        }
+        if let Some(c) = self.counts_of("step") {
+            s.push_str(&format!(
+                "one step submits {} dispatches in {} compute passes, {} buffer copies\n",
+                c.dispatches, c.passes, c.copies
+            ));
         }
         if let Some((shape, ms, gf)) = &self.matmul {
             s.push_str(&format!("matmul {shape}: {ms:.3} ms, {gf:.2} GFLOP/s\n"));
@@ -498,5 +546,7 @@ pub fn bench_policy(
     report.weight_bytes = robouniview::model::tensor_specs(policy.config())?.iter().map(|s| s.numel() as u64 * 4).sum();
     report.peak_rss_bytes = crate::soak::peak_rss_bytes().unwrap_or(0);
     report.gpu_bytes = policy.gpu().bytes_allocated();
+    report.counts = policy.step_stats();
+    report.counts_total = true;
     Ok(report)
 }

@@ -7,6 +7,7 @@ use std::time::Instant;
 use crate::bench::{percentiles, ModelChoice};
 use crate::synthetic::{SyntheticStep, TINY_TOKENIZER};
 use robouniview::error::{Error, Result};
+use robouniview::gpu::PlanStats;
 use robouniview::model::config::ModelConfig;
 use robouniview::model::WeightStorage;
 use robouniview::policy::{Policy, PolicyOptions};
@@ -20,6 +21,9 @@ pub struct BatchTiming {
     /// Per robot: its batch's wall-clock time.
     pub latency_median_ms: f64,
     pub latency_p90_ms: f64,
+    /// What the batch's one submission recorded (its last round): dispatches, compute passes
+    /// and buffer copies per stage name, every robot's per-robot stages summed.
+    pub counts: PlanStats,
 }
 
 #[derive(Debug, Clone)]
@@ -92,6 +96,7 @@ pub fn bench_batches(
             steps_per_s: (b * walls.len()) as f64 / (timed / 1e3),
             latency_median_ms: median,
             latency_p90_ms: p90,
+            counts: policy.step_stats(),
         });
     }
     Ok(BatchReport { adapter: policy.adapter_info(), model: name, load_ms: policy.load_ms(), rounds: rounds.max(1), rows })
@@ -100,12 +105,27 @@ pub fn bench_batches(
 impl BatchReport {
     pub fn to_text(&self) -> String {
         let mut s = format!(
-            "adapter: {}\nmodel: {}, loaded in {:.0} ms\n{} timed batches per size; each batch one submission (ViT over all robots' images, the rest of the vision half per robot, decoder over all robots' rows, heads per robot)\n{:>6} {:>12} {:>18} {:>15}\n",
-            self.adapter, self.model, self.load_ms, self.rounds, "batch", "steps/s", "robot median ms", "robot p90 ms"
+            "adapter: {}\nmodel: {}, loaded in {:.0} ms\n{} timed batches per size; each batch one submission (ViT over all robots' images, the rest of the vision half per robot, decoder over all robots' rows, heads per robot)\n{:>6} {:>12} {:>18} {:>15} {:>11} {:>7} {:>7}\n",
+            self.adapter,
+            self.model,
+            self.load_ms,
+            self.rounds,
+            "batch",
+            "steps/s",
+            "robot median ms",
+            "robot p90 ms",
+            "dispatches",
+            "passes",
+            "copies"
         );
         for r in &self.rows {
-            s.push_str(&format!("{:>6} {:>12.2} {:>18.2} {:>15.2}\n", r.batch, r.steps_per_s, r.latency_median_ms, r.latency_p90_ms));
+            let c = r.counts.total();
+            s.push_str(&format!(
+                "{:>6} {:>12.2} {:>18.2} {:>15.2} {:>11} {:>7} {:>7}\n",
+                r.batch, r.steps_per_s, r.latency_median_ms, r.latency_p90_ms, c.dispatches, c.passes, c.copies
+            ));
         }
+        s.push_str("dispatches, passes, copies: what one batch's submission records, all its robots together\n");
         s
     }
 
@@ -114,11 +134,22 @@ impl BatchReport {
             .rows
             .iter()
             .map(|r| {
+                let total = r.counts.total();
+                let stages: serde_json::Map<_, _> = r
+                    .counts
+                    .stages
+                    .iter()
+                    .map(|c| (c.name.clone(), serde_json::json!({"dispatches": c.dispatches, "passes": c.passes, "copies": c.copies})))
+                    .collect();
                 serde_json::json!({
                     "batch": r.batch,
                     "steps_per_s": r.steps_per_s,
                     "robot_latency_median_ms": r.latency_median_ms,
                     "robot_latency_p90_ms": r.latency_p90_ms,
+                    "dispatches": total.dispatches,
+                    "passes": total.passes,
+                    "copies": total.copies,
+                    "stages": stages,
                 })
             })
             .collect();

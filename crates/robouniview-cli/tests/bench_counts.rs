@@ -1,0 +1,72 @@
+//! `bench --json` reports what each step's submission records: compute dispatches, compute
+//! passes and buffer copies per stage and in all (`stages.step`), counted from the recorded
+//! plans. Checked against counts derived from the tiny model's configuration, and between the
+//! batch sizes of `bench --batch`.
+mod common;
+
+use std::process::{Command, Stdio};
+
+use common::repo_path;
+use robouniview::model::config::ModelConfig;
+use serde_json::Value;
+
+const BIN: &str = env!("CARGO_BIN_EXE_robouniview");
+
+/// The GPU stages of a whole policy step, in order.
+const GPU_STAGES: [&str; 6] = ["vit", "uvformer", "gripper", "decoder", "head", "lstm"];
+
+fn bench_json(args: &[&str]) -> Value {
+    let o = Command::new(BIN).args(args).current_dir(repo_path("")).stderr(Stdio::piped()).output().unwrap();
+    assert!(o.status.success(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_slice(&o.stdout).unwrap_or_else(|e| panic!("{args:?}: {e}: {}", String::from_utf8_lossy(&o.stdout)))
+}
+
+fn count(v: &Value, stage: &str, field: &str) -> u64 {
+    v[stage][field].as_u64().unwrap_or_else(|| panic!("no `{field}` count for stage `{stage}` in {v}"))
+}
+
+#[test]
+fn a_step_reports_the_dispatches_its_plans_record() {
+    // The gpu tier runs every ViT matmul of the tiny model as one dispatch (34 rows: one tile;
+    // the 32-row patch embedding: one row-vector block).
+    let j = bench_json(&["bench", "--model", "tiny", "--steps", "1", "--warmup", "0", "--json", "--kernels", "gpu"]);
+    let stages = &j["stages"];
+    // docs/model.md §2: per block ln_1, qkv, attention, out_proj, ln_2, c_fc, c_proj; before the
+    // blocks patchify, conv1, class token + positions, ln_pre.
+    let layers = ModelConfig::tiny().vision.layers as u64;
+    assert_eq!(count(stages, "vit", "dispatches"), 4 + 7 * layers, "{stages}");
+    let (mut dispatches, mut passes, mut copies) = (0, 0, 0);
+    for s in GPU_STAGES {
+        assert!(count(stages, s, "dispatches") > 0, "{s}: {stages}");
+        assert_eq!(count(stages, s, "passes"), 1, "one compute pass per stage: {s}: {stages}");
+        dispatches += count(stages, s, "dispatches");
+        passes += count(stages, s, "passes");
+        copies += count(stages, s, "copies");
+    }
+    assert_eq!(count(stages, "step", "dispatches"), dispatches, "{stages}");
+    assert_eq!(count(stages, "step", "passes"), passes, "{stages}");
+    // At least the action and the guard's flags are read back.
+    assert!(count(stages, "step", "copies") >= copies + 2, "{stages}");
+    // Host stages record nothing on the GPU and carry no counts.
+    assert!(stages["preprocess"].get("dispatches").is_none(), "{stages}");
+}
+
+#[test]
+fn a_batch_reports_its_submission_and_shares_the_vit() {
+    let j = bench_json(&["bench", "--model", "tiny", "--batch", "1,2", "--steps", "1", "--warmup", "0", "--json"]);
+    let rows = j["batches"].as_array().unwrap_or_else(|| panic!("no batches in {j}"));
+    assert_eq!(rows.len(), 2, "{j}");
+    for r in rows {
+        let sum: u64 = GPU_STAGES.iter().map(|s| count(&r["stages"], s, "dispatches")).sum();
+        assert_eq!(r["dispatches"].as_u64(), Some(sum), "{r}");
+        assert!(r["passes"].as_u64().is_some() && r["copies"].as_u64().is_some(), "{r}");
+    }
+    let (one, two) = (&rows[0]["stages"], &rows[1]["stages"]);
+    // The ViT runs once over every robot's images; the UVFormer and the LSTM once per robot.
+    assert_eq!(count(two, "vit", "dispatches"), count(one, "vit", "dispatches"), "{j}");
+    assert_eq!(count(two, "vit", "passes"), 1, "{j}");
+    for s in ["uvformer", "lstm"] {
+        assert_eq!(count(two, s, "dispatches"), 2 * count(one, s, "dispatches"), "{s}: {j}");
+        assert_eq!(count(two, s, "passes"), 2, "{s}: {j}");
+    }
+}
