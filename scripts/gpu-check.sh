@@ -9,16 +9,17 @@
 #
 # Needs `gpu-bundle/` from `scripts/make-gpu-bundle.sh` (the stripped binary, the Vulkan loader
 # packages, Python wheels) beside the repository's files; docs/gpu.md explains the parts.
-# Environment: TIERS (kernel tiers to force, default "auto gpu cpu"; `auto` lets the runtime
-# choose), BUDGET_S (default 460), PYTHON (default python3), STEPS (bench steps, default 20),
-# MODEL (paper or tiny; tiny is a dry run of the script itself on any machine).
+# Environment: TIERS (kernel tiers to force, default "auto gpu gpu-coop"; `auto` lets the runtime
+# choose; add `cpu` to time the CPU-adapter kernels on the GPU too), BUDGET_S (default 460),
+# PYTHON (default python3), STEPS (bench steps, default 20), MODEL (paper or tiny; tiny is a
+# dry run of the script itself on any machine).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-gpu-check-out}
 mkdir -p "$out"
 bundle=gpu-bundle
 bin=$bundle/robouniview
-TIERS=${TIERS:-"auto gpu cpu"}
+TIERS=${TIERS:-"auto gpu gpu-coop"}
 BUDGET_S=${BUDGET_S:-460}
 PYTHON=${PYTHON:-python3}
 STEPS=${STEPS:-20}
