@@ -14,7 +14,7 @@ mod common;
 
 use common::*;
 use robouniview::gpu::{AdapterKind, GpuContext, KernelTier, PlanBuilder};
-use robouniview::ops::layernorm::LayerNormW;
+use robouniview::ops::layernorm::{layernorm_with, LayerNormVariant, LayerNormW};
 use robouniview::ops::{self, matmul::matmul_with, matmul::MatView, Activation, AttentionShape, Linear, MatmulVariant, WeightStorage};
 
 const TOL: f64 = 1e-5;
@@ -477,24 +477,45 @@ fn matmul_strided_views_wide() {
 fn layernorm_matches_reference() {
     let ctx = context();
     let mut rng = Rng::new(3);
-    for &(rows, dim, with_bias) in &[(1, 1, true), (7, 33, false), (65, 64, true), (130, 1024, true), (3, 2048, false)] {
-        let x: Vec<f32> = rng.vec(rows * dim, 2.0).iter().map(|v| v + 0.7).collect();
-        let g = rng.vec(dim, 1.0);
-        let b = rng.vec(dim, 1.0);
-        let xt = ctx.upload("x", &[rows, dim], &x).unwrap();
-        let yt = ctx.tensor("y", &[rows, dim]).unwrap();
-        let ln = LayerNormW {
-            gamma: ctx.upload("g", &[dim], &g).unwrap(),
-            beta: if with_bias { Some(ctx.upload("b", &[dim], &b).unwrap()) } else { None },
-            eps: 1e-5,
-        };
-        let mut plan = PlanBuilder::new(&ctx);
-        ops::layernorm(&mut plan, xt.mat(), rows, &ln, yt.mat()).unwrap();
-        plan.finish().unwrap().run(&ctx).unwrap();
-        let got = ctx.read(&yt).unwrap();
-        let want = layernorm_ref(&x, dim, &g, with_bias.then_some(&b[..]), 1e-5);
-        let (rel, _) = rel_err(&got, &want);
-        assert!(rel <= TOL, "layernorm {rows}x{dim} bias {with_bias}: rel {rel:e}");
+    // Both kernels; the CPU one takes vec4-aligned layouts (dim 33 and the odd offsets run the
+    // generic one through its fallback). Rows sit at `offset + r * ld` in x and y.
+    let shapes = [
+        (1, 1, true, 0, 0),
+        (7, 33, false, 0, 0),
+        (65, 64, true, 0, 0),
+        (130, 1024, true, 0, 0),
+        (3, 2048, false, 0, 0),
+        (9, 12, true, 8, 20),
+        (70, 1028, false, 4, 1036),
+        (5, 64, true, 3, 67),
+    ];
+    for variant in [LayerNormVariant::Generic, LayerNormVariant::Cpu] {
+        for &(rows, dim, with_bias, offset, ld) in &shapes {
+            let ld = if ld == 0 { dim } else { ld };
+            let x: Vec<f32> = rng.vec(rows * dim, 2.0).iter().map(|v| v + 0.7).collect();
+            let g = rng.vec(dim, 1.0);
+            let b = rng.vec(dim, 1.0);
+            let mut xs = vec![0f32; offset + rows * ld];
+            for r in 0..rows {
+                xs[offset + r * ld..offset + r * ld + dim].copy_from_slice(&x[r * dim..(r + 1) * dim]);
+            }
+            let xt = ctx.upload("x", &[xs.len()], &xs).unwrap();
+            let yt = ctx.tensor("y", &[xs.len()]).unwrap();
+            let ln = LayerNormW {
+                gamma: ctx.upload("g", &[dim], &g).unwrap(),
+                beta: if with_bias { Some(ctx.upload("b", &[dim], &b).unwrap()) } else { None },
+                eps: 1e-5,
+            };
+            let view = |t| MatView { t, offset, ld };
+            let mut plan = PlanBuilder::new(&ctx);
+            layernorm_with(&mut plan, variant, view(&xt), rows, &ln, view(&yt)).unwrap();
+            plan.finish().unwrap().run(&ctx).unwrap();
+            let ys = ctx.read(&yt).unwrap();
+            let got: Vec<f32> = (0..rows).flat_map(|r| ys[offset + r * ld..offset + r * ld + dim].to_vec()).collect();
+            let want = layernorm_ref(&x, dim, &g, with_bias.then_some(&b[..]), 1e-5);
+            let (rel, _) = rel_err(&got, &want);
+            assert!(rel <= TOL, "layernorm {variant:?} {rows}x{dim} offset {offset} ld {ld} bias {with_bias}: rel {rel:e}");
+        }
     }
 }
 

@@ -4,7 +4,26 @@ use super::matmul::MatView;
 use super::params::LayerNormParams;
 use super::{groups_for, u32_of};
 use crate::error::{Error, Result};
-use crate::gpu::{kernels, GpuTensor, PlanBuilder};
+use crate::gpu::{groups_1d, kernels, AdapterKind, GpuContext, GpuTensor, PlanBuilder};
+
+/// Which LayerNorm kernel: chosen by adapter kind unless forced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LayerNormVariant {
+    /// One row per invocation (`layernorm.wgsl`): any layout.
+    Generic,
+    /// One row per 8-lane workgroup, vec4 loads, subgroup sums (`layernorm_cpu.wgsl`), for CPU
+    /// adapters. Needs subgroups of at least 8 and a vec4-aligned layout; otherwise `Generic`.
+    Cpu,
+}
+
+impl LayerNormVariant {
+    pub fn for_kind(kind: AdapterKind) -> Self {
+        match kind {
+            AdapterKind::Cpu => Self::Cpu,
+            AdapterKind::Gpu => Self::Generic,
+        }
+    }
+}
 
 /// A LayerNorm's parameters on the GPU.
 #[derive(Clone, Debug)]
@@ -16,6 +35,19 @@ pub struct LayerNormW {
 
 /// Record `y[0..rows] = LN(x[0..rows])`.
 pub fn layernorm(plan: &mut PlanBuilder, x: MatView, rows: usize, ln: &LayerNormW, y: MatView) -> Result<()> {
+    let variant = LayerNormVariant::for_kind(plan.ctx().kind);
+    layernorm_with(plan, variant, x, rows, ln, y)
+}
+
+/// [`layernorm`] with the kernel forced (tests and benchmarks).
+pub fn layernorm_with(
+    plan: &mut PlanBuilder,
+    variant: LayerNormVariant,
+    x: MatView,
+    rows: usize,
+    ln: &LayerNormW,
+    y: MatView,
+) -> Result<()> {
     let dim = ln.gamma.numel();
     for (what, v) in [("input", &x), ("output", &y)] {
         let need = if rows == 0 { Some(0) } else { (rows - 1).checked_mul(v.ld).and_then(|r| r.checked_add(v.offset)?.checked_add(dim)) };
@@ -36,7 +68,22 @@ pub fn layernorm(plan: &mut PlanBuilder, x: MatView, rows: usize, ln: &LayerNorm
         ldy: u("y stride", y.ld)?,
     };
     let beta = ln.beta.as_ref().map(|b| &b.buffer).unwrap_or(ctx.dummy());
+    let buffers = [&x.t.buffer, &ln.gamma.buffer, beta, &y.t.buffer];
+    if variant == LayerNormVariant::Cpu && cpu_kernel_fits(ctx, dim, &x, &y) {
+        let pipeline = ctx.kernel(&kernels::LAYERNORM_CPU, &[])?;
+        plan.dispatch(&pipeline, &params, &buffers, groups_1d(ctx, u("rows", rows)?));
+        return Ok(());
+    }
     let pipeline = ctx.kernel(&kernels::LAYERNORM, &[])?;
-    plan.dispatch(&pipeline, &params, &[&x.t.buffer, &ln.gamma.buffer, beta, &y.t.buffer], groups_for("layernorm", ctx, rows)?);
+    plan.dispatch(&pipeline, &params, &buffers, groups_for("layernorm", ctx, rows)?);
     Ok(())
+}
+
+/// Whether `layernorm_cpu.wgsl` can run: it reads rows as vec4 and sums over a workgroup of 8
+/// with subgroup operations, so dim, offsets and strides must be multiples of 4 and the
+/// adapter's subgroups at least 8 wide.
+fn cpu_kernel_fits(ctx: &GpuContext, dim: usize, x: &MatView, y: &MatView) -> bool {
+    ctx.features.contains(wgpu::Features::SUBGROUP)
+        && ctx.info.subgroup_min_size >= 8
+        && [dim, x.offset, x.ld, y.offset, y.ld].iter().all(|v| v % 4 == 0)
 }
