@@ -49,6 +49,9 @@ pub const WINDOW: Bounds<usize> = Bounds::new(1, 64);
 pub const MLP_LAYERS: Bounds<usize> = Bounds::new(0, 8);
 
 pub const ARM_DIMS: usize = 6;
+/// `arm_obs` padded to one 32-byte element: the CPU matmul kernels read x 8 floats at a time and
+/// ran `embed_arm_state` on the slow generic kernel while the buffer held 6.
+const ARM_OBS_COLS: usize = 8;
 
 /// Length of CALVIN's `robot_obs`: tcp position (3), euler angles (3), gripper width, 7 joint
 /// angles, gripper action (+1 open / -1 closed). The head reads `obs[0..6]` (arm) and `obs[14]`.
@@ -109,7 +112,7 @@ pub(crate) struct PolicyHead {
     w: Weights<Gpu>,
     /// This step's gripper embedding row (host scratch).
     grip: Vec<f32>,
-    /// Per step: [arm obs (6)] and [relu(arm) | relu(gripper embedding)].
+    /// Per step: [arm obs (6), 0, 0] and [relu(arm) | relu(gripper embedding)].
     arm_obs: GpuTensor,
     state_in: GpuTensor,
     /// pooled + state embedding: the LSTM input of this step.
@@ -147,7 +150,7 @@ impl PolicyHead {
             d,
             w,
             grip: Vec::with_capacity(d),
-            arm_obs: ctx.tensor("policy.arm_obs", &[1, ARM_DIMS])?,
+            arm_obs: ctx.tensor("policy.arm_obs", &[1, ARM_OBS_COLS])?,
             state_in: ctx.tensor("policy.state_in", &[1, 2 * d])?,
             feature: ctx.tensor("policy.feature", &[1, d])?,
             pooled: ctx.tensor("policy.pooled", &[1, d])?,
@@ -198,7 +201,7 @@ impl PolicyHead {
     /// `embed_state`'s input. Checked before anything is written.
     pub(crate) fn write_state(&mut self, ctx: &GpuContext, robot_obs: &[f32]) -> Result<()> {
         check_state(robot_obs)?;
-        ctx.write(&self.arm_obs, &robot_obs[..ARM_DIMS])?;
+        ctx.write_at(&self.arm_obs, 0, &robot_obs[..ARM_DIMS])?;
         self.gripper_embedding(robot_obs[ROBOT_OBS_LEN - 1]);
         ctx.write_at(&self.state_in, self.d, &self.grip)
     }
