@@ -87,7 +87,7 @@ fn head_output(out: &[f32]) -> Result<HeadOutput> {
 }
 
 /// A robot's LSTM state while another robot's is in the head's history buffers: its step count
-/// since its reset and, when it has stepped, a copy of its history (`[window, d]`) in
+/// since its reset and, when it has stepped, a copy of its history (`[window, 4 * lstm_hidden]`) in
 /// `history[parked]`. A policy loaded for batches has two buffers per robot: a batch writes a
 /// shifted history into the other one, so a robot whose step fails keeps the one it read.
 struct ParkedRobot {
@@ -207,8 +207,9 @@ impl PolicyCore {
         };
         let robots = (0..robots)
             .map(|r| {
-                let history =
-                    (0..parking).map(|i| ctx.tensor(&format!("policy.robot.{r}.history.{i}"), &[pc.window, d])).collect::<Result<_>>()?;
+                let history = (0..parking)
+                    .map(|i| ctx.tensor(&format!("policy.robot.{r}.history.{i}"), &head.history_shape()))
+                    .collect::<Result<_>>()?;
                 Ok(ParkedRobot { steps: 0, history, parked: 0 })
             })
             .collect::<Result<Vec<_>>>()?;

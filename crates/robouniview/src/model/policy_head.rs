@@ -119,9 +119,11 @@ pub(crate) struct PolicyHead {
     feature: GpuTensor,
     /// The max-pooled hidden state (before the state embedding).
     pooled: GpuTensor,
-    /// The features of the steps since the reset, oldest first, in one of two buffers: a step
-    /// past the window writes the shifted history into the other one, so a step that fails
-    /// (non-finite internals, a lost device) leaves the history it read untouched.
+    /// Of the steps since the reset, oldest first, the LSTM's first input product
+    /// `W_ih0 feature + b` `[window, 4h]` (all the LSTM reads of a feature, and it does not
+    /// change when the window moves: each step computes one row, not the window's), in one of
+    /// two buffers: a step past the window writes the shifted history into the other one, so a
+    /// step that fails (non-finite internals, a lost device) leaves the history it read untouched.
     history: [GpuTensor; 2],
     pre: GpuTensor,
     c: GpuTensor,
@@ -154,7 +156,7 @@ impl PolicyHead {
             state_in: ctx.tensor("policy.state_in", &[1, 2 * d])?,
             feature: ctx.tensor("policy.feature", &[1, d])?,
             pooled: ctx.tensor("policy.pooled", &[1, d])?,
-            history: [ctx.tensor("policy.history.0", &[c.window, d])?, ctx.tensor("policy.history.1", &[c.window, d])?],
+            history: [ctx.tensor("policy.history.0", &[c.window, 4 * h])?, ctx.tensor("policy.history.1", &[c.window, 4 * h])?],
             pre: ctx.tensor("policy.pre", &[c.window, 4 * h])?,
             c: ctx.tensor("policy.c", &[h])?,
             hout: [ctx.tensor("policy.h0", &[c.window, h])?, ctx.tensor("policy.h1", &[c.window, h])?],
@@ -171,17 +173,22 @@ impl PolicyHead {
         self.cfg.window
     }
 
-    /// The bytes of one history buffer (`[window, d]` f32).
-    pub(crate) fn history_bytes(&self) -> u64 {
-        (self.cfg.window * self.d * 4) as u64
+    /// The shape of one history buffer: `[window, 4 * lstm_hidden]`.
+    pub(crate) fn history_shape(&self) -> [usize; 2] {
+        [self.cfg.window, 4 * self.cfg.lstm_hidden]
     }
 
-    /// Copy history buffer `current` into `dst` (a `[window, d]` tensor): park a robot's history.
+    /// The bytes of one history buffer ([`PolicyHead::history_shape`] f32).
+    pub(crate) fn history_bytes(&self) -> u64 {
+        (self.cfg.window * 4 * self.cfg.lstm_hidden * 4) as u64
+    }
+
+    /// Copy history buffer `current` into `dst` (a [`PolicyHead::history_shape`] tensor): park a robot's history.
     pub(crate) fn save_history(&self, enc: &mut wgpu::CommandEncoder, current: usize, dst: &GpuTensor) {
         enc.copy_buffer_to_buffer(&self.history[current].buffer, 0, &dst.buffer, 0, Some(self.history_bytes()));
     }
 
-    /// Copy `src` (a `[window, d]` tensor) into history buffer 0: bring a parked history back.
+    /// Copy `src` (a [`PolicyHead::history_shape`] tensor) into history buffer 0: bring a parked history back.
     pub(crate) fn restore_history(&self, enc: &mut wgpu::CommandEncoder, src: &GpuTensor) {
         enc.copy_buffer_to_buffer(&src.buffer, 0, &self.history[0].buffer, 0, Some(self.history_bytes()));
     }
@@ -263,12 +270,13 @@ impl PolicyHead {
         ops::matmul(plan, self.state_in.mat(), 1, &self.w.state, self.feature.mat(), Activation::None, true)
     }
 
-    /// Store this step's feature as entry `n - 1` of history 0 (`shift_from` = None), or, with a
-    /// full history in buffer `shift_from`, the oldest entry dropped and this step's feature
-    /// appended into the other buffer (`n` = window); run the LSTM over entries 0..n from a zero
-    /// state, and the MLP heads. Every LSTM layer's gates and every hidden layer of the heads are
-    /// scanned for NaN and Inf (`guard`: flag bits for the LSTM and the heads, and the flags),
-    /// since the sigmoid, tanh and ReLU that follow would turn an infinity into a finite value.
+    /// Store this step's first LSTM input product (`W_ih0 feature + b`) as entry `n - 1` of
+    /// history 0 (`shift_from` = None), or, with a full history in buffer `shift_from`, the
+    /// oldest entry dropped and this step's appended into the other buffer (`n` = window); run
+    /// the LSTM over entries 0..n from a zero state, and the MLP heads. Every LSTM layer's gates
+    /// and every hidden layer of the heads are scanned for NaN and Inf (`guard`: flag bits for the
+    /// LSTM and the heads, and the flags), since the sigmoid, tanh and ReLU that follow would turn
+    /// an infinity into a finite value.
     pub(crate) fn record_step(
         &self,
         plan: &mut PlanBuilder,
@@ -277,26 +285,35 @@ impl PolicyHead {
         guard: (u32, u32, &GpuTensor),
     ) -> Result<()> {
         let c = &self.cfg;
-        let (d, h, w) = (self.d, c.lstm_hidden, c.window);
+        let (h, w) = (c.lstm_hidden, c.window);
+        let g = 4 * h;
         if n == 0 || n > w || shift_from.is_some_and(|s| n != w || s > 1) {
             return Err(Error::shape("policy_head", format!("history step n={n} shift from {shift_from:?} (window {w})")));
         }
         let (lstm_bit, heads_bit, flags) = guard;
-        let input = match shift_from {
+        let history = match shift_from {
             None => &self.history[0],
             Some(src) => {
                 let dst = &self.history[1 - src];
                 if w > 1 {
-                    ops::copy(plan, &self.history[src], d, dst, 0, (w - 1) * d)?;
+                    ops::copy(plan, &self.history[src], g, dst, 0, (w - 1) * g)?;
                 }
                 dst
             }
         };
-        ops::copy(plan, &self.feature, 0, input, (n - 1) * d, d)?;
-        let mut input = input;
+        let Some(first) = self.w.lstm.first() else {
+            return Err(Error::shape("policy_head", "an LSTM of no layers".to_string()));
+        };
+        ops::matmul(plan, self.feature.mat(), 1, &first.w_ih, MatView { t: history, offset: (n - 1) * g, ld: g }, Activation::None, false)?;
+        let mut input = history;
         for (li, layer) in self.w.lstm.iter().enumerate() {
             let hout = &self.hout[li % 2];
-            ops::matmul(plan, input.mat(), n, &layer.w_ih, self.pre.mat(), Activation::None, false)?;
+            // The recurrence adds into `pre`: layer 0 works on a copy of the history's products.
+            if li == 0 {
+                ops::copy(plan, history, 0, &self.pre, 0, n * g)?;
+            } else {
+                ops::matmul(plan, input.mat(), n, &layer.w_ih, self.pre.mat(), Activation::None, false)?;
+            }
             for t in 0..n {
                 if t > 0 {
                     let prev = MatView { t: hout, offset: (t - 1) * h, ld: h };
