@@ -5,5 +5,5 @@ mod plan;
 mod tensor;
 
 pub use context::{describe_adapter, list_adapters, make_instance, AdapterKind, BackendChoice, GpuContext, GpuOptions, KernelTier};
-pub use plan::{groups_1d, Plan, PlanBuilder, PlanStats, Stage, StageCounts};
+pub use plan::{groups_1d, Binding, Plan, PlanBuilder, PlanStats, Stage, StageCounts};
 pub use tensor::{checked_numel, f32_bytes, GpuTensor, Readback};

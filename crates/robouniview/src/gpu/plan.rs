@@ -9,9 +9,17 @@ use super::kernels::Kernel;
 use super::GpuContext;
 use crate::error::{Error, Result};
 
+/// A resource bound to a dispatch (bindings 1..): a storage buffer, or a texture (the matmul
+/// weights of [`crate::ops::WeightStorage::F32Texture`]).
+#[derive(Clone, Debug)]
+pub enum Binding {
+    Buffer(wgpu::Buffer),
+    Texture(wgpu::TextureView),
+}
+
 struct Pending {
     pipeline: wgpu::ComputePipeline,
-    buffers: Vec<wgpu::Buffer>,
+    bindings: Vec<Binding>,
     uniform_offset: u64,
     uniform_size: u64,
     groups: [u32; 3],
@@ -158,6 +166,11 @@ impl<'a> PlanBuilder<'a> {
 
     /// Add one dispatch: binding 0 is `params` (a uniform), bindings 1.. are `buffers` in order.
     pub fn dispatch<P: bytemuck::Pod>(&mut self, kernel: &Kernel, params: &P, buffers: &[&wgpu::Buffer], groups: [u32; 3]) {
+        self.dispatch_bound(kernel, params, buffers.iter().map(|b| Binding::Buffer((*b).clone())).collect(), groups);
+    }
+
+    /// [`Self::dispatch`] with any resources as bindings 1.. .
+    pub fn dispatch_bound<P: bytemuck::Pod>(&mut self, kernel: &Kernel, params: &P, bindings: Vec<Binding>, groups: [u32; 3]) {
         if self.profile {
             let name = format!("{}/{}", self.current, kernel.name);
             self.push_stage(&name);
@@ -174,7 +187,7 @@ impl<'a> PlanBuilder<'a> {
         self.uniforms.resize(offset + size, 0);
         self.pending.push(Pending {
             pipeline: pipeline.clone(),
-            buffers: buffers.iter().map(|b| (*b).clone()).collect(),
+            bindings,
             uniform_offset: offset as u64,
             uniform_size: size as u64,
             groups,
@@ -207,8 +220,12 @@ impl<'a> PlanBuilder<'a> {
                     size: wgpu::BufferSize::new(p.uniform_size),
                 }),
             }];
-            for (i, b) in p.buffers.iter().enumerate() {
-                entries.push(wgpu::BindGroupEntry { binding: i as u32 + 1, resource: b.as_entire_binding() });
+            for (i, b) in p.bindings.iter().enumerate() {
+                let resource = match b {
+                    Binding::Buffer(b) => b.as_entire_binding(),
+                    Binding::Texture(t) => wgpu::BindingResource::TextureView(t),
+                };
+                entries.push(wgpu::BindGroupEntry { binding: i as u32 + 1, resource });
             }
             let bind_group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor { label: None, layout: &layout, entries: &entries });
             dispatches.push(Dispatch { pipeline: p.pipeline, bind_group, groups: p.groups });
