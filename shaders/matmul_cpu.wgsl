@@ -49,9 +49,14 @@
 // speed of f32 rows for weights of 4 MB and more though they move half the bytes, f16 panels at
 // 1.15-1.6x on the ViT shapes and 1.9-4.5x at M = 12; f32 panels run 1.4x (256x1024x4096) to
 // 2.7x (10x2048x8192) as fast as f32 rows: the gain is the access pattern more than the halving.
+// W 3 (`matmul_cpu_texture`, WeightStorage::F32Texture): the f32 panels' bytes in a read-only
+// storage texture, rows of TEXTURE_WIDTH rgba32float texels, a lane's 8 floats two texels: a
+// texel load costs about half a vec4<u64> storage load here (sampled textures cost as much as
+// storage loads), 1.15-1.27x faster on the ViT shapes.
 #variant matmul_cpu CPL=8 W=0
 #variant matmul_cpu_panels CPL=8 W=1
 #variant matmul_cpu_f16 CPL=8 W=2
+#variant matmul_cpu_texture CPL=8 W=3
 #variant matmul_cpu_gemv CPL=16 W=0
 #variant matmul_cpu_gemv_panels CPL=16 W=1
 #variant matmul_cpu_gemv_f16 CPL=16 W=2
@@ -64,6 +69,8 @@
 @group(0) @binding(2) var<storage, read> w8: array<vec4<u32>>;   // w in 64-column panels, 8 halves per element
 #elif W == 2
 @group(0) @binding(2) var<storage, read> w8: array<vec4<u64>>;   // w in 64-column panels, 16 halves per element
+#elif W == 3
+@group(0) @binding(2) var wt: texture_storage_2d<rgba32float, read>;   // w in 64-column panels, 4 floats per texel
 #elif W == 1
 @group(0) @binding(2) var<storage, read> w8: array<vec4<u64>>;   // w in 64-column panels, 8 floats per element
 #else
@@ -138,6 +145,13 @@ fn load_w(e: u32) -> array<vec4<f32>, 2> {
 fn load_w(e: u32) -> array<vec4<f32>, 4> {
     let v = w8[e];
     return array<vec4<f32>, 4>(unpack4h(v.x), unpack4h(v.y), unpack4h(v.z), unpack4h(v.w));
+}
+#elif W == 3
+fn load_w(e: u32) -> array<vec4<f32>, 2> {
+    // Element e is texels 2e and 2e + 1, in one row (the width is even).
+    let t = 2u * e;
+    let c = vec2<i32>(i32(t % {{TEXTURE_WIDTH}}u), i32(t / {{TEXTURE_WIDTH}}u));
+    return array<vec4<f32>, 2>(textureLoad(wt, c), textureLoad(wt, c + vec2<i32>(1, 0)));
 }
 #elif CPL == 8
 fn load_w(e: u32) -> array<vec4<f32>, 2> {

@@ -50,6 +50,10 @@
 // speed of f32 rows for weights of 4 MB and more though they move half the bytes, f16 panels at
 // 1.15-1.6x on the ViT shapes and 1.9-4.5x at M = 12; f32 panels run 1.4x (256x1024x4096) to
 // 2.7x (10x2048x8192) as fast as f32 rows: the gain is the access pattern more than the halving.
+// W 3 (`matmul_cpu_texture`, WeightStorage::F32Texture): the f32 panels' bytes in a read-only
+// storage texture, rows of TEXTURE_WIDTH rgba32float texels, a lane's 8 floats two texels: a
+// texel load costs about half a vec4<u64> storage load here (sampled textures cost as much as
+// storage loads), 1.15-1.27x faster on the ViT shapes.
 // The fused activations, included by every kernel that has them (`#include
 // "common/activation.wgsl"`). The codes are ops::Activation's, substituted at build time:
 // 0 none, 1 QuickGELU x*sigmoid(1.702x), 2 exact (erf) GELU, 3 ReLU, 4 tanh, 5 sigmoid.

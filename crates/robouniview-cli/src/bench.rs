@@ -108,6 +108,7 @@ fn storage_name(s: WeightStorage) -> &'static str {
     match s {
         WeightStorage::F32 | WeightStorage::F32Panels => "f32",
         WeightStorage::F16 => "f16",
+        WeightStorage::F32Texture => "f32-texture",
     }
 }
 

@@ -55,14 +55,20 @@ impl DeviceArgs {
 struct StorageArgs {
     /// Store the matmul weights on the GPU as f16 (half the weight memory and traffic; sums
     /// stay f32). Any adapter: no shader-f16 feature needed.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "weights_texture")]
     weights_f16: bool,
+    /// Also keep the f32 matmul weights in textures, which the CPU tile kernel reads (faster on
+    /// lavapipe; twice the weight memory).
+    #[arg(long)]
+    weights_texture: bool,
 }
 
 impl StorageArgs {
     fn storage(self) -> WeightStorage {
         if self.weights_f16 {
             WeightStorage::F16
+        } else if self.weights_texture {
+            WeightStorage::F32Texture
         } else {
             WeightStorage::F32
         }

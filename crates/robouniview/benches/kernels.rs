@@ -90,7 +90,7 @@ fn main() {
             .map(|&s| {
                 let b = Some(ctx.upload("b", &[n], &fill(n, 3, 0.1)).unwrap());
                 match s {
-                    WeightStorage::F32 => Linear { w_t: ctx.upload("w", &[k, n], &w).unwrap(), bias: b, storage: s },
+                    WeightStorage::F32 => Linear { w_t: ctx.upload("w", &[k, n], &w).unwrap(), bias: b, storage: s, texture: None },
                     _ => Linear::upload(&ctx, "w", k, n, &w, b, s).unwrap(),
                 }
             })
@@ -134,6 +134,7 @@ fn main() {
                 WeightStorage::F16 => "-f16",
                 WeightStorage::F32 => "-rows",
                 WeightStorage::F32Panels => "",
+                WeightStorage::F32Texture => "-texture",
             };
             let name = format!("{variant:?}{suffix}").to_lowercase();
             println!(

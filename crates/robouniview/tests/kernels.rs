@@ -52,7 +52,7 @@ fn w16(w: &[f32]) -> Vec<f32> {
 /// The weights the reference multiplies by for a Linear in `storage`.
 fn stored(w: &[f32], storage: WeightStorage) -> Vec<f32> {
     match storage {
-        WeightStorage::F32 | WeightStorage::F32Panels => w.to_vec(),
+        WeightStorage::F32 | WeightStorage::F32Panels | WeightStorage::F32Texture => w.to_vec(),
         WeightStorage::F16 => w16(w),
     }
 }
@@ -67,7 +67,7 @@ fn storages() -> [WeightStorage; 3] {
 fn linear(ctx: &GpuContext, k: usize, n: usize, w: &[f32], bias: Option<&[f32]>, storage: WeightStorage) -> Linear {
     let b = bias.map(|b| ctx.upload("b", &[n], b).unwrap());
     if storage == WeightStorage::F32 {
-        return Linear { w_t: ctx.upload("w", &[k, n], w).unwrap(), bias: b, storage };
+        return Linear { w_t: ctx.upload("w", &[k, n], w).unwrap(), bias: b, storage, texture: None };
     }
     let lin = Linear::upload(ctx, "w", k, n, w, b, storage).unwrap();
     assert_eq!(lin.storage, storage);
@@ -152,6 +152,14 @@ fn matmul_cpu_family_matches_reference() {
 #[test]
 fn matmul_cpu_tiles_match_reference() {
     matmul_family(MatmulVariant::CpuTiles);
+}
+
+/// f32 weights in a texture: the tile kernel reads the texture (`matmul_cpu_texture`), the
+/// row-vector kernel of the CPU family the panel buffer beside it.
+#[test]
+fn matmul_cpu_texture_weights_match_reference() {
+    matmul_family_in(MatmulVariant::CpuTiles, WeightStorage::F32Texture);
+    matmul_family_in(MatmulVariant::Cpu, WeightStorage::F32Texture);
 }
 
 #[test]
@@ -320,7 +328,12 @@ fn f16_storage_halves_weight_memory() {
     for (shape, storage, ok) in
         [([64, 64], WeightStorage::F16, true), ([64, 128], WeightStorage::F16, false), ([64, 64], WeightStorage::F32, false)]
     {
-        let lin = Linear { w_t: robouniview::gpu::GpuTensor { buffer: buffer.clone(), shape: shape.to_vec() }, bias: None, storage };
+        let lin = Linear {
+            w_t: robouniview::gpu::GpuTensor { buffer: buffer.clone(), shape: shape.to_vec() },
+            bias: None,
+            storage,
+            texture: None,
+        };
         let y = MatView { t: &y, offset: 0, ld: shape[1] };
         let r = matmul_with(&mut plan, MatmulVariant::Naive, x.mat(), 1, &lin, y, Activation::None, false);
         assert_eq!(r.is_ok(), ok, "{shape:?} {storage:?}: {r:?}");
@@ -735,7 +748,7 @@ fn bad_shapes_are_errors_not_panics() {
     let ctx = context();
     let x = ctx.tensor("x", &[4, 8]).unwrap();
     let y = ctx.tensor("y", &[4, 3]).unwrap();
-    let lin = Linear { w_t: ctx.tensor("w", &[8, 5]).unwrap(), bias: None, storage: WeightStorage::F32 };
+    let lin = Linear { w_t: ctx.tensor("w", &[8, 5]).unwrap(), bias: None, storage: WeightStorage::F32, texture: None };
     let mut plan = PlanBuilder::new(&ctx);
     assert!(ops::matmul(&mut plan, x.mat(), 4, &lin, y.mat(), Activation::None, false).is_err());
     let shape = AttentionShape::fused_qkv(2, 10, 4, 6); // head_dim 6 is not vec4-aligned

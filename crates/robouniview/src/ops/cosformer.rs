@@ -46,8 +46,18 @@ impl Cosformer {
         let mut vaug = Vec::new();
         let mut kv = Vec::new();
         for h in 0..heads {
-            vaug.push(Linear { w_t: ctx.tensor(&format!("cosformer.vaug.{h}"), &[seq, pad])?, bias: None, storage: WeightStorage::F32 });
-            kv.push(Linear { w_t: ctx.tensor(&format!("cosformer.kv.{h}"), &[f, pad])?, bias: None, storage: WeightStorage::F32 });
+            vaug.push(Linear {
+                w_t: ctx.tensor(&format!("cosformer.vaug.{h}"), &[seq, pad])?,
+                bias: None,
+                storage: WeightStorage::F32,
+                texture: None,
+            });
+            kv.push(Linear {
+                w_t: ctx.tensor(&format!("cosformer.kv.{h}"), &[f, pad])?,
+                bias: None,
+                storage: WeightStorage::F32,
+                texture: None,
+            });
         }
         Ok(Self {
             seq,

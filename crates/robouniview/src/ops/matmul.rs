@@ -13,9 +13,9 @@
 //! bias, y and the accumulation stay f32.
 
 pub use super::params::Activation;
-use super::params::{MatmulParams, MATMUL_ACCUMULATE, MATMUL_HAS_BIAS};
+use super::params::{MatmulParams, MATMUL_ACCUMULATE, MATMUL_HAS_BIAS, TEXTURE_WIDTH};
 use crate::error::{Error, Result};
-use crate::gpu::{groups_1d, kernels, AdapterKind, GpuContext, GpuTensor, KernelTier, PlanBuilder};
+use crate::gpu::{groups_1d, kernels, AdapterKind, Binding, GpuContext, GpuTensor, KernelTier, PlanBuilder};
 
 /// Which matmul kernel: chosen by the context's [`KernelTier`] unless forced. A forced kernel
 /// that cannot run a product (its feature missing, a layout it does not read) falls back to the
@@ -86,6 +86,12 @@ pub enum WeightStorage {
     /// One f32 per weight in 64-column panels (see [`f32_panels`]): what f32 weights are
     /// uploaded as.
     F32Panels,
+    /// [`Self::F32Panels`], plus the same bytes in a read-only storage texture that the CPU tile
+    /// kernel (`matmul_cpu_texture`) reads instead of the buffer: on lavapipe a texel load costs
+    /// about half a storage load with a computed offset (docs/kernels.md, "Weights through
+    /// textures"). Every other kernel reads the buffer, so the weight takes twice the memory.
+    /// Weights too large for one texture are uploaded as [`Self::F32Panels`].
+    F32Texture,
 }
 
 impl WeightStorage {
@@ -94,7 +100,7 @@ impl WeightStorage {
         match self {
             Self::F32 => k * n * 4,
             Self::F16 => k * n.next_multiple_of(PANEL) * 2,
-            Self::F32Panels => k * n.next_multiple_of(PANEL) * 4,
+            Self::F32Panels | Self::F32Texture => k * n.next_multiple_of(PANEL) * 4,
         }
     }
 
@@ -102,7 +108,7 @@ impl WeightStorage {
     fn layout(self) -> usize {
         match self {
             Self::F32 => 0,
-            Self::F32Panels => 1,
+            Self::F32Panels | Self::F32Texture => 1,
             Self::F16 => 2,
         }
     }
@@ -117,6 +123,8 @@ pub struct Linear {
     pub w_t: GpuTensor,
     pub bias: Option<GpuTensor>,
     pub storage: WeightStorage,
+    /// The weight's panels as a texture ([`WeightStorage::F32Texture`] only).
+    pub texture: Option<wgpu::TextureView>,
 }
 
 impl Linear {
@@ -144,14 +152,52 @@ impl Linear {
                 message: format!("{} values for [{k}, {n}]", w_t.len()),
             });
         }
-        let (buffer, storage) = match storage {
+        let (buffer, storage, texture) = match storage {
             WeightStorage::F32 | WeightStorage::F32Panels => {
-                (ctx.upload_bytes(label, bytemuck::cast_slice(&f32_panels(w_t, k, n)))?, WeightStorage::F32Panels)
+                (ctx.upload_bytes(label, bytemuck::cast_slice(&f32_panels(w_t, k, n)))?, WeightStorage::F32Panels, None)
             }
-            WeightStorage::F16 => (ctx.upload_bytes(label, bytemuck::cast_slice(&f16_panels(w_t, k, n)))?, WeightStorage::F16),
+            WeightStorage::F32Texture => {
+                let panels = f32_panels(w_t, k, n);
+                let texture = texture_upload(ctx, label, &panels)?;
+                let storage = if texture.is_some() { WeightStorage::F32Texture } else { WeightStorage::F32Panels };
+                (ctx.upload_bytes(label, bytemuck::cast_slice(&panels))?, storage, texture)
+            }
+            WeightStorage::F16 => (ctx.upload_bytes(label, bytemuck::cast_slice(&f16_panels(w_t, k, n)))?, WeightStorage::F16, None),
         };
-        Ok(Self { w_t: GpuTensor { buffer, shape: vec![k, n] }, bias, storage })
+        Ok(Self { w_t: GpuTensor { buffer, shape: vec![k, n] }, bias, storage, texture })
     }
+}
+
+/// `values` (f32 panels) as an rgba32float texture, rows of [`TEXTURE_WIDTH`] texels, the last
+/// row padded with zeros; `None` when it would be taller than the context allows.
+fn texture_upload(ctx: &GpuContext, label: &str, values: &[f32]) -> Result<Option<wgpu::TextureView>> {
+    let width = TEXTURE_WIDTH as usize;
+    let height = values.len().div_ceil(4 * width).max(1);
+    if width > ctx.limits.max_texture_dimension_2d as usize || height > ctx.limits.max_texture_dimension_2d as usize {
+        return Ok(None);
+    }
+    let mut padded = values.to_vec();
+    padded.resize(height * width * 4, 0.0);
+    let size = wgpu::Extent3d { width: width as u32, height: height as u32, depth_or_array_layers: 1 };
+    let texture = ctx.device.create_texture(&wgpu::TextureDescriptor {
+        label: Some(label),
+        size,
+        mip_level_count: 1,
+        sample_count: 1,
+        dimension: wgpu::TextureDimension::D2,
+        format: wgpu::TextureFormat::Rgba32Float,
+        usage: wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::COPY_DST,
+        view_formats: &[],
+    });
+    ctx.queue.write_texture(
+        wgpu::TexelCopyTextureInfo { texture: &texture, mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
+        bytemuck::cast_slice(&padded),
+        wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(TEXTURE_WIDTH * 16), rows_per_image: Some(height as u32) },
+        size,
+    );
+    // Staged like buffer uploads, so a model's textures do not pile up in the queue.
+    ctx.note_upload((padded.len() * 4) as u64)?;
+    Ok(Some(texture.create_view(&wgpu::TextureViewDescriptor::default())))
 }
 
 /// Width of the column panels of uploaded weights: the tile width of the `matmul_cpu` and
@@ -269,6 +315,7 @@ pub fn matmul_with(
     }
     let bias = lin.bias.as_ref().map(|b| &b.buffer).unwrap_or(ctx.dummy());
     let buffers = [&x.t.buffer, &lin.w_t.buffer, bias, &y.t.buffer];
+    let bindings: Vec<Binding> = buffers.iter().map(|b| Binding::Buffer((*b).clone())).collect();
     let w = lin.storage.layout();
     let variant = resolve(ctx, variant, &x, m, k, n, lin.storage);
     let x_aligned = x.offset.is_multiple_of(8) && x.ld.is_multiple_of(8);
@@ -283,7 +330,11 @@ pub fn matmul_with(
             // Blocks of 32 rows, then the remainder with ROWS rounded up to 1, 2 or a multiple of 4
             // (257 rows: 8 x 32 + 1). Each ROWS is a pipeline of its own, compiled on first use (a
             // few seconds on lavapipe).
-            let (source, cols) = if variant == MatmulVariant::CpuTiles {
+            let mut bindings = bindings;
+            let (source, cols) = if let (MatmulVariant::CpuTiles, Some(t)) = (variant, &lin.texture) {
+                bindings[1] = Binding::Texture(t.clone());
+                (&kernels::MATMUL_CPU_TEXTURE, CPU_COLS)
+            } else if variant == MatmulVariant::CpuTiles {
                 (pick(&[&kernels::MATMUL_CPU, &kernels::MATMUL_CPU_PANELS, &kernels::MATMUL_CPU_F16], w), CPU_COLS)
             } else {
                 (pick(&[&kernels::MATMUL_CPU_GEMV, &kernels::MATMUL_CPU_GEMV_PANELS, &kernels::MATMUL_CPU_GEMV_F16], w), GEMV_COLS)
@@ -295,7 +346,7 @@ pub fn matmul_with(
                 }
                 let consts = [("ROWS", tile as f64), ("X_ALIGNED", if x_aligned { 1.0 } else { 0.0 }), ("K_TAIL", k_tail)];
                 let pipeline = ctx.kernel(source, &consts)?;
-                dispatch_rows(plan, &pipeline, &params, &buffers, start, rows, tile, n.div_ceil(cols))?;
+                dispatch_rows(plan, &pipeline, &params, &bindings, start, rows, tile, n.div_ceil(cols))?;
             }
         }
         MatmulVariant::GpuGemv => {
@@ -310,7 +361,7 @@ pub fn matmul_with(
                     continue;
                 }
                 let pipeline = ctx.kernel(source, &[("ROWS", tile as f64)])?;
-                dispatch_rows(plan, &pipeline, &params, &buffers, start, rows, tile, groups)?;
+                dispatch_rows(plan, &pipeline, &params, &bindings, start, rows, tile, groups)?;
             }
         }
         MatmulVariant::GpuTiles | MatmulVariant::GpuTilesF16 => {
@@ -320,16 +371,16 @@ pub fn matmul_with(
                 _ => &kernels::MATMUL_GPU_TILES,
             };
             let pipeline = ctx.kernel(source, &[])?;
-            dispatch_rows(plan, &pipeline, &params, &buffers, 0, m, GPU_BIG_TILE, n.div_ceil(GPU_BIG_TILE))?;
+            dispatch_rows(plan, &pipeline, &params, &bindings, 0, m, GPU_BIG_TILE, n.div_ceil(GPU_BIG_TILE))?;
         }
         MatmulVariant::GpuCoop => {
             let source = if lin.storage == WeightStorage::F16 { &kernels::MATMUL_GPU_COOP_F16 } else { &kernels::MATMUL_GPU_COOP };
             let pipeline = ctx.kernel(source, &[("WG", ctx.info.subgroup_max_size.max(1) as f64)])?;
-            dispatch_rows(plan, &pipeline, &params, &buffers, 0, m, COOP_TILE, n.div_ceil(COOP_TILE))?;
+            dispatch_rows(plan, &pipeline, &params, &bindings, 0, m, COOP_TILE, n.div_ceil(COOP_TILE))?;
         }
         MatmulVariant::Cpu | MatmulVariant::Gpu | MatmulVariant::GpuTiles64 => {
             let pipeline = ctx.kernel(pick(&[&kernels::MATMUL_GPU, &kernels::MATMUL_GPU_PANELS, &kernels::MATMUL_GPU_F16], w), &[])?;
-            dispatch_rows(plan, &pipeline, &params, &buffers, 0, m, GPU_TILE, n.div_ceil(GPU_TILE))?;
+            dispatch_rows(plan, &pipeline, &params, &bindings, 0, m, GPU_TILE, n.div_ceil(GPU_TILE))?;
         }
     }
     Ok(())
@@ -413,7 +464,7 @@ fn dispatch_rows(
     plan: &mut PlanBuilder,
     pipeline: &crate::gpu::kernels::Kernel,
     params: &MatmulParams,
-    buffers: &[&wgpu::Buffer],
+    bindings: &[Binding],
     start: usize,
     rows: usize,
     tile: usize,
@@ -433,7 +484,7 @@ fn dispatch_rows(
             y_offset: params.y_offset + (r * params.ldy as usize) as u32,
             ..*params
         };
-        plan.dispatch(pipeline, &p, buffers, [col_groups as u32, count.div_ceil(tile) as u32, 1]);
+        plan.dispatch_bound(pipeline, &p, bindings.to_vec(), [col_groups as u32, count.div_ceil(tile) as u32, 1]);
         r += count;
     }
     Ok(())
