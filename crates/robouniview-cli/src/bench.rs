@@ -48,6 +48,8 @@ pub struct BenchReport {
     pub weight_storage: WeightStorage,
     /// Bytes of all GPU buffers (weights and activations) when the timing started.
     pub gpu_bytes: u64,
+    /// Bytes of the weight textures (not buffers, so not in `gpu_bytes`) when the timing started.
+    pub texture_bytes: u64,
     /// What the load of a weight file noticed (unused tensors, tokenizer settings switched off).
     pub warnings: Vec<String>,
     /// Dispatches, compute passes and buffer copies per GPU stage, as the benchmarked plans
@@ -98,6 +100,7 @@ fn report_base(ctx: &GpuContext, model: &str) -> BenchReport {
         peak_rss_bytes: 0,
         weight_storage: WeightStorage::F32,
         gpu_bytes: ctx.bytes_allocated(),
+        texture_bytes: ctx.texture_bytes(),
         warnings: Vec::new(),
         counts: PlanStats::default(),
         counts_total: false,
@@ -109,6 +112,7 @@ fn storage_name(s: WeightStorage) -> &'static str {
         WeightStorage::F32 | WeightStorage::F32Panels => "f32",
         WeightStorage::F16 => "f16",
         WeightStorage::F32Texture => "f32-texture",
+        WeightStorage::F32TextureOnly => "f32-texture-only",
     }
 }
 
@@ -395,6 +399,7 @@ impl BenchReport {
             "kernels": self.kernels,
             "weight_storage": storage_name(self.weight_storage),
             "gpu_mb": self.gpu_bytes as f64 / 1e6,
+            "texture_mb": self.texture_bytes as f64 / 1e6,
             "model": self.model,
             "load_ms": self.load_ms,
             "steps": self.steps,
@@ -429,7 +434,12 @@ impl BenchReport {
             self.model
         );
         if self.gpu_bytes > 0 {
-            s.push_str(&format!("GPU buffers: {:.1} MB\n", self.gpu_bytes as f64 / 1e6));
+            s.push_str(&format!("GPU buffers: {:.1} MB", self.gpu_bytes as f64 / 1e6));
+            if self.texture_bytes > 0 {
+                let (t, all) = (self.texture_bytes as f64 / 1e6, (self.gpu_bytes + self.texture_bytes) as f64 / 1e6);
+                s.push_str(&format!(", weight textures: {t:.1} MB (GPU memory {all:.1} MB)"));
+            }
+            s.push('\n');
         }
         if self.load_ms > 0.0 {
             s.push_str(&format!("load: {:.0} ms\n", self.load_ms));
@@ -547,6 +557,7 @@ pub fn bench_policy(
     report.weight_bytes = robouniview::model::tensor_specs(policy.config())?.iter().map(|s| s.numel() as u64 * 4).sum();
     report.peak_rss_bytes = crate::soak::peak_rss_bytes().unwrap_or(0);
     report.gpu_bytes = policy.gpu().bytes_allocated();
+    report.texture_bytes = policy.gpu().texture_bytes();
     report.counts = policy.step_stats();
     report.counts_total = true;
     Ok(report)

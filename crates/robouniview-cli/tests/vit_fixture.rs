@@ -24,6 +24,47 @@ fn vit_tiny_matches_pytorch_stage_by_stage() {
     }
 }
 
+/// On the `cpu` tier with f32 weights every ViT weight lives in a texture alone (the tile kernel
+/// reads it, at any height): no buffer holds it, and the textures hold the panels (N padded to
+/// 64 columns) in rows of 2048 rgba texels.
+#[test]
+fn vit_tiny_weights_are_textures_only_on_the_cpu_tier() {
+    use robouniview::gpu::KernelTier;
+    use robouniview::model::config::ModelConfig;
+    use robouniview::model::vit::Vit;
+    use robouniview::ops::WeightStorage;
+    use robouniview::weights::SafetensorsFile;
+    let ctx = common::context();
+    if ctx.tier != KernelTier::Cpu || !robouniview::ops::texture_only_supported(&ctx) {
+        eprintln!("skipped: {} has no texture-only weights", ctx.describe_kernels());
+        return;
+    }
+    let f = SafetensorsFile::open(FIXTURE).unwrap();
+    let cfg = ModelConfig::from_file(&f).unwrap().vision;
+    let (textures, buffers) = (ctx.texture_bytes(), ctx.bytes_allocated());
+    let vit = Vit::load(&ctx, &f, WeightStorage::F32, &cfg, 2).unwrap();
+    let storages = vit.weight_storages();
+    assert_eq!(storages.len(), 1 + 4 * cfg.layers);
+    assert!(storages.iter().all(|s| *s == WeightStorage::F32TextureOnly), "{storages:?}");
+    // conv1 588 x 64, then per block 64 x 192, 64 x 64, 64 x 256, 256 x 64 (K x N): each texture
+    // is whole rows of 2048 texels x 16 bytes, here one row each.
+    let row: usize = 2048 * 16;
+    let expect: usize = [588usize * 64, 64 * 192, 64 * 64, 64 * 256, 256 * 64]
+        .iter()
+        .zip([1, cfg.layers, cfg.layers, cfg.layers, cfg.layers])
+        .map(|(values, count)| (values * 4).div_ceil(row) * row * count)
+        .sum();
+    assert_eq!((ctx.texture_bytes() - textures) as usize, expect);
+    // The buffers hold biases, norms, embeddings and activations, not the weights: an f16 load
+    // adds the same buffers plus its f16 weights (N is a multiple of 64 here, no padding).
+    let weights = (588 * 64 + cfg.layers * (64 * 192 + 64 * 64 + 2 * 64 * 256)) * 4;
+    let texture_only_buffers = ctx.bytes_allocated() - buffers;
+    let f16 = Vit::load(&ctx, &f, WeightStorage::F16, &cfg, 2).unwrap();
+    let f16_buffers = ctx.bytes_allocated() - buffers - texture_only_buffers;
+    assert_eq!(f16_buffers, texture_only_buffers + weights as u64 / 2);
+    assert!(f16.weight_storages().iter().all(|s| *s == WeightStorage::F16));
+}
+
 #[test]
 fn corrupted_weight_is_reported_by_name() {
     // Break one tensor's shape in a copy of the fixture: the error must name it.

@@ -135,6 +135,7 @@ fn main() {
                 WeightStorage::F32 => "-rows",
                 WeightStorage::F32Panels => "",
                 WeightStorage::F32Texture => "-texture",
+                WeightStorage::F32TextureOnly => "-texture-only",
             };
             let name = format!("{variant:?}{suffix}").to_lowercase();
             println!(

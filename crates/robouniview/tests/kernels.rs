@@ -52,7 +52,7 @@ fn w16(w: &[f32]) -> Vec<f32> {
 /// The weights the reference multiplies by for a Linear in `storage`.
 fn stored(w: &[f32], storage: WeightStorage) -> Vec<f32> {
     match storage {
-        WeightStorage::F32 | WeightStorage::F32Panels | WeightStorage::F32Texture => w.to_vec(),
+        WeightStorage::F32 | WeightStorage::F32Panels | WeightStorage::F32Texture | WeightStorage::F32TextureOnly => w.to_vec(),
         WeightStorage::F16 => w16(w),
     }
 }
@@ -160,6 +160,34 @@ fn matmul_cpu_tiles_match_reference() {
 fn matmul_cpu_texture_weights_match_reference() {
     matmul_family_in(MatmulVariant::CpuTiles, WeightStorage::F32Texture);
     matmul_family_in(MatmulVariant::Cpu, WeightStorage::F32Texture);
+}
+
+/// f32 weights in a texture alone (the ViT's on the `cpu` tier): the CPU family runs the tile
+/// kernel at any height, the remainder blocks included (514 = 16 x 32 + 2 rows: ROWS 2), against
+/// the f64 reference; every x here ends on a 32-byte boundary (m * k a multiple of 8), as the tile
+/// kernel needs. A kernel that reads a buffer is an error naming the weight's shape.
+#[test]
+fn matmul_texture_only_weights_run_the_tile_kernel() {
+    let ctx = context();
+    if !ops::texture_only_supported(&ctx) {
+        eprintln!("skipped: {} cannot hold texture-only weights", ctx.describe_kernels());
+        return;
+    }
+    let mut rng = Rng::new(7);
+    let shapes = [(514, 64, 96), (257, 1024, 100), (17, 64, 65), (2, 8, 7), (40, 24, 200), (33, 16, 64)];
+    for (i, &(m, k, n)) in shapes.iter().enumerate() {
+        for variant in [MatmulVariant::Cpu, MatmulVariant::CpuTiles, MatmulVariant::CpuGemv] {
+            check_matmul(&ctx, variant, WeightStorage::F32TextureOnly, m, k, n, acts()[i % 6], i % 2 == 0, i % 3 == 0, &mut rng);
+        }
+    }
+    let lin = linear(&ctx, 64, 96, &rng.vec(64 * 96, 0.1), None, WeightStorage::F32TextureOnly);
+    assert_eq!(lin.w_t.buffer.size(), 16, "the context's placeholder, no weight buffer");
+    let (x, y) = (ctx.tensor("x", &[40, 64]).unwrap(), ctx.tensor("y", &[40, 96]).unwrap());
+    for variant in [MatmulVariant::Naive, MatmulVariant::Gpu, MatmulVariant::GpuTiles64] {
+        let mut plan = PlanBuilder::new(&ctx);
+        let err = matmul_with(&mut plan, variant, x.mat(), 40, &lin, y.mat(), Activation::None, false).unwrap_err().to_string();
+        assert!(err.contains("[64, 96]") && err.contains("texture"), "{variant:?}: {err}");
+    }
 }
 
 #[test]

@@ -158,6 +158,7 @@ pub struct GpuContext {
     pipelines: Mutex<HashMap<String, wgpu::ComputePipeline>>,
     buffers_created: AtomicU64,
     bytes_allocated: AtomicU64,
+    texture_bytes: AtomicU64,
     lost: Arc<Mutex<Option<String>>>,
     dummy: wgpu::Buffer,
     staged: AtomicU64,
@@ -310,6 +311,7 @@ impl GpuContext {
             pipelines: Mutex::new(HashMap::new()),
             buffers_created: AtomicU64::new(0),
             bytes_allocated: AtomicU64::new(0),
+            texture_bytes: AtomicU64::new(0),
             lost,
         })
     }
@@ -378,6 +380,16 @@ impl GpuContext {
 
     pub fn bytes_allocated(&self) -> u64 {
         self.bytes_allocated.load(Ordering::Relaxed)
+    }
+
+    /// Bytes of the textures this context has created (matmul weights stored as textures); not
+    /// part of [`Self::bytes_allocated`], which counts buffers.
+    pub fn texture_bytes(&self) -> u64 {
+        self.texture_bytes.load(Ordering::Relaxed)
+    }
+
+    pub(crate) fn count_texture_bytes(&self, bytes: u64) {
+        self.texture_bytes.fetch_add(bytes, Ordering::Relaxed);
     }
 
     /// Every buffer goes through here: counted, size-checked, allocation errors captured.

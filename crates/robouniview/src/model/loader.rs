@@ -70,11 +70,22 @@ pub struct LinearParts {
     /// cross-attention: the gate is a constant at inference, so it is folded into the weight;
     /// with f16 storage the scaled weight is what gets rounded).
     tanh_gate: Option<TensorSpec>,
+    /// Every product with this weight can run the CPU tile kernel (its x buffers end on a
+    /// 32-byte boundary, see [`LinearParts::tile_kernel_only`]).
+    tile_kernel_only: bool,
 }
 
 impl LinearParts {
     pub fn new(weight: TensorSpec) -> Self {
-        Self { weight, biases: Vec::new(), tanh_gate: None }
+        Self { weight, biases: Vec::new(), tanh_gate: None, tile_kernel_only: false }
+    }
+    /// The caller vouches that every product with this weight suits the CPU tile kernel (every
+    /// x value in a whole 32-byte element of its buffer: `cpu_kernels_fit` in ops/matmul.rs).
+    /// With f32 storage on a context that supports it ([`crate::ops::texture_only_supported`])
+    /// the weight is then uploaded as [`WeightStorage::F32TextureOnly`], a texture and no buffer.
+    pub fn tile_kernel_only(mut self, yes: bool) -> Self {
+        self.tile_kernel_only = yes;
+        self
     }
     pub fn bias(mut self, bias: TensorSpec) -> Self {
         self.biases.push(bias);
@@ -249,6 +260,8 @@ pub struct Loader<'a> {
     src: &'a dyn WeightSource,
     /// How Linear weights (not biases, norms, embeddings or other tensors) are stored on the GPU.
     storage: WeightStorage,
+    /// Whether the context can hold weights as [`WeightStorage::F32TextureOnly`].
+    texture_only: bool,
     expected: HashMap<String, Vec<usize>>,
     read: RefCell<HashSet<String>>,
     progress: Progress,
@@ -286,7 +299,8 @@ impl<'a> Loader<'a> {
     pub fn new(ctx: &'a GpuContext, src: &'a dyn WeightSource, storage: WeightStorage, specs: &[TensorSpec]) -> Self {
         let expected = specs.iter().map(|s| (s.name.clone(), s.shape.clone())).collect();
         let progress = Progress { total: src.bytes(specs), done: Cell::new(0), show: false, shown: Cell::new(u64::MAX) };
-        Self { ctx, src, storage, expected, read: RefCell::new(HashSet::new()), progress }
+        let texture_only = crate::ops::texture_only_supported(ctx);
+        Self { ctx, src, storage, texture_only, expected, read: RefCell::new(HashSet::new()), progress }
     }
 
     /// Report progress on stderr when it is a terminal and the model is large (over 256 MB).
@@ -379,7 +393,15 @@ impl Store<Gpu> for Loader<'_> {
         if scale != 1.0 {
             v.iter_mut().for_each(|x| *x *= scale);
         }
-        let mut lin = Linear::upload(self.ctx, &w.name, k, n, &transpose(&v, n, k), None, self.storage)?;
+        // f32 weights that only the tile kernel multiplies by need no buffer beside the texture
+        // it reads (docs/kernels.md, "Weights through textures").
+        let storage = match self.storage {
+            WeightStorage::F32 | WeightStorage::F32Panels | WeightStorage::F32Texture if parts.tile_kernel_only && self.texture_only => {
+                WeightStorage::F32TextureOnly
+            }
+            s => s,
+        };
+        let mut lin = Linear::upload(self.ctx, &w.name, k, n, &transpose(&v, n, k), None, storage)?;
         drop(v);
         self.uploaded(w);
         lin.bias = match parts.biases.split_first() {

@@ -92,6 +92,11 @@ pub enum WeightStorage {
     /// textures"). Every other kernel reads the buffer, so the weight takes twice the memory.
     /// Weights too large for one texture are uploaded as [`Self::F32Panels`].
     F32Texture,
+    /// The texture of [`Self::F32Texture`] alone, no buffer: for weights whose every product runs
+    /// the CPU tile kernel (the ViT's, see [`texture_only_supported`]). Any other kernel has no
+    /// weights to read, so a product that resolves to one is an error. Weights too large for one
+    /// texture are uploaded as [`Self::F32Panels`].
+    F32TextureOnly,
 }
 
 impl WeightStorage {
@@ -100,7 +105,7 @@ impl WeightStorage {
         match self {
             Self::F32 => k * n * 4,
             Self::F16 => k * n.next_multiple_of(PANEL) * 2,
-            Self::F32Panels | Self::F32Texture => k * n.next_multiple_of(PANEL) * 4,
+            Self::F32Panels | Self::F32Texture | Self::F32TextureOnly => k * n.next_multiple_of(PANEL) * 4,
         }
     }
 
@@ -108,7 +113,7 @@ impl WeightStorage {
     fn layout(self) -> usize {
         match self {
             Self::F32 => 0,
-            Self::F32Panels | Self::F32Texture => 1,
+            Self::F32Panels | Self::F32Texture | Self::F32TextureOnly => 1,
             Self::F16 => 2,
         }
     }
@@ -123,7 +128,8 @@ pub struct Linear {
     pub w_t: GpuTensor,
     pub bias: Option<GpuTensor>,
     pub storage: WeightStorage,
-    /// The weight's panels as a texture ([`WeightStorage::F32Texture`] only).
+    /// The weight's panels as a texture ([`WeightStorage::F32Texture`], [`WeightStorage::F32TextureOnly`];
+    /// with the latter `w_t.buffer` is the context's 16-byte placeholder).
     pub texture: Option<wgpu::TextureView>,
 }
 
@@ -162,6 +168,13 @@ impl Linear {
                 let storage = if texture.is_some() { WeightStorage::F32Texture } else { WeightStorage::F32Panels };
                 (ctx.upload_bytes(label, bytemuck::cast_slice(&panels))?, storage, texture)
             }
+            WeightStorage::F32TextureOnly => {
+                let panels = f32_panels(w_t, k, n);
+                match texture_upload(ctx, label, &panels)? {
+                    Some(texture) => (ctx.dummy().clone(), WeightStorage::F32TextureOnly, Some(texture)),
+                    None => (ctx.upload_bytes(label, bytemuck::cast_slice(&panels))?, WeightStorage::F32Panels, None),
+                }
+            }
             WeightStorage::F16 => (ctx.upload_bytes(label, bytemuck::cast_slice(&f16_panels(w_t, k, n)))?, WeightStorage::F16, None),
         };
         Ok(Self { w_t: GpuTensor { buffer, shape: vec![k, n] }, bias, storage, texture })
@@ -177,6 +190,7 @@ fn texture_upload(ctx: &GpuContext, label: &str, values: &[f32]) -> Result<Optio
         return Ok(None);
     }
     let mut padded = values.to_vec();
+    ctx.count_texture_bytes((height * width * 16) as u64);
     padded.resize(height * width * 4, 0.0);
     let size = wgpu::Extent3d { width: width as u32, height: height as u32, depth_or_array_layers: 1 };
     let texture = ctx.device.create_texture(&wgpu::TextureDescriptor {
@@ -198,6 +212,18 @@ fn texture_upload(ctx: &GpuContext, label: &str, values: &[f32]) -> Result<Optio
     // Staged like buffer uploads, so a model's textures do not pile up in the queue.
     ctx.note_upload((padded.len() * 4) as u64)?;
     Ok(Some(texture.create_view(&wgpu::TextureViewDescriptor::default())))
+}
+
+/// Whether `ctx` can hold weights as [`WeightStorage::F32TextureOnly`]: the `cpu` tier, whose
+/// tile kernel is the one that reads them, on an adapter where that kernel runs (64-bit integers,
+/// subgroups of 8 or more, as [`cpu_kernels_fit`] asks) and that offers read-only storage textures
+/// of rgba32float. The caller vouches for the products: every one has to take the tile kernel.
+pub fn texture_only_supported(ctx: &GpuContext) -> bool {
+    let format = ctx.adapter.get_texture_format_features(wgpu::TextureFormat::Rgba32Float);
+    let readable = format.allowed_usages.contains(wgpu::TextureUsages::STORAGE_BINDING)
+        && format.flags.contains(wgpu::TextureFormatFeatureFlags::STORAGE_READ_ONLY);
+    let tiles = ctx.features.contains(wgpu::Features::SUBGROUP | wgpu::Features::SHADER_INT64) && ctx.info.subgroup_min_size >= 8;
+    ctx.tier == KernelTier::Cpu && readable && tiles
 }
 
 /// Width of the column panels of uploaded weights: the tile width of the `matmul_cpu` and
@@ -307,7 +333,7 @@ pub fn matmul_with(
         return Ok(());
     }
     let need = lin.storage.bytes(k, n) as u64;
-    if lin.w_t.buffer.size() < need {
+    if lin.storage != WeightStorage::F32TextureOnly && lin.w_t.buffer.size() < need {
         return Err(Error::shape(
             "matmul",
             format!("weight {:?} in {:?} needs {need} bytes, its buffer has {}", lin.w_t.shape, lin.storage, lin.w_t.buffer.size()),
@@ -318,6 +344,15 @@ pub fn matmul_with(
     let bindings: Vec<Binding> = buffers.iter().map(|b| Binding::Buffer((*b).clone())).collect();
     let w = lin.storage.layout();
     let variant = resolve(ctx, variant, &x, m, k, n, lin.storage);
+    if lin.storage == WeightStorage::F32TextureOnly && (variant != MatmulVariant::CpuTiles || lin.texture.is_none()) {
+        return Err(Error::shape(
+            "matmul",
+            format!(
+                "weight {:?} is stored only as a texture, which only the CPU tile kernel reads, but this {m}-row product resolves to {variant:?}",
+                lin.w_t.shape
+            ),
+        ));
+    }
     let x_aligned = x.offset.is_multiple_of(8) && x.ld.is_multiple_of(8);
     let k_tail = if k % 8 != 0 { 1.0 } else { 0.0 };
     match variant {
@@ -394,6 +429,9 @@ fn resolve(ctx: &GpuContext, variant: MatmulVariant, x: &MatView, m: usize, k: u
     let subgroups = ctx.features.contains(wgpu::Features::SUBGROUP);
     let f16_ops = ctx.features.contains(wgpu::Features::SHADER_F16) && storage == WeightStorage::F16;
     let v = match variant {
+        // The row-vector kernel has no texture variant: texture-only weights run the tile kernel
+        // at any height (ROWS 1..32 for short products).
+        V::Cpu | V::CpuGemv if storage == WeightStorage::F32TextureOnly => V::CpuTiles,
         V::Cpu if m <= GEMV_MAX_ROWS => V::CpuGemv,
         V::Cpu => V::CpuTiles,
         V::Gpu if m <= GEMV_MAX_ROWS && subgroups => V::GpuGemv,
