@@ -57,8 +57,8 @@ struct StorageArgs {
     /// stay f32). Any adapter: no shader-f16 feature needed.
     #[arg(long, conflicts_with = "weights_texture")]
     weights_f16: bool,
-    /// Also keep the f32 matmul weights in textures, which the CPU tile kernel reads (faster on
-    /// lavapipe; twice the weight memory).
+    /// Also keep the other f32 matmul weights in textures, which the CPU tile kernel reads (faster
+    /// on lavapipe; twice their memory). The ViT's are textures alone by default on CPU adapters.
     #[arg(long)]
     weights_texture: bool,
 }
