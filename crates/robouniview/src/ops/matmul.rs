@@ -162,17 +162,15 @@ impl Linear {
             WeightStorage::F32 | WeightStorage::F32Panels => {
                 (ctx.upload_bytes(label, bytemuck::cast_slice(&f32_panels(w_t, k, n)))?, WeightStorage::F32Panels, None)
             }
-            WeightStorage::F32Texture => {
-                let panels = f32_panels(w_t, k, n);
-                let texture = texture_upload(ctx, label, &panels)?;
-                let storage = if texture.is_some() { WeightStorage::F32Texture } else { WeightStorage::F32Panels };
-                (ctx.upload_bytes(label, bytemuck::cast_slice(&panels))?, storage, texture)
-            }
-            WeightStorage::F32TextureOnly => {
-                let panels = f32_panels(w_t, k, n);
-                match texture_upload(ctx, label, &panels)? {
-                    Some(texture) => (ctx.dummy().clone(), WeightStorage::F32TextureOnly, Some(texture)),
-                    None => (ctx.upload_bytes(label, bytemuck::cast_slice(&panels))?, WeightStorage::F32Panels, None),
+            WeightStorage::F32Texture | WeightStorage::F32TextureOnly => {
+                let mut panels = f32_panels(w_t, k, n);
+                let len = panels.len();
+                let texture = texture_upload(ctx, label, &mut panels)?;
+                let values = bytemuck::cast_slice(&panels[..len]);
+                match (texture, storage) {
+                    (Some(t), WeightStorage::F32TextureOnly) => (ctx.dummy().clone(), WeightStorage::F32TextureOnly, Some(t)),
+                    (Some(t), _) => (ctx.upload_bytes(label, values)?, WeightStorage::F32Texture, Some(t)),
+                    (None, _) => (ctx.upload_bytes(label, values)?, WeightStorage::F32Panels, None),
                 }
             }
             WeightStorage::F16 => (ctx.upload_bytes(label, bytemuck::cast_slice(&f16_panels(w_t, k, n)))?, WeightStorage::F16, None),
@@ -182,16 +180,16 @@ impl Linear {
 }
 
 /// `values` (f32 panels) as an rgba32float texture, rows of [`TEXTURE_WIDTH`] texels, the last
-/// row padded with zeros; `None` when it would be taller than the context allows.
-fn texture_upload(ctx: &GpuContext, label: &str, values: &[f32]) -> Result<Option<wgpu::TextureView>> {
+/// row padded with zeros (in `values` itself: a weight is not copied again); `None`, `values`
+/// untouched, when it would be taller than the context allows.
+fn texture_upload(ctx: &GpuContext, label: &str, values: &mut Vec<f32>) -> Result<Option<wgpu::TextureView>> {
     let width = TEXTURE_WIDTH as usize;
     let height = values.len().div_ceil(4 * width).max(1);
     if width > ctx.limits.max_texture_dimension_2d as usize || height > ctx.limits.max_texture_dimension_2d as usize {
         return Ok(None);
     }
-    let mut padded = values.to_vec();
     ctx.count_texture_bytes((height * width * 16) as u64);
-    padded.resize(height * width * 4, 0.0);
+    values.resize(height * width * 4, 0.0);
     let size = wgpu::Extent3d { width: width as u32, height: height as u32, depth_or_array_layers: 1 };
     let texture = ctx.device.create_texture(&wgpu::TextureDescriptor {
         label: Some(label),
@@ -205,12 +203,12 @@ fn texture_upload(ctx: &GpuContext, label: &str, values: &[f32]) -> Result<Optio
     });
     ctx.queue.write_texture(
         wgpu::TexelCopyTextureInfo { texture: &texture, mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
-        bytemuck::cast_slice(&padded),
+        bytemuck::cast_slice(values),
         wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(TEXTURE_WIDTH * 16), rows_per_image: Some(height as u32) },
         size,
     );
     // Staged like buffer uploads, so a model's textures do not pile up in the queue.
-    ctx.note_upload((padded.len() * 4) as u64)?;
+    ctx.note_upload((values.len() * 4) as u64)?;
     Ok(Some(texture.create_view(&wgpu::TextureViewDescriptor::default())))
 }
 
@@ -222,8 +220,7 @@ pub fn texture_only_supported(ctx: &GpuContext) -> bool {
     let format = ctx.adapter.get_texture_format_features(wgpu::TextureFormat::Rgba32Float);
     let readable = format.allowed_usages.contains(wgpu::TextureUsages::STORAGE_BINDING)
         && format.flags.contains(wgpu::TextureFormatFeatureFlags::STORAGE_READ_ONLY);
-    let tiles = ctx.features.contains(wgpu::Features::SUBGROUP | wgpu::Features::SHADER_INT64) && ctx.info.subgroup_min_size >= 8;
-    ctx.tier == KernelTier::Cpu && readable && tiles
+    ctx.tier == KernelTier::Cpu && readable && cpu_kernels_run_on(ctx)
 }
 
 /// Width of the column panels of uploaded weights: the tile width of the `matmul_cpu` and
@@ -487,10 +484,15 @@ pub fn cpu_rows(rows: usize) -> usize {
 /// padded to 64 columns, and stores check each column). They hand x values between the 8 lanes
 /// of a workgroup with subgroup broadcasts, so the adapter must have subgroups of at least 8.
 fn cpu_kernels_fit(ctx: &GpuContext, x: &MatView, m: usize, k: usize, n: usize, storage: WeightStorage) -> bool {
-    let features = wgpu::Features::SUBGROUP | wgpu::Features::SHADER_INT64;
     let x_end = (x.offset + (m - 1) * x.ld + k) as u64 * 4;
     let n_ok = n.is_multiple_of(8) || storage != WeightStorage::F32;
-    ctx.features.contains(features) && ctx.info.subgroup_min_size >= 8 && n_ok && x_end <= x.t.buffer.size() / 32 * 32
+    cpu_kernels_run_on(ctx) && n_ok && x_end <= x.t.buffer.size() / 32 * 32
+}
+
+/// The adapter half of [`cpu_kernels_fit`]: 64-bit integers (the vec4<u64> loads) and
+/// subgroups of at least 8 (the broadcasts between a workgroup's 8 lanes).
+fn cpu_kernels_run_on(ctx: &GpuContext) -> bool {
+    ctx.features.contains(wgpu::Features::SUBGROUP | wgpu::Features::SHADER_INT64) && ctx.info.subgroup_min_size >= 8
 }
 
 /// Dispatch `rows` output rows from row `start` in blocks of `tile` rows (workgroup y) and
