@@ -49,10 +49,13 @@
 // speed of f32 rows for weights of 4 MB and more though they move half the bytes, f16 panels at
 // 1.15-1.6x on the ViT shapes and 1.9-4.5x at M = 12; f32 panels run 1.4x (256x1024x4096) to
 // 2.7x (10x2048x8192) as fast as f32 rows: the gain is the access pattern more than the halving.
-// W 3 (`matmul_cpu_texture`, WeightStorage::F32Texture): the f32 panels' bytes in a read-only
-// storage texture, rows of TEXTURE_WIDTH rgba32float texels, a lane's 8 floats two texels: a
-// texel load costs about half a vec4<u64> storage load here (sampled textures cost as much as
-// storage loads), 1.15-1.27x faster on the ViT shapes.
+// W 3 (`matmul_cpu_texture`, `matmul_cpu_gemv_texture`; WeightStorage::F32Texture*): the f32
+// panels' bytes in a read-only storage texture, rows of TEXTURE_WIDTH rgba32float texels, a
+// lane's 8 floats two texels: a texel load costs about half a vec4<u64> storage load here
+// (sampled textures cost as much as storage loads), 1.15-1.27x faster on the ViT shapes, 1.3-1.8x
+// on the decoder's row-vector shapes. W 4 (`*_f16_texture`, WeightStorage::F16Texture*): the f16
+// panels' bytes as rgba32uint texels, 8 halves a texel; within noise of W 2 on the decoder's
+// shapes (a vec4<u64> already moves 16 halves per load), 1.1x on the tall ones.
 #variant matmul_cpu CPL=8 W=0
 #variant matmul_cpu_panels CPL=8 W=1
 #variant matmul_cpu_f16 CPL=8 W=2
@@ -60,7 +63,12 @@
 #variant matmul_cpu_gemv CPL=16 W=0
 #variant matmul_cpu_gemv_panels CPL=16 W=1
 #variant matmul_cpu_gemv_f16 CPL=16 W=2
+#variant matmul_cpu_f16_texture CPL=8 W=4
+#variant matmul_cpu_gemv_texture CPL=16 W=3
+#variant matmul_cpu_gemv_f16_texture CPL=16 W=4
 #define NV CPL / 4
+// f16 panels, from a buffer (W 2) or a texture (W 4): the same element indexing.
+#define HALVES W == 2 || W == 4
 #include "common/activation.wgsl"
 #params MatmulParams
 @group(0) @binding(0) var<uniform> p: Params;
@@ -71,6 +79,8 @@
 @group(0) @binding(2) var<storage, read> w8: array<vec4<u64>>;   // w in 64-column panels, 16 halves per element
 #elif W == 3
 @group(0) @binding(2) var wt: texture_storage_2d<rgba32float, read>;   // w in 64-column panels, 4 floats per texel
+#elif W == 4
+@group(0) @binding(2) var wt: texture_storage_2d<rgba32uint, read>;    // w in 64-column panels, 8 halves per texel
 #elif W == 1
 @group(0) @binding(2) var<storage, read> w8: array<vec4<u64>>;   // w in 64-column panels, 8 floats per element
 #else
@@ -95,7 +105,7 @@ fn hi(v: u64) -> f32 { return bitcast<f32>(u32(v >> 32u)); }
 fn unpack8(v: vec4<u64>) -> mat2x4<f32> {
     return mat2x4<f32>(vec4(lo(v.x), hi(v.x), lo(v.y), hi(v.y)), vec4(lo(v.z), hi(v.z), lo(v.w), hi(v.w)));
 }
-#if W == 2 && CPL == 16
+#if HALVES && CPL == 16
 
 // The 4 halves of a u64 (memory order), widened.
 fn unpack4h(v: u64) -> vec4<f32> {
@@ -135,6 +145,14 @@ fn mask8(v: mat2x4<f32>, valid: u32) -> mat2x4<f32> {
                        select(z, v[1], vec4(4u, 5u, 6u, 7u) < vec4(valid)));
 }
 
+#if W >= 3
+
+// Texel t of the weight texture (rows of TEXTURE_WIDTH texels).
+fn texel(t: u32) -> vec2<i32> {
+    return vec2<i32>(i32(t % {{TEXTURE_WIDTH}}u), i32(t / {{TEXTURE_WIDTH}}u));
+}
+#endif
+
 // This lane's CPL weights of one k row, from element e (and e2: the second 8 of 16 f32).
 #if W == 2 && CPL == 8
 fn load_w(e: u32) -> array<vec4<f32>, 2> {
@@ -146,12 +164,34 @@ fn load_w(e: u32) -> array<vec4<f32>, 4> {
     let v = w8[e];
     return array<vec4<f32>, 4>(unpack4h(v.x), unpack4h(v.y), unpack4h(v.z), unpack4h(v.w));
 }
-#elif W == 3
+#elif W == 4 && CPL == 8
+fn load_w(e: u32) -> array<vec4<f32>, 2> {
+    // Element e (8 halves) is texel e.
+    let v = textureLoad(wt, texel(e));
+    return array<vec4<f32>, 2>(vec4(unpack2x16float(v.x), unpack2x16float(v.y)), vec4(unpack2x16float(v.z), unpack2x16float(v.w)));
+}
+#elif W == 4
+fn load_w(e: u32) -> array<vec4<f32>, 4> {
+    // Element e (16 halves) is texels 2e and 2e + 1, in one row (the width is even).
+    let c = texel(2u * e);
+    let a = textureLoad(wt, c);
+    let b = textureLoad(wt, c + vec2<i32>(1, 0));
+    return array<vec4<f32>, 4>(vec4(unpack2x16float(a.x), unpack2x16float(a.y)), vec4(unpack2x16float(a.z), unpack2x16float(a.w)),
+                               vec4(unpack2x16float(b.x), unpack2x16float(b.y)), vec4(unpack2x16float(b.z), unpack2x16float(b.w)));
+}
+#elif W == 3 && CPL == 8
 fn load_w(e: u32) -> array<vec4<f32>, 2> {
     // Element e is texels 2e and 2e + 1, in one row (the width is even).
-    let t = 2u * e;
-    let c = vec2<i32>(i32(t % {{TEXTURE_WIDTH}}u), i32(t / {{TEXTURE_WIDTH}}u));
+    let c = texel(2u * e);
     return array<vec4<f32>, 2>(textureLoad(wt, c), textureLoad(wt, c + vec2<i32>(1, 0)));
+}
+#elif W == 3
+fn load_w(e: u32, e2: u32) -> array<vec4<f32>, 4> {
+    // Elements e and e2 = e + 1 (e even) are texels 2e .. 2e + 3, in one row (the width is a
+    // multiple of 4).
+    let c = texel(2u * e);
+    return array<vec4<f32>, 4>(textureLoad(wt, c), textureLoad(wt, c + vec2<i32>(1, 0)),
+                               textureLoad(wt, c + vec2<i32>(2, 0)), textureLoad(wt, c + vec2<i32>(3, 0)));
 }
 #elif CPL == 8
 fn load_w(e: u32) -> array<vec4<f32>, 2> {
@@ -201,7 +241,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     // Panel rows are 8 elements apart (64 floats, or 64 halves as vec4<u32>), or 4 (64 halves as
     // vec4<u64>).
     let panel = min(col0 / 64u, (p.n + 63u) / 64u - 1u);
-#if W == 2 && CPL == 16
+#if HALVES && CPL == 16
     let wbase = panel * p.k * 4u + lane % 4u;
 #elif CPL == 16
     let wbase = panel * p.k * 8u + 2u * (lane % 4u);
@@ -238,7 +278,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         var w{{j}} = load_w((k0 + {{j}}u) * n8 + c8a, (k0 + {{j}}u) * n8 + c8b);
 #elif W == 0
         var w{{j}} = load_w((k0 + {{j}}u) * n8 + c8a);
-#elif W == 2 && CPL == 16
+#elif HALVES && CPL == 16
         var w{{j}} = load_w(wbase + (k0 + {{j}}u) * 4u);
 #elif CPL == 16
         var w{{j}} = load_w(wbase + (k0 + {{j}}u) * 8u, wbase + (k0 + {{j}}u) * 8u + 1u);

@@ -50,10 +50,14 @@
 // speed of f32 rows for weights of 4 MB and more though they move half the bytes, f16 panels at
 // 1.15-1.6x on the ViT shapes and 1.9-4.5x at M = 12; f32 panels run 1.4x (256x1024x4096) to
 // 2.7x (10x2048x8192) as fast as f32 rows: the gain is the access pattern more than the halving.
-// W 3 (`matmul_cpu_texture`, WeightStorage::F32Texture): the f32 panels' bytes in a read-only
-// storage texture, rows of TEXTURE_WIDTH rgba32float texels, a lane's 8 floats two texels: a
-// texel load costs about half a vec4<u64> storage load here (sampled textures cost as much as
-// storage loads), 1.15-1.27x faster on the ViT shapes.
+// W 3 (`matmul_cpu_texture`, `matmul_cpu_gemv_texture`; WeightStorage::F32Texture*): the f32
+// panels' bytes in a read-only storage texture, rows of TEXTURE_WIDTH rgba32float texels, a
+// lane's 8 floats two texels: a texel load costs about half a vec4<u64> storage load here
+// (sampled textures cost as much as storage loads), 1.15-1.27x faster on the ViT shapes, 1.3-1.8x
+// on the decoder's row-vector shapes. W 4 (`*_f16_texture`, WeightStorage::F16Texture*): the f16
+// panels' bytes as rgba32uint texels, 8 halves a texel; within noise of W 2 on the decoder's
+// shapes (a vec4<u64> already moves 16 halves per load), 1.1x on the tall ones.
+// f16 panels, from a buffer (W 2) or a texture (W 4): the same element indexing.
 // The fused activations, included by every kernel that has them (`#include
 // "common/activation.wgsl"`). The codes are ops::Activation's, substituted at build time:
 // 0 none, 1 QuickGELU x*sigmoid(1.702x), 2 exact (erf) GELU, 3 ReLU, 4 tanh, 5 sigmoid.
@@ -147,6 +151,7 @@ fn mask8(v: mat2x4<f32>, valid: u32) -> mat2x4<f32> {
     return mat2x4<f32>(select(z, v[0], vec4(0u, 1u, 2u, 3u) < vec4(valid)),
                        select(z, v[1], vec4(4u, 5u, 6u, 7u) < vec4(valid)));
 }
+
 
 // This lane's CPL weights of one k row, from element e (and e2: the second 8 of 16 f32).
 fn load_w(e: u32) -> array<vec4<f32>, 2> {

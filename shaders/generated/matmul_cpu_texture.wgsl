@@ -50,10 +50,14 @@
 // speed of f32 rows for weights of 4 MB and more though they move half the bytes, f16 panels at
 // 1.15-1.6x on the ViT shapes and 1.9-4.5x at M = 12; f32 panels run 1.4x (256x1024x4096) to
 // 2.7x (10x2048x8192) as fast as f32 rows: the gain is the access pattern more than the halving.
-// W 3 (`matmul_cpu_texture`, WeightStorage::F32Texture): the f32 panels' bytes in a read-only
-// storage texture, rows of TEXTURE_WIDTH rgba32float texels, a lane's 8 floats two texels: a
-// texel load costs about half a vec4<u64> storage load here (sampled textures cost as much as
-// storage loads), 1.15-1.27x faster on the ViT shapes.
+// W 3 (`matmul_cpu_texture`, `matmul_cpu_gemv_texture`; WeightStorage::F32Texture*): the f32
+// panels' bytes in a read-only storage texture, rows of TEXTURE_WIDTH rgba32float texels, a
+// lane's 8 floats two texels: a texel load costs about half a vec4<u64> storage load here
+// (sampled textures cost as much as storage loads), 1.15-1.27x faster on the ViT shapes, 1.3-1.8x
+// on the decoder's row-vector shapes. W 4 (`*_f16_texture`, WeightStorage::F16Texture*): the f16
+// panels' bytes as rgba32uint texels, 8 halves a texel; within noise of W 2 on the decoder's
+// shapes (a vec4<u64> already moves 16 halves per load), 1.1x on the tall ones.
+// f16 panels, from a buffer (W 2) or a texture (W 4): the same element indexing.
 // The fused activations, included by every kernel that has them (`#include
 // "common/activation.wgsl"`). The codes are ops::Activation's, substituted at build time:
 // 0 none, 1 QuickGELU x*sigmoid(1.702x), 2 exact (erf) GELU, 3 ReLU, 4 tanh, 5 sigmoid.
@@ -148,11 +152,16 @@ fn mask8(v: mat2x4<f32>, valid: u32) -> mat2x4<f32> {
                        select(z, v[1], vec4(4u, 5u, 6u, 7u) < vec4(valid)));
 }
 
+
+// Texel t of the weight texture (rows of TEXTURE_WIDTH texels).
+fn texel(t: u32) -> vec2<i32> {
+    return vec2<i32>(i32(t % 2048u), i32(t / 2048u));
+}
+
 // This lane's CPL weights of one k row, from element e (and e2: the second 8 of 16 f32).
 fn load_w(e: u32) -> array<vec4<f32>, 2> {
     // Element e is texels 2e and 2e + 1, in one row (the width is even).
-    let t = 2u * e;
-    let c = vec2<i32>(i32(t % 2048u), i32(t / 2048u));
+    let c = texel(2u * e);
     return array<vec4<f32>, 2>(textureLoad(wt, c), textureLoad(wt, c + vec2<i32>(1, 0)));
 }
 

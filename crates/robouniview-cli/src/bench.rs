@@ -20,6 +20,10 @@ use robouniview::weights::{SafetensorsFile, Synthetic, WeightSource};
 /// Stages `bench` knows, in pipeline order.
 pub const STAGES: &[&str] = &["preprocess", "cameras", "vit", "uvformer", "gripper"];
 
+/// The language half as a stage of its own (`--stage language`): the decoder over a prompt of
+/// this many tokens (the bench policy's prompt), the head's feature and one LSTM step.
+pub const LANGUAGE_TOKENS: usize = 10;
+
 #[derive(Debug, Clone)]
 pub struct StageTiming {
     pub name: String,
@@ -113,6 +117,8 @@ fn storage_name(s: WeightStorage) -> &'static str {
         WeightStorage::F16 => "f16",
         WeightStorage::F32Texture => "f32-texture",
         WeightStorage::F32TextureOnly => "f32-texture-only",
+        WeightStorage::F16Texture => "f16-texture",
+        WeightStorage::F16TextureOnly => "f16-texture-only",
     }
 }
 
@@ -302,21 +308,7 @@ pub fn bench_model(
         if profile {
             plan.run(ctx)?;
             if timed {
-                if let Some(g) = plan.stage_gpu_ms(ctx)? {
-                    let mut sums: Vec<(String, f64)> = Vec::new();
-                    for (n, ms) in g {
-                        match sums.iter_mut().find(|(k, _)| *k == n) {
-                            Some(e) => e.1 += ms,
-                            None => sums.push((n, ms)),
-                        }
-                    }
-                    for (n, ms) in sums {
-                        match report.profile.iter_mut().find(|(k, _)| *k == n) {
-                            Some(e) => e.1.push(ms),
-                            None => report.profile.push((n, vec![ms])),
-                        }
-                    }
-                }
+                add_profile(&mut report, plan.stage_gpu_ms(ctx)?);
             }
             continue;
         }
@@ -358,6 +350,99 @@ pub fn bench_model(
         }
     }
     Ok(report)
+}
+
+/// The language half alone (`--stage language`): its weights loaded over a media tensor of the
+/// model's size, then per step one decoder pass over [`LANGUAGE_TOKENS`] tokens, the head's
+/// feature and one LSTM step over a full window, each stage timed by its own submission (GPU
+/// timestamps where offered); `profile`: GPU time per kernel instead.
+#[allow(clippy::too_many_arguments)]
+pub fn bench_language(
+    ctx: &GpuContext,
+    model: &ModelChoice,
+    steps: usize,
+    warmup: usize,
+    seed: u64,
+    profile: bool,
+    storage: WeightStorage,
+) -> Result<BenchReport> {
+    use robouniview::model::language::PolicyCore;
+    if profile && !ctx.has_timestamps() {
+        return Err(Error::BadInput { what: "--profile".into(), message: format!("adapter {} has no timestamp queries", ctx.info.name) });
+    }
+    let t_load = Instant::now();
+    let file;
+    let synthetic = Synthetic { seed };
+    let (cfg, src, name): (ModelConfig, &dyn WeightSource, String) = match model {
+        ModelChoice::Paper => (ModelConfig::paper(), &synthetic, "paper (synthetic weights)".into()),
+        ModelChoice::Tiny => (ModelConfig::tiny(), &synthetic, "tiny (synthetic weights)".into()),
+        ModelChoice::File(p) => {
+            file = SafetensorsFile::open(p)?;
+            (ModelConfig::from_file(&file)?, &file, p.clone())
+        }
+    };
+    let language = cfg.language()?;
+    let rows = cfg.media().map(|m| m.media_rows())?;
+    let media = ctx.tensor("bench.media", &[rows, language.media_width])?;
+    let core = PolicyCore::load(ctx, src, storage, &language, &media)?;
+    let plan = core.bench_plan(ctx, LANGUAGE_TOKENS, &media, profile)?;
+    ctx.wait(None)?;
+    let mut report = report_base(ctx, &name);
+    report.weight_storage = storage;
+    report.load_ms = t_load.elapsed().as_secs_f64() * 1e3;
+    if !profile {
+        report.counts = plan.stats();
+    }
+    let names = plan.stage_names().iter().map(|s| s.to_string()).collect::<Vec<_>>();
+    let mut wall: Vec<Vec<f64>> = vec![Vec::new(); names.len()];
+    let mut gpu: Vec<Vec<f64>> = vec![Vec::new(); names.len()];
+    for step in 0..warmup.max(1) + steps.max(1) {
+        let timed = step >= warmup.max(1);
+        if profile {
+            plan.run(ctx)?;
+            if timed {
+                add_profile(&mut report, plan.stage_gpu_ms(ctx)?);
+            }
+            continue;
+        }
+        for i in 0..names.len() {
+            let t = Instant::now();
+            plan.run_stages(ctx, i..i + 1)?;
+            if timed {
+                wall[i].push(t.elapsed().as_secs_f64() * 1e3);
+                if let Some(g) = plan.stage_gpu_ms(ctx)? {
+                    gpu[i].push(g[i].1);
+                }
+            }
+        }
+    }
+    report.steps = steps.max(1);
+    for (i, n) in names.iter().enumerate() {
+        if !profile {
+            let (median, p90) = percentiles(&wall[i]);
+            let g = (!gpu[i].is_empty()).then(|| percentiles(&gpu[i]).0);
+            report.stages.push(StageTiming { name: n.clone(), median_ms: median, p90_ms: p90, gpu_median_ms: g });
+        }
+    }
+    Ok(report)
+}
+
+/// One step's GPU ms per dispatch, summed by stage/kernel into the report's profile.
+fn add_profile(report: &mut BenchReport, g: Option<Vec<(String, f64)>>) {
+    let Some(g) = g else { return };
+    let mut sums: Vec<(String, f64)> = Vec::new();
+    for (n, ms) in g {
+        match sums.iter_mut().find(|(k, _)| *k == n) {
+            Some(e) => e.1 += ms,
+            None => sums.push((n, ms)),
+        }
+    }
+    for (n, ms) in sums {
+        match report.profile.iter_mut().find(|(k, _)| *k == n) {
+            Some(e) => e.1.push(ms),
+            None => report.profile.push((n, vec![ms])),
+        }
+    }
 }
 
 impl BenchReport {

@@ -55,17 +55,20 @@ impl DeviceArgs {
 struct StorageArgs {
     /// Store the matmul weights on the GPU as f16 (half the weight memory and traffic; sums
     /// stay f32). Any adapter: no shader-f16 feature needed.
-    #[arg(long, conflicts_with = "weights_texture")]
+    #[arg(long)]
     weights_f16: bool,
-    /// Also keep the other f32 matmul weights in textures, which the CPU tile kernel reads (faster
-    /// on lavapipe; twice their memory). The ViT's are textures alone by default on CPU adapters.
+    /// With --weights-f16: the f16 weights in textures, which the CPU kernels read (texture alone on
+    /// CPU adapters). f32 weights are textures alone by default on CPU adapters; without
+    /// --weights-f16 this keeps a texture beside each f32 weight's buffer on other tiers.
     #[arg(long)]
     weights_texture: bool,
 }
 
 impl StorageArgs {
     fn storage(self) -> WeightStorage {
-        if self.weights_f16 {
+        if self.weights_f16 && self.weights_texture {
+            WeightStorage::F16Texture
+        } else if self.weights_f16 {
             WeightStorage::F16
         } else if self.weights_texture {
             WeightStorage::F32Texture
@@ -219,7 +222,8 @@ enum Cmd {
         model: String,
         /// `all` (default): full control steps through the policy, every stage and the whole
         /// step. Or a comma-separated subset of the vision half: preprocess, cameras, vit,
-        /// uvformer, gripper.
+        /// uvformer, gripper. Or `language`: the decoder (10 tokens), head and LSTM alone, which
+        /// `--profile` breaks down by kernel.
         #[arg(long, default_value = "all")]
         stage: String,
         /// Timed steps (the default keeps the paper model on a 2-core CPU adapter near 5 minutes,
@@ -354,6 +358,7 @@ fn run_bench(
     let ctx = GpuContext::new(&gpu)?;
     let report = match matmul {
         Some(m) => bench::bench_matmul(&ctx, bench::parse_matmul(m)?, steps, warmup, storage)?,
+        None if stage == "language" => bench::bench_language(&ctx, &model_choice, steps, warmup, seed, profile, storage)?,
         None => {
             let stages: Vec<String> = if stage == "all" {
                 bench::STAGES.iter().map(|s| s.to_string()).collect()

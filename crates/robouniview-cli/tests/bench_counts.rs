@@ -70,3 +70,20 @@ fn a_batch_reports_its_submission_and_shares_the_vit() {
         assert_eq!(count(two, s, "passes"), 2, "{s}: {j}");
     }
 }
+
+#[test]
+fn the_language_half_benches_alone_and_by_kernel() {
+    let j = bench_json(&["bench", "--model", "tiny", "--stage", "language", "--steps", "1", "--warmup", "0", "--json"]);
+    let stages = &j["stages"];
+    for s in ["decoder", "head", "lstm"] {
+        assert!(stages[s]["median_ms"].as_f64().is_some_and(|ms| ms > 0.0), "{s}: {stages}");
+        assert!(count(stages, s, "dispatches") > 0, "{s}: {stages}");
+    }
+    // The plan records the language stages only.
+    assert!(stages.get("vit").is_none(), "{stages}");
+    let p = bench_json(&["bench", "--model", "tiny", "--stage", "language", "--steps", "1", "--warmup", "0", "--json", "--profile"]);
+    let kernels = p["profile_gpu_median_ms"].as_object().unwrap_or_else(|| panic!("no profile in {p}"));
+    for s in ["decoder/", "head/", "lstm/"] {
+        assert!(kernels.keys().any(|k| k.starts_with(s) && k.contains("matmul")), "no {s} matmul in {kernels:?}");
+    }
+}

@@ -136,6 +136,8 @@ fn main() {
                 WeightStorage::F32Panels => "",
                 WeightStorage::F32Texture => "-texture",
                 WeightStorage::F32TextureOnly => "-texture-only",
+                WeightStorage::F16Texture => "-f16-texture",
+                WeightStorage::F16TextureOnly => "-f16-texture-only",
             };
             let name = format!("{variant:?}{suffix}").to_lowercase();
             println!(

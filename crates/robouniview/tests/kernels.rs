@@ -53,7 +53,7 @@ fn w16(w: &[f32]) -> Vec<f32> {
 fn stored(w: &[f32], storage: WeightStorage) -> Vec<f32> {
     match storage {
         WeightStorage::F32 | WeightStorage::F32Panels | WeightStorage::F32Texture | WeightStorage::F32TextureOnly => w.to_vec(),
-        WeightStorage::F16 => w16(w),
+        WeightStorage::F16 | WeightStorage::F16Texture | WeightStorage::F16TextureOnly => w16(w),
     }
 }
 
@@ -115,7 +115,7 @@ fn rounds_x_to_f16(ctx: &GpuContext, variant: MatmulVariant, storage: WeightStor
         MatmulVariant::Gpu => tier_f16 && (m > ops::matmul::GEMV_MAX_ROWS || !ctx.features.contains(wgpu::Features::SUBGROUP)),
         _ => false,
     };
-    tiles && storage == WeightStorage::F16 && ctx.features.contains(wgpu::Features::SHADER_F16)
+    tiles && storage.is_f16() && ctx.features.contains(wgpu::Features::SHADER_F16)
 }
 
 fn matmul_family(variant: MatmulVariant) {
@@ -154,39 +154,48 @@ fn matmul_cpu_tiles_match_reference() {
     matmul_family(MatmulVariant::CpuTiles);
 }
 
-/// f32 weights in a texture: the tile kernel reads the texture (`matmul_cpu_texture`), the
-/// row-vector kernel of the CPU family the panel buffer beside it.
+/// Weights in a texture beside their buffer: the CPU tile and row-vector kernels read the texture
+/// (`matmul_cpu_texture`, `matmul_cpu_gemv_texture`; f16 as rgba32uint texels,
+/// `matmul_cpu_f16_texture`, `matmul_cpu_gemv_f16_texture`); the other kernels read the buffer,
+/// as for every other storage.
 #[test]
 fn matmul_cpu_texture_weights_match_reference() {
-    matmul_family_in(MatmulVariant::CpuTiles, WeightStorage::F32Texture);
-    matmul_family_in(MatmulVariant::Cpu, WeightStorage::F32Texture);
+    for storage in [WeightStorage::F32Texture, WeightStorage::F16Texture] {
+        for variant in [MatmulVariant::CpuTiles, MatmulVariant::CpuGemv] {
+            matmul_family_in(variant, storage);
+        }
+    }
 }
 
-/// f32 weights in a texture alone (the ViT's on the `cpu` tier): the CPU family runs the tile
-/// kernel at any height, the remainder blocks included (514 = 16 x 32 + 2 rows: ROWS 2), against
-/// the f64 reference; every x here ends on a 32-byte boundary (m * k a multiple of 8), as the tile
-/// kernel needs. A kernel that reads a buffer is an error naming the weight's shape.
+/// Weights in a texture alone (every f32 weight on the `cpu` tier): the CPU kernels run every
+/// height, the remainder blocks included (514 = 16 x 32 + 2 rows: ROWS 2), against the f64
+/// reference, with x of any length (storage buffers end on 32-byte boundaries, so no x view
+/// overruns the kernels' 32-byte loads). A kernel that reads a buffer is an error naming the
+/// weight's shape.
 #[test]
-fn matmul_texture_only_weights_run_the_tile_kernel() {
+fn matmul_texture_only_weights_run_the_cpu_kernels() {
     let ctx = context();
     if !ops::texture_only_supported(&ctx) {
         eprintln!("skipped: {} cannot hold texture-only weights", ctx.describe_kernels());
         return;
     }
     let mut rng = Rng::new(7);
-    let shapes = [(514, 64, 96), (257, 1024, 100), (17, 64, 65), (2, 8, 7), (40, 24, 200), (33, 16, 64)];
-    for (i, &(m, k, n)) in shapes.iter().enumerate() {
-        for variant in [MatmulVariant::Cpu, MatmulVariant::CpuTiles, MatmulVariant::CpuGemv] {
-            check_matmul(&ctx, variant, WeightStorage::F32TextureOnly, m, k, n, acts()[i % 6], i % 2 == 0, i % 3 == 0, &mut rng);
+    let shapes =
+        [(514, 64, 96), (257, 1024, 100), (17, 64, 65), (2, 8, 7), (40, 24, 200), (33, 16, 64), (3, 5, 7), (31, 100, 129), (1, 1, 1)];
+    for storage in [WeightStorage::F32TextureOnly, WeightStorage::F16TextureOnly] {
+        for (i, &(m, k, n)) in shapes.iter().enumerate() {
+            for variant in [MatmulVariant::Cpu, MatmulVariant::CpuTiles, MatmulVariant::CpuGemv] {
+                check_matmul(&ctx, variant, storage, m, k, n, acts()[i % 6], i % 2 == 0, i % 3 == 0, &mut rng);
+            }
         }
-    }
-    let lin = linear(&ctx, 64, 96, &rng.vec(64 * 96, 0.1), None, WeightStorage::F32TextureOnly);
-    assert_eq!(lin.w_t.buffer.size(), 16, "the context's placeholder, no weight buffer");
-    let (x, y) = (ctx.tensor("x", &[40, 64]).unwrap(), ctx.tensor("y", &[40, 96]).unwrap());
-    for variant in [MatmulVariant::Naive, MatmulVariant::Gpu, MatmulVariant::GpuTiles64] {
-        let mut plan = PlanBuilder::new(&ctx);
-        let err = matmul_with(&mut plan, variant, x.mat(), 40, &lin, y.mat(), Activation::None, false).unwrap_err().to_string();
-        assert!(err.contains("[64, 96]") && err.contains("texture"), "{variant:?}: {err}");
+        let lin = linear(&ctx, 64, 96, &rng.vec(64 * 96, 0.1), None, storage);
+        assert_eq!(lin.w_t.buffer.size(), 16, "the context's placeholder, no weight buffer");
+        let (x, y) = (ctx.tensor("x", &[40, 64]).unwrap(), ctx.tensor("y", &[40, 96]).unwrap());
+        for variant in [MatmulVariant::Naive, MatmulVariant::Gpu, MatmulVariant::GpuTiles64] {
+            let mut plan = PlanBuilder::new(&ctx);
+            let err = matmul_with(&mut plan, variant, x.mat(), 40, &lin, y.mat(), Activation::None, false).unwrap_err().to_string();
+            assert!(err.contains("[64, 96]") && err.contains("texture"), "{storage:?} {variant:?}: {err}");
+        }
     }
 }
 

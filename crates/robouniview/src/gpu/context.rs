@@ -405,13 +405,18 @@ impl GpuContext {
         Ok(buffer)
     }
 
-    /// The size a buffer of `size` bytes gets (at least 4, a multiple of 4), or an error naming
+    /// The size a buffer of `size` bytes gets (at least 4, a multiple of 4, of 32 for storage
+    /// buffers), or an error naming
     /// it when it passes the adapter's limits: `max_buffer_size`, and for storage buffers (every
     /// one is bound whole) `max_storage_buffer_binding_size` and the 2^32 - 1 elements a kernel's u32
     /// index reaches (so every element count and offset of a storage buffer fits a u32). Checked before the buffer exists, so the request never reaches the driver.
     pub fn check_buffer_size(&self, label: &str, size: u64, usage: wgpu::BufferUsages) -> Result<u64> {
         let too_large = |message: String| Error::TooLarge { what: format!("buffer `{label}`"), message };
-        let size = size.max(4).checked_next_multiple_of(4).ok_or_else(|| too_large(format!("{size} bytes overflow")))?;
+        // Storage buffers end on a 32-byte boundary: the CPU matmul kernels read x and w as
+        // 32-byte elements, so with this every view of a tensor suits them (`cpu_kernels_fit`),
+        // and a weight held only as a texture never meets an x it cannot multiply.
+        let align = if usage.contains(wgpu::BufferUsages::STORAGE) { 32 } else { 4 };
+        let size = size.max(4).checked_next_multiple_of(align).ok_or_else(|| too_large(format!("{size} bytes overflow")))?;
         if size > self.limits.max_buffer_size {
             return Err(too_large(format!("it needs {size} bytes, the adapter allows {} per buffer", self.limits.max_buffer_size)));
         }

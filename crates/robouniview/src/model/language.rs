@@ -284,6 +284,25 @@ impl PolicyCore {
         0
     }
 
+    /// A plan for benchmarks: one decoder pass over `tokens` tokens (1 to the decoder's maximum)
+    /// and the head's feature (stages `decoder`, `head`), then one LSTM step over a full window
+    /// (`lstm`), reading whatever the buffers hold. With `profile` every dispatch is timed as a
+    /// stage of its own (`bench --stage language --profile`).
+    pub fn bench_plan(&self, ctx: &GpuContext, tokens: usize, media: &GpuTensor, profile: bool) -> Result<Plan> {
+        if tokens == 0 || tokens > MAX_TOKENS {
+            return Err(Error::BadInput { what: "tokens".into(), message: format!("{tokens} is not in 1..={MAX_TOKENS}") });
+        }
+        let mut plan = if profile { PlanBuilder::profiling(ctx) } else { PlanBuilder::new(ctx) };
+        plan.stage("decoder");
+        self.decoder.record(&mut plan, tokens, media)?;
+        plan.stage("head");
+        self.head.record_feature(&mut plan, self.decoder.hidden(), tokens)?;
+        plan.stage("lstm");
+        let window = self.head_plans.len() - 2;
+        self.head.record_step(&mut plan, window, None, (LSTM_FLAG, HEADS_FLAG, &self.flags))?;
+        plan.finish()
+    }
+
     /// Robot slots (chosen at load).
     pub fn robots(&self) -> usize {
         self.robots.len()

@@ -70,22 +70,11 @@ pub struct LinearParts {
     /// cross-attention: the gate is a constant at inference, so it is folded into the weight;
     /// with f16 storage the scaled weight is what gets rounded).
     tanh_gate: Option<TensorSpec>,
-    /// Every product with this weight can run the CPU tile kernel (its x buffers end on a
-    /// 32-byte boundary, see [`LinearParts::tile_kernel_only`]).
-    tile_kernel_only: bool,
 }
 
 impl LinearParts {
     pub fn new(weight: TensorSpec) -> Self {
-        Self { weight, biases: Vec::new(), tanh_gate: None, tile_kernel_only: false }
-    }
-    /// The caller vouches that every product with this weight suits the CPU tile kernel (every
-    /// x value in a whole 32-byte element of its buffer: `cpu_kernels_fit` in ops/matmul.rs).
-    /// With f32 storage on a context that supports it ([`crate::ops::texture_only_supported`])
-    /// the weight is then uploaded as [`WeightStorage::F32TextureOnly`], a texture and no buffer.
-    pub fn tile_kernel_only(mut self, yes: bool) -> Self {
-        self.tile_kernel_only = yes;
-        self
+        Self { weight, biases: Vec::new(), tanh_gate: None }
     }
     pub fn bias(mut self, bias: TensorSpec) -> Self {
         self.biases.push(bias);
@@ -260,7 +249,7 @@ pub struct Loader<'a> {
     src: &'a dyn WeightSource,
     /// How Linear weights (not biases, norms, embeddings or other tensors) are stored on the GPU.
     storage: WeightStorage,
-    /// Whether the context can hold weights as [`WeightStorage::F32TextureOnly`].
+    /// Whether the context can hold weights as textures alone ([`crate::ops::texture_only_supported`]).
     texture_only: bool,
     expected: HashMap<String, Vec<usize>>,
     read: RefCell<HashSet<String>>,
@@ -393,12 +382,14 @@ impl Store<Gpu> for Loader<'_> {
         if scale != 1.0 {
             v.iter_mut().for_each(|x| *x *= scale);
         }
-        // f32 weights that only the tile kernel multiplies by need no buffer beside the texture
-        // it reads (docs/kernels.md, "Weights through textures").
+        // On the cpu tier every product runs a CPU kernel, and those read f32 weights from a
+        // texture faster than from a buffer, so f32 weights need no buffer beside it
+        // (docs/kernels.md, "Weights through textures").
+        // f16 weights stay buffers unless asked for as textures: as rgba32uint texels they ran
+        // within noise of the buffer on the decoder.
         let storage = match self.storage {
-            WeightStorage::F32 | WeightStorage::F32Panels | WeightStorage::F32Texture if parts.tile_kernel_only && self.texture_only => {
-                WeightStorage::F32TextureOnly
-            }
+            WeightStorage::F32 | WeightStorage::F32Panels | WeightStorage::F32Texture if self.texture_only => WeightStorage::F32TextureOnly,
+            WeightStorage::F16Texture if self.texture_only => WeightStorage::F16TextureOnly,
             s => s,
         };
         let mut lin = Linear::upload(self.ctx, &w.name, k, n, &transpose(&v, n, k), None, storage)?;

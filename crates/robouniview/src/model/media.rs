@@ -145,7 +145,8 @@ impl MediaEncoder {
     /// returns the number of copies recorded.
     pub(crate) fn load_slot_images(&self, enc: &mut wgpu::CommandEncoder, slot: usize) -> usize {
         let (Some([src, ..]), dst) = (self.slots.get(slot), self.vit.images()) else { return 0 };
-        let bytes = src.buffer.size();
+        // The image's bytes, not its buffer's (which may be padded).
+        let bytes = (src.numel() * 4) as u64;
         let at = slot as u64 * bytes;
         if at + bytes <= dst.buffer.size() {
             enc.copy_buffer_to_buffer(&src.buffer, 0, &dst.buffer, at, Some(bytes));

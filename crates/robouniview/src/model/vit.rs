@@ -36,16 +36,10 @@ impl HasWeights for VisionConfig {
         let c = self;
         c.validate()?;
         let (d, p, eps) = (c.width, c.patch_size, c.ln_eps);
-        let (t, conv_k) = (c.tokens(), 3 * p * p);
         let vb = vb.pp("vision_encoder.visual");
-        // The CPU tile kernel can run every ViT product (at any height, texture-only weights take
-        // it) when each x buffer ends on a 32-byte boundary: its rows (images x tokens) times K a
-        // multiple of 8 floats for one image, hence for any number of them. Those weights can
-        // then live in a texture alone (`LinearParts::tile_kernel_only`).
-        let tiles = |rows_per_image: usize, k: usize| (rows_per_image * k).is_multiple_of(8);
         let linear = |s: &Scope<K>, leaf: &str, n: usize, k: usize| {
             let parts = LinearParts::new(s.weight_spec(&format!("{leaf}.weight"), &[n, k])).bias(s.bias_spec(&format!("{leaf}.bias"), n));
-            s.linear_parts(parts.tile_kernel_only(tiles(t + 1, k)))
+            s.linear_parts(parts)
         };
         let block = |i: usize| -> Result<Block<K>> {
             let b = vb.pp("transformer.resblocks").pp(i);
@@ -53,7 +47,7 @@ impl HasWeights for VisionConfig {
             let in_proj = LinearParts::new(b.weight_spec("attn.in_proj_weight", &[3 * d, d])).bias(b.bias_spec("attn.in_proj_bias", 3 * d));
             Ok(Block {
                 ln_1: b.layernorm("ln_1", d, eps)?,
-                in_proj: b.linear_parts(in_proj.tile_kernel_only(tiles(t + 1, d)))?,
+                in_proj: b.linear_parts(in_proj)?,
                 out_proj: linear(&b, "attn.out_proj", d, d)?,
                 ln_2: b.layernorm("ln_2", d, eps)?,
                 c_fc: linear(&b, "mlp.c_fc", c.mlp_dim, d)?,
@@ -63,7 +57,7 @@ impl HasWeights for VisionConfig {
         Ok(Weights {
             blocks: (0..c.layers).map(block).collect::<Result<_>>()?,
             // The patch conv (stride = kernel = p, no bias) is a Linear over flattened patches.
-            conv1: vb.linear_parts(LinearParts::new(vb.weight_spec("conv1.weight", &[d, 3, p, p])).tile_kernel_only(tiles(t, conv_k)))?,
+            conv1: vb.linear_parts(LinearParts::new(vb.weight_spec("conv1.weight", &[d, 3, p, p])))?,
             class_embedding: vb.tensor("class_embedding", &[d], Init::Std(0.5))?,
             positional_embedding: vb.tensor("positional_embedding", &[c.tokens() + 1, d], Init::Std(0.5))?,
             ln_pre: vb.layernorm("ln_pre", d, eps)?,
@@ -131,7 +125,7 @@ impl Vit {
     }
 
     /// How each matmul weight ended up stored: conv1, then each block's in_proj, out_proj, c_fc,
-    /// c_proj (texture-only on the `cpu` tier with f32 weights, see [`LinearParts::tile_kernel_only`]).
+    /// c_proj (texture-only on the `cpu` tier with f32 weights, see [`crate::ops::texture_only_supported`]).
     pub fn weight_storages(&self) -> Vec<WeightStorage> {
         let blocks = self.w.blocks.iter().flat_map(|b| [&b.in_proj, &b.out_proj, &b.c_fc, &b.c_proj]);
         std::iter::once(&self.w.conv1).chain(blocks).map(|l| l.storage).collect()

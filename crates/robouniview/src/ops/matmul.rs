@@ -86,17 +86,28 @@ pub enum WeightStorage {
     /// One f32 per weight in 64-column panels (see [`f32_panels`]): what f32 weights are
     /// uploaded as.
     F32Panels,
-    /// [`Self::F32Panels`], plus the same bytes in a read-only storage texture that the CPU tile
-    /// kernel (`matmul_cpu_texture`) reads instead of the buffer: on lavapipe a texel load costs
-    /// about half a storage load with a computed offset (docs/kernels.md, "Weights through
-    /// textures"). Every other kernel reads the buffer, so the weight takes twice the memory.
-    /// Weights too large for one texture are uploaded as [`Self::F32Panels`].
+    /// [`Self::F32Panels`], plus the same bytes in a read-only storage texture that the CPU
+    /// kernels (`matmul_cpu_texture`, `matmul_cpu_gemv_texture`) read instead of the buffer: on
+    /// lavapipe a texel load costs about half a storage load with a computed offset
+    /// (docs/kernels.md, "Weights through textures"). Every other kernel reads the buffer, so the
+    /// weight takes twice the memory. Weights too large for one texture are uploaded as
+    /// [`Self::F32Panels`].
     F32Texture,
-    /// The texture of [`Self::F32Texture`] alone, no buffer: for weights whose every product runs
-    /// the CPU tile kernel (the ViT's, see [`texture_only_supported`]). Any other kernel has no
-    /// weights to read, so a product that resolves to one is an error. Weights too large for one
-    /// texture are uploaded as [`Self::F32Panels`].
+    /// The texture of [`Self::F32Texture`] alone, no buffer: what every f32 weight is loaded as
+    /// on the `cpu` tier (see [`texture_only_supported`]), where every product runs a CPU kernel.
+    /// Any other kernel has no weights to read, so a product that resolves to one (a forced
+    /// variant) is an error. Weights too large for one texture are uploaded as
+    /// [`Self::F32Panels`].
     F32TextureOnly,
+    /// [`Self::F16`], plus the same bytes in a read-only rgba32uint storage texture (8 halves per
+    /// texel) that the CPU kernels read instead of the buffer (`matmul_cpu_f16_texture`,
+    /// `matmul_cpu_gemv_f16_texture`). Weights too large for one texture are uploaded as
+    /// [`Self::F16`].
+    F16Texture,
+    /// The texture of [`Self::F16Texture`] alone, no buffer: what f16 weights asked for as
+    /// [`Self::F16Texture`] are loaded as on the `cpu` tier (see [`texture_only_supported`]).
+    /// Weights too large for one texture are uploaded as [`Self::F16`].
+    F16TextureOnly,
 }
 
 impl WeightStorage {
@@ -104,7 +115,7 @@ impl WeightStorage {
     pub fn bytes(self, k: usize, n: usize) -> usize {
         match self {
             Self::F32 => k * n * 4,
-            Self::F16 => k * n.next_multiple_of(PANEL) * 2,
+            Self::F16 | Self::F16Texture | Self::F16TextureOnly => k * n.next_multiple_of(PANEL) * 2,
             Self::F32Panels | Self::F32Texture | Self::F32TextureOnly => k * n.next_multiple_of(PANEL) * 4,
         }
     }
@@ -114,8 +125,18 @@ impl WeightStorage {
         match self {
             Self::F32 => 0,
             Self::F32Panels | Self::F32Texture | Self::F32TextureOnly => 1,
-            Self::F16 => 2,
+            Self::F16 | Self::F16Texture | Self::F16TextureOnly => 2,
         }
+    }
+
+    /// Whether the weight is held as a texture alone, with no buffer.
+    pub fn texture_only(self) -> bool {
+        matches!(self, Self::F32TextureOnly | Self::F16TextureOnly)
+    }
+
+    /// Whether the weight is stored as halves.
+    pub fn is_f16(self) -> bool {
+        matches!(self, Self::F16 | Self::F16Texture | Self::F16TextureOnly)
     }
 }
 
@@ -165,12 +186,23 @@ impl Linear {
             WeightStorage::F32Texture | WeightStorage::F32TextureOnly => {
                 let mut panels = f32_panels(w_t, k, n);
                 let len = panels.len();
-                let texture = texture_upload(ctx, label, &mut panels)?;
+                let texture = texture_upload(ctx, label, &mut panels, wgpu::TextureFormat::Rgba32Float)?;
                 let values = bytemuck::cast_slice(&panels[..len]);
                 match (texture, storage) {
                     (Some(t), WeightStorage::F32TextureOnly) => (ctx.dummy().clone(), WeightStorage::F32TextureOnly, Some(t)),
                     (Some(t), _) => (ctx.upload_bytes(label, values)?, WeightStorage::F32Texture, Some(t)),
                     (None, _) => (ctx.upload_bytes(label, values)?, WeightStorage::F32Panels, None),
+                }
+            }
+            WeightStorage::F16Texture | WeightStorage::F16TextureOnly => {
+                let mut panels = f16_panels(w_t, k, n);
+                let len = panels.len();
+                let texture = texture_upload(ctx, label, &mut panels, wgpu::TextureFormat::Rgba32Uint)?;
+                let values = bytemuck::cast_slice(&panels[..len]);
+                match (texture, storage) {
+                    (Some(t), WeightStorage::F16TextureOnly) => (ctx.dummy().clone(), WeightStorage::F16TextureOnly, Some(t)),
+                    (Some(t), _) => (ctx.upload_bytes(label, values)?, WeightStorage::F16Texture, Some(t)),
+                    (None, _) => (ctx.upload_bytes(label, values)?, WeightStorage::F16, None),
                 }
             }
             WeightStorage::F16 => (ctx.upload_bytes(label, bytemuck::cast_slice(&f16_panels(w_t, k, n)))?, WeightStorage::F16, None),
@@ -179,17 +211,24 @@ impl Linear {
     }
 }
 
-/// `values` (f32 panels) as an rgba32float texture, rows of [`TEXTURE_WIDTH`] texels, the last
-/// row padded with zeros (in `values` itself: a weight is not copied again); `None`, `values`
-/// untouched, when it would be taller than the context allows.
-fn texture_upload(ctx: &GpuContext, label: &str, values: &mut Vec<f32>) -> Result<Option<wgpu::TextureView>> {
+/// `values` (f32 or f16 panels) as a texture of `format` (rgba32float, or rgba32uint for halves:
+/// 16 bytes a texel either way), rows of [`TEXTURE_WIDTH`] texels, the last row padded with zeros
+/// (in `values` itself: a weight is not copied again); `None`, `values` untouched, when it would
+/// be taller than the context allows.
+fn texture_upload<T: bytemuck::Pod + Default>(
+    ctx: &GpuContext,
+    label: &str,
+    values: &mut Vec<T>,
+    format: wgpu::TextureFormat,
+) -> Result<Option<wgpu::TextureView>> {
+    let per_texel = 16 / std::mem::size_of::<T>();
     let width = TEXTURE_WIDTH as usize;
-    let height = values.len().div_ceil(4 * width).max(1);
+    let height = values.len().div_ceil(per_texel * width).max(1);
     if width > ctx.limits.max_texture_dimension_2d as usize || height > ctx.limits.max_texture_dimension_2d as usize {
         return Ok(None);
     }
     ctx.count_texture_bytes((height * width * 16) as u64);
-    values.resize(height * width * 4, 0.0);
+    values.resize(height * width * per_texel, T::default());
     let size = wgpu::Extent3d { width: width as u32, height: height as u32, depth_or_array_layers: 1 };
     let texture = ctx.device.create_texture(&wgpu::TextureDescriptor {
         label: Some(label),
@@ -197,7 +236,7 @@ fn texture_upload(ctx: &GpuContext, label: &str, values: &mut Vec<f32>) -> Resul
         mip_level_count: 1,
         sample_count: 1,
         dimension: wgpu::TextureDimension::D2,
-        format: wgpu::TextureFormat::Rgba32Float,
+        format,
         usage: wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::COPY_DST,
         view_formats: &[],
     });
@@ -208,19 +247,26 @@ fn texture_upload(ctx: &GpuContext, label: &str, values: &mut Vec<f32>) -> Resul
         size,
     );
     // Staged like buffer uploads, so a model's textures do not pile up in the queue.
-    ctx.note_upload((values.len() * 4) as u64)?;
+    ctx.note_upload(std::mem::size_of_val(values.as_slice()) as u64)?;
     Ok(Some(texture.create_view(&wgpu::TextureViewDescriptor::default())))
 }
 
-/// Whether `ctx` can hold weights as [`WeightStorage::F32TextureOnly`]: the `cpu` tier, whose
-/// tile kernel is the one that reads them, on an adapter where that kernel runs (64-bit integers,
-/// subgroups of 8 or more, as [`cpu_kernels_fit`] asks) and that offers read-only storage textures
-/// of rgba32float. The caller vouches for the products: every one has to take the tile kernel.
+/// Whether `ctx` can hold weights as textures alone ([`WeightStorage::F32TextureOnly`],
+/// [`WeightStorage::F16TextureOnly`]): the `cpu` tier, whose kernels are the ones that read them,
+/// on an adapter where they run (64-bit integers, subgroups of 8 or more, as [`cpu_kernels_fit`]
+/// asks) and that offers read-only storage textures of rgba32float and rgba32uint. On that tier
+/// every product resolves to a CPU kernel: the family's choice, and storage buffers end on 32-byte
+/// boundaries (`GpuContext::check_buffer_size`), so [`cpu_kernels_fit`] holds for every x view.
 pub fn texture_only_supported(ctx: &GpuContext) -> bool {
-    let format = ctx.adapter.get_texture_format_features(wgpu::TextureFormat::Rgba32Float);
-    let readable = format.allowed_usages.contains(wgpu::TextureUsages::STORAGE_BINDING)
-        && format.flags.contains(wgpu::TextureFormatFeatureFlags::STORAGE_READ_ONLY);
-    ctx.tier == KernelTier::Cpu && readable && cpu_kernels_run_on(ctx)
+    let readable = |f| {
+        let format = ctx.adapter.get_texture_format_features(f);
+        format.allowed_usages.contains(wgpu::TextureUsages::STORAGE_BINDING)
+            && format.flags.contains(wgpu::TextureFormatFeatureFlags::STORAGE_READ_ONLY)
+    };
+    ctx.tier == KernelTier::Cpu
+        && readable(wgpu::TextureFormat::Rgba32Float)
+        && readable(wgpu::TextureFormat::Rgba32Uint)
+        && cpu_kernels_run_on(ctx)
 }
 
 /// Width of the column panels of uploaded weights: the tile width of the `matmul_cpu` and
@@ -330,7 +376,7 @@ pub fn matmul_with(
         return Ok(());
     }
     let need = lin.storage.bytes(k, n) as u64;
-    if lin.storage != WeightStorage::F32TextureOnly && lin.w_t.buffer.size() < need {
+    if !lin.storage.texture_only() && lin.w_t.buffer.size() < need {
         return Err(Error::shape(
             "matmul",
             format!("weight {:?} in {:?} needs {need} bytes, its buffer has {}", lin.w_t.shape, lin.storage, lin.w_t.buffer.size()),
@@ -341,11 +387,12 @@ pub fn matmul_with(
     let bindings: Vec<Binding> = buffers.iter().map(|b| Binding::Buffer((*b).clone())).collect();
     let w = lin.storage.layout();
     let variant = resolve(ctx, variant, &x, m, k, n, lin.storage);
-    if lin.storage == WeightStorage::F32TextureOnly && (variant != MatmulVariant::CpuTiles || lin.texture.is_none()) {
+    let cpu_variant = matches!(variant, MatmulVariant::CpuTiles | MatmulVariant::CpuGemv);
+    if lin.storage.texture_only() && (!cpu_variant || lin.texture.is_none()) {
         return Err(Error::shape(
             "matmul",
             format!(
-                "weight {:?} is stored only as a texture, which only the CPU tile kernel reads, but this {m}-row product resolves to {variant:?}",
+                "weight {:?} is stored only as a texture, which only the CPU kernels read, but this {m}-row product resolves to {variant:?}",
                 lin.w_t.shape
             ),
         ));
@@ -363,10 +410,16 @@ pub fn matmul_with(
             // (257 rows: 8 x 32 + 1). Each ROWS is a pipeline of its own, compiled on first use (a
             // few seconds on lavapipe).
             let mut bindings = bindings;
-            let (source, cols) = if let (MatmulVariant::CpuTiles, Some(t)) = (variant, &lin.texture) {
+            let tiles = variant == MatmulVariant::CpuTiles;
+            let (source, cols) = if let Some(t) = &lin.texture {
                 bindings[1] = Binding::Texture(t.clone());
-                (&kernels::MATMUL_CPU_TEXTURE, CPU_COLS)
-            } else if variant == MatmulVariant::CpuTiles {
+                match (tiles, lin.storage.is_f16()) {
+                    (true, false) => (&kernels::MATMUL_CPU_TEXTURE, CPU_COLS),
+                    (true, true) => (&kernels::MATMUL_CPU_F16_TEXTURE, CPU_COLS),
+                    (false, false) => (&kernels::MATMUL_CPU_GEMV_TEXTURE, GEMV_COLS),
+                    (false, true) => (&kernels::MATMUL_CPU_GEMV_F16_TEXTURE, GEMV_COLS),
+                }
+            } else if tiles {
                 (pick(&[&kernels::MATMUL_CPU, &kernels::MATMUL_CPU_PANELS, &kernels::MATMUL_CPU_F16], w), CPU_COLS)
             } else {
                 (pick(&[&kernels::MATMUL_CPU_GEMV, &kernels::MATMUL_CPU_GEMV_PANELS, &kernels::MATMUL_CPU_GEMV_F16], w), GEMV_COLS)
@@ -399,14 +452,14 @@ pub fn matmul_with(
         MatmulVariant::GpuTiles | MatmulVariant::GpuTilesF16 => {
             let source = match (variant, lin.storage) {
                 (MatmulVariant::GpuTilesF16, _) => &kernels::MATMUL_GPU_TILES_SHADER_F16,
-                (_, WeightStorage::F16) => &kernels::MATMUL_GPU_TILES_F16,
+                (_, s) if s.is_f16() => &kernels::MATMUL_GPU_TILES_F16,
                 _ => &kernels::MATMUL_GPU_TILES,
             };
             let pipeline = ctx.kernel(source, &[])?;
             dispatch_rows(plan, &pipeline, &params, &bindings, 0, m, GPU_BIG_TILE, n.div_ceil(GPU_BIG_TILE))?;
         }
         MatmulVariant::GpuCoop => {
-            let source = if lin.storage == WeightStorage::F16 { &kernels::MATMUL_GPU_COOP_F16 } else { &kernels::MATMUL_GPU_COOP };
+            let source = if lin.storage.is_f16() { &kernels::MATMUL_GPU_COOP_F16 } else { &kernels::MATMUL_GPU_COOP };
             let pipeline = ctx.kernel(source, &[("WG", ctx.info.subgroup_max_size.max(1) as f64)])?;
             dispatch_rows(plan, &pipeline, &params, &bindings, 0, m, COOP_TILE, n.div_ceil(COOP_TILE))?;
         }
@@ -424,11 +477,8 @@ fn resolve(ctx: &GpuContext, variant: MatmulVariant, x: &MatView, m: usize, k: u
     use MatmulVariant as V;
     let panels = storage != WeightStorage::F32;
     let subgroups = ctx.features.contains(wgpu::Features::SUBGROUP);
-    let f16_ops = ctx.features.contains(wgpu::Features::SHADER_F16) && storage == WeightStorage::F16;
+    let f16_ops = ctx.features.contains(wgpu::Features::SHADER_F16) && storage.is_f16();
     let v = match variant {
-        // The row-vector kernel has no texture variant: texture-only weights run the tile kernel
-        // at any height (ROWS 1..32 for short products).
-        V::Cpu | V::CpuGemv if storage == WeightStorage::F32TextureOnly => V::CpuTiles,
         V::Cpu if m <= GEMV_MAX_ROWS => V::CpuGemv,
         V::Cpu => V::CpuTiles,
         V::Gpu if m <= GEMV_MAX_ROWS && subgroups => V::GpuGemv,
