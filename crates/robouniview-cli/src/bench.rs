@@ -7,7 +7,7 @@ use std::time::Instant;
 use crate::synthetic::{synthetic_image, SyntheticStep, TINY_TOKENIZER};
 use robouniview::camera::Camera;
 use robouniview::error::{Error, Result};
-use robouniview::gpu::{GpuContext, PlanBuilder, PlanStats, StageCounts};
+use robouniview::gpu::{GpuContext, Plan, PlanBuilder, PlanStats, StageCounts};
 use robouniview::model::config::ModelConfig;
 use robouniview::model::media::MediaEncoder;
 use robouniview::model::probe::Stepwise;
@@ -235,16 +235,8 @@ pub fn bench_model(
         }
     }
     let t_load = Instant::now();
-    let file;
-    let synthetic = Synthetic { seed };
-    let (cfg, src, name): (ModelConfig, &dyn WeightSource, String) = match model {
-        ModelChoice::Paper => (ModelConfig::paper(), &synthetic, "paper (synthetic weights)".into()),
-        ModelChoice::Tiny => (ModelConfig::tiny(), &synthetic, "tiny (synthetic weights)".into()),
-        ModelChoice::File(p) => {
-            file = SafetensorsFile::open(p)?;
-            (ModelConfig::from_file(&file)?, &file, p.clone())
-        }
-    };
+    let source = BenchSource::open(model, seed)?;
+    let (cfg, src, name) = (source.cfg.clone(), source.weights(), source.name.clone());
     let vc = cfg.vision.clone();
     // With the UVFormer and gripper branch configured, the vision half is benchmarked whole.
     let mut vision = match cfg.media() {
@@ -317,14 +309,7 @@ pub fn bench_model(
             if !w && timed {
                 continue;
             }
-            let t = Instant::now();
-            plan.run_stages(ctx, i..i + 1)?;
-            if timed {
-                wall[i].push(t.elapsed().as_secs_f64() * 1e3);
-                if let Some(g) = plan.stage_gpu_ms(ctx)? {
-                    gpu[i].push(g[i].1);
-                }
-            }
+            run_stage_timed(ctx, &plan, i, timed.then_some((&mut wall[i], &mut gpu[i])))?;
         }
     }
     report.steps = steps.max(1);
@@ -371,16 +356,8 @@ pub fn bench_language(
         return Err(Error::BadInput { what: "--profile".into(), message: format!("adapter {} has no timestamp queries", ctx.info.name) });
     }
     let t_load = Instant::now();
-    let file;
-    let synthetic = Synthetic { seed };
-    let (cfg, src, name): (ModelConfig, &dyn WeightSource, String) = match model {
-        ModelChoice::Paper => (ModelConfig::paper(), &synthetic, "paper (synthetic weights)".into()),
-        ModelChoice::Tiny => (ModelConfig::tiny(), &synthetic, "tiny (synthetic weights)".into()),
-        ModelChoice::File(p) => {
-            file = SafetensorsFile::open(p)?;
-            (ModelConfig::from_file(&file)?, &file, p.clone())
-        }
-    };
+    let source = BenchSource::open(model, seed)?;
+    let (cfg, src, name) = (source.cfg.clone(), source.weights(), source.name.clone());
     let language = cfg.language()?;
     let rows = cfg.media().map(|m| m.media_rows())?;
     let media = ctx.tensor("bench.media", &[rows, language.media_width])?;
@@ -406,14 +383,7 @@ pub fn bench_language(
             continue;
         }
         for i in 0..names.len() {
-            let t = Instant::now();
-            plan.run_stages(ctx, i..i + 1)?;
-            if timed {
-                wall[i].push(t.elapsed().as_secs_f64() * 1e3);
-                if let Some(g) = plan.stage_gpu_ms(ctx)? {
-                    gpu[i].push(g[i].1);
-                }
-            }
+            run_stage_timed(ctx, &plan, i, timed.then_some((&mut wall[i], &mut gpu[i])))?;
         }
     }
     report.steps = steps.max(1);
@@ -425,6 +395,48 @@ pub fn bench_language(
         }
     }
     Ok(report)
+}
+
+/// Stage `i` of `plan` as a submission of its own; `times`: where its wall and GPU ms go.
+fn run_stage_timed(ctx: &GpuContext, plan: &Plan, i: usize, times: Option<(&mut Vec<f64>, &mut Vec<f64>)>) -> Result<()> {
+    let t = Instant::now();
+    plan.run_stages(ctx, i..i + 1)?;
+    if let Some((wall, gpu)) = times {
+        wall.push(t.elapsed().as_secs_f64() * 1e3);
+        if let Some(g) = plan.stage_gpu_ms(ctx)? {
+            gpu.push(g[i].1);
+        }
+    }
+    Ok(())
+}
+
+/// The weights a model bench loads: synthetic (paper, tiny) or a file, with its configuration.
+struct BenchSource {
+    cfg: ModelConfig,
+    name: String,
+    synthetic: Synthetic,
+    file: Option<SafetensorsFile>,
+}
+
+impl BenchSource {
+    fn open(model: &ModelChoice, seed: u64) -> Result<Self> {
+        let synthetic = Synthetic { seed };
+        Ok(match model {
+            ModelChoice::Paper => Self { cfg: ModelConfig::paper(), name: "paper (synthetic weights)".into(), synthetic, file: None },
+            ModelChoice::Tiny => Self { cfg: ModelConfig::tiny(), name: "tiny (synthetic weights)".into(), synthetic, file: None },
+            ModelChoice::File(p) => {
+                let file = SafetensorsFile::open(p)?;
+                Self { cfg: ModelConfig::from_file(&file)?, name: p.clone(), synthetic, file: Some(file) }
+            }
+        })
+    }
+
+    fn weights(&self) -> &dyn WeightSource {
+        match &self.file {
+            Some(f) => f,
+            None => &self.synthetic,
+        }
+    }
 }
 
 /// One step's GPU ms per dispatch, summed by stage/kernel into the report's profile.
