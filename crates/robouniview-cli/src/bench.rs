@@ -139,7 +139,9 @@ pub fn bench_matmul(
         (0..len).map(|i| ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) >> 8) as f32 / (1u32 << 24) as f32 - 0.5).collect()
     };
     let x = ctx.upload("bench.x", &[m, k], &fill(m * k, 1))?;
-    let lin = Linear::upload(ctx, "bench.w", k, n, &fill(k * n, 2), Some(ctx.upload("bench.b", &[n], &fill(n, 3))?), storage)?;
+    // Stored as the model loader would store it, so the product runs the model's kernel.
+    let stored = ops::loaded_storage(storage, ops::texture_only_supported(ctx));
+    let lin = Linear::upload(ctx, "bench.w", k, n, &fill(k * n, 2), Some(ctx.upload("bench.b", &[n], &fill(n, 3))?), stored)?;
     let y = ctx.tensor("bench.y", &[m, n])?;
     let mut plan = PlanBuilder::new(ctx);
     plan.stage("matmul");

@@ -1,10 +1,11 @@
 //! Matmul timing:
-//! `cargo bench --bench kernels [-- [MxKxN ...] [--naive] [--only=VARIANT,...] [--storage=f32|f16|rows]]`.
+//! `cargo bench --bench kernels [-- [MxKxN ...] [--naive] [--only=VARIANT,...] [--storage=f32|f16|rows|texture|f16-texture]]`.
 //!
 //! For each shape (default: the ViT-L linear layers at batch 2, and one image; then the
 //! decoder's M = 10 and M = 12 products, where weight traffic dominates), each variant and each
 //! weight storage (f32 and f16 panels as uploaded; `rows`: f32 `[K, N]` rows, the layout of
-//! weights other kernels write), records a plan with that one matmul (bias, no activation), runs
+//! weights other kernels write; `texture`, `f16-texture`: the panels as texels too, which the CPU
+//! kernels read), records a plan with that one matmul (bias, no activation), runs
 //! it until the pipeline is compiled and caches are warm, then times submit + wait of each run.
 //! Prints median and p90 and one greppable line per result: `matmul MxKxN variant median_ms
 //! gflops`, the variant suffixed `-f16` for f16 weights (`cpugemv-f16`) and `-rows` for rows.
@@ -72,7 +73,10 @@ fn main() {
         Some("f32") => vec![WeightStorage::F32Panels],
         Some("f16") => vec![WeightStorage::F16],
         Some("rows") => vec![WeightStorage::F32],
-        Some(other) => panic!("--storage={other}: use f32, f16 or rows"),
+        // Texels for the CPU kernels, with the buffer beside them for the others.
+        Some("texture") => vec![WeightStorage::F32Texture],
+        Some("f16-texture") => vec![WeightStorage::F16Texture],
+        Some(other) => panic!("--storage={other}: use f32, f16, rows, texture or f16-texture"),
         None => vec![WeightStorage::F32Panels, WeightStorage::F16],
     };
     let mut shapes: Vec<_> = args.iter().filter_map(|a| parse_shape(a)).collect();

@@ -382,16 +382,7 @@ impl Store<Gpu> for Loader<'_> {
         if scale != 1.0 {
             v.iter_mut().for_each(|x| *x *= scale);
         }
-        // On the cpu tier every product runs a CPU kernel, and those read f32 weights from a
-        // texture faster than from a buffer, so f32 weights need no buffer beside it
-        // (docs/kernels.md, "Weights through textures").
-        // f16 weights stay buffers unless asked for as textures: as rgba32uint texels they ran
-        // within noise of the buffer on the decoder.
-        let storage = match self.storage {
-            WeightStorage::F32 | WeightStorage::F32Panels | WeightStorage::F32Texture if self.texture_only => WeightStorage::F32TextureOnly,
-            WeightStorage::F16Texture if self.texture_only => WeightStorage::F16TextureOnly,
-            s => s,
-        };
+        let storage = crate::ops::loaded_storage(self.storage, self.texture_only);
         let mut lin = Linear::upload(self.ctx, &w.name, k, n, &transpose(&v, n, k), None, storage)?;
         drop(v);
         self.uploaded(w);

@@ -269,6 +269,21 @@ pub fn texture_only_supported(ctx: &GpuContext) -> bool {
         && cpu_kernels_run_on(ctx)
 }
 
+/// What a weight asked for in `storage` is uploaded as, `texture_only` being
+/// [`texture_only_supported`] for the context: there, every product runs a CPU kernel, and those
+/// read f32 weights from a texture faster than from a buffer, so f32 weights are held as the
+/// texture alone ([`WeightStorage::F32TextureOnly`]; docs/kernels.md, "Weights through
+/// textures"), and f16 weights asked for as textures too ([`WeightStorage::F16TextureOnly`]).
+/// Other f16 weights stay buffers: as texels they ran within noise of the buffer on the decoder.
+/// The model loader and `bench --matmul` both go through here.
+pub fn loaded_storage(storage: WeightStorage, texture_only: bool) -> WeightStorage {
+    match storage {
+        WeightStorage::F32 | WeightStorage::F32Panels | WeightStorage::F32Texture if texture_only => WeightStorage::F32TextureOnly,
+        WeightStorage::F16Texture if texture_only => WeightStorage::F16TextureOnly,
+        s => s,
+    }
+}
+
 /// Width of the column panels of uploaded weights: the tile width of the `matmul_cpu` and
 /// `matmul_gpu` kernels, half that of `matmul_cpu_gemv`.
 pub const PANEL: usize = 64;
