@@ -222,9 +222,7 @@ pub fn bench_model(
     profile: bool,
     storage: WeightStorage,
 ) -> Result<BenchReport> {
-    if profile && !ctx.has_timestamps() {
-        return Err(Error::BadInput { what: "--profile".into(), message: format!("adapter {} has no timestamp queries", ctx.info.name) });
-    }
+    check_profile(ctx, profile)?;
     if stages.is_empty() {
         return Err(Error::BadInput { what: "--stage".into(), message: format!("names no stage (known: {}, all)", STAGES.join(", ")) });
     }
@@ -238,7 +236,7 @@ pub fn bench_model(
     }
     let t_load = Instant::now();
     let source = BenchSource::open(model, seed)?;
-    let (cfg, src, name) = (source.cfg.clone(), source.weights(), source.name.clone());
+    let (cfg, src, name) = (&source.cfg, source.weights(), &source.name);
     let vc = cfg.vision.clone();
     // With the UVFormer and gripper branch configured, the vision half is benchmarked whole.
     let mut vision = match cfg.media() {
@@ -249,7 +247,7 @@ pub fn bench_model(
     vision.stepwise().record(&mut plan)?;
     let plan = plan.finish()?;
     ctx.wait(None)?;
-    let mut report = report_base(ctx, &name);
+    let mut report = report_base(ctx, name);
     report.weight_storage = storage;
     report.load_ms = t_load.elapsed().as_secs_f64() * 1e3;
     // Each stage asked for runs as a submission of its own here (profile mode: single kernels).
@@ -354,19 +352,17 @@ pub fn bench_language(
     storage: WeightStorage,
 ) -> Result<BenchReport> {
     use robouniview::model::language::PolicyCore;
-    if profile && !ctx.has_timestamps() {
-        return Err(Error::BadInput { what: "--profile".into(), message: format!("adapter {} has no timestamp queries", ctx.info.name) });
-    }
+    check_profile(ctx, profile)?;
     let t_load = Instant::now();
     let source = BenchSource::open(model, seed)?;
-    let (cfg, src, name) = (source.cfg.clone(), source.weights(), source.name.clone());
+    let (cfg, src, name) = (&source.cfg, source.weights(), &source.name);
     let language = cfg.language()?;
     let rows = cfg.media().map(|m| m.media_rows())?;
     let media = ctx.tensor("bench.media", &[rows, language.media_width])?;
     let core = PolicyCore::load(ctx, src, storage, &language, &media)?;
     let plan = core.bench_plan(ctx, LANGUAGE_TOKENS, &media, profile)?;
     ctx.wait(None)?;
-    let mut report = report_base(ctx, &name);
+    let mut report = report_base(ctx, name);
     report.weight_storage = storage;
     report.load_ms = t_load.elapsed().as_secs_f64() * 1e3;
     if !profile {
@@ -389,14 +385,21 @@ pub fn bench_language(
         }
     }
     report.steps = steps.max(1);
-    for (i, n) in names.iter().enumerate() {
-        if !profile {
-            let (median, p90) = percentiles(&wall[i]);
-            let g = (!gpu[i].is_empty()).then(|| percentiles(&gpu[i]).0);
-            report.stages.push(StageTiming { name: n.clone(), median_ms: median, p90_ms: p90, gpu_median_ms: g });
-        }
+    // A profile reports kernels, not stages.
+    for (i, n) in names.iter().enumerate().filter(|_| !profile) {
+        let (median, p90) = percentiles(&wall[i]);
+        let g = (!gpu[i].is_empty()).then(|| percentiles(&gpu[i]).0);
+        report.stages.push(StageTiming { name: n.clone(), median_ms: median, p90_ms: p90, gpu_median_ms: g });
     }
     Ok(report)
+}
+
+/// `--profile` times every dispatch with timestamp queries: an error naming the adapter without them.
+fn check_profile(ctx: &GpuContext, profile: bool) -> Result<()> {
+    if profile && !ctx.has_timestamps() {
+        return Err(Error::BadInput { what: "--profile".into(), message: format!("adapter {} has no timestamp queries", ctx.info.name) });
+    }
+    Ok(())
 }
 
 /// Stage `i` of `plan` as a submission of its own; `times`: where its wall and GPU ms go.

@@ -298,8 +298,7 @@ impl PolicyCore {
         plan.stage("head");
         self.head.record_feature(&mut plan, self.decoder.hidden(), tokens)?;
         plan.stage("lstm");
-        let window = self.head_plans.len() - 2;
-        self.head.record_step(&mut plan, window, None, (LSTM_FLAG, HEADS_FLAG, &self.flags))?;
+        self.head.record_step(&mut plan, self.head.window(), None, (LSTM_FLAG, HEADS_FLAG, &self.flags))?;
         plan.finish()
     }
 

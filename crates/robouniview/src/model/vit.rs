@@ -37,10 +37,6 @@ impl HasWeights for VisionConfig {
         c.validate()?;
         let (d, p, eps) = (c.width, c.patch_size, c.ln_eps);
         let vb = vb.pp("vision_encoder.visual");
-        let linear = |s: &Scope<K>, leaf: &str, n: usize, k: usize| {
-            let parts = LinearParts::new(s.weight_spec(&format!("{leaf}.weight"), &[n, k])).bias(s.bias_spec(&format!("{leaf}.bias"), n));
-            s.linear_parts(parts)
-        };
         let block = |i: usize| -> Result<Block<K>> {
             let b = vb.pp("transformer.resblocks").pp(i);
             // nn.MultiheadAttention keeps q, k, v in one `in_proj_weight` / `in_proj_bias`.
@@ -48,10 +44,10 @@ impl HasWeights for VisionConfig {
             Ok(Block {
                 ln_1: b.layernorm("ln_1", d, eps)?,
                 in_proj: b.linear_parts(in_proj)?,
-                out_proj: linear(&b, "attn.out_proj", d, d)?,
+                out_proj: b.linear("attn.out_proj", d, d)?,
                 ln_2: b.layernorm("ln_2", d, eps)?,
-                c_fc: linear(&b, "mlp.c_fc", c.mlp_dim, d)?,
-                c_proj: linear(&b, "mlp.c_proj", d, c.mlp_dim)?,
+                c_fc: b.linear("mlp.c_fc", c.mlp_dim, d)?,
+                c_proj: b.linear("mlp.c_proj", d, c.mlp_dim)?,
             })
         };
         Ok(Weights {

@@ -184,31 +184,40 @@ impl Linear {
                 (ctx.upload_bytes(label, bytemuck::cast_slice(&f32_panels(w_t, k, n)))?, WeightStorage::F32Panels, None)
             }
             WeightStorage::F32Texture | WeightStorage::F32TextureOnly => {
-                let mut panels = f32_panels(w_t, k, n);
-                let len = panels.len();
-                let texture = texture_upload(ctx, label, &mut panels, wgpu::TextureFormat::Rgba32Float)?;
-                let values = bytemuck::cast_slice(&panels[..len]);
-                match (texture, storage) {
-                    (Some(t), WeightStorage::F32TextureOnly) => (ctx.dummy().clone(), WeightStorage::F32TextureOnly, Some(t)),
-                    (Some(t), _) => (ctx.upload_bytes(label, values)?, WeightStorage::F32Texture, Some(t)),
-                    (None, _) => (ctx.upload_bytes(label, values)?, WeightStorage::F32Panels, None),
-                }
+                let only = storage == WeightStorage::F32TextureOnly;
+                let kinds = [WeightStorage::F32TextureOnly, WeightStorage::F32Texture, WeightStorage::F32Panels];
+                upload_textured(ctx, label, f32_panels(w_t, k, n), wgpu::TextureFormat::Rgba32Float, only, kinds)?
             }
             WeightStorage::F16Texture | WeightStorage::F16TextureOnly => {
-                let mut panels = f16_panels(w_t, k, n);
-                let len = panels.len();
-                let texture = texture_upload(ctx, label, &mut panels, wgpu::TextureFormat::Rgba32Uint)?;
-                let values = bytemuck::cast_slice(&panels[..len]);
-                match (texture, storage) {
-                    (Some(t), WeightStorage::F16TextureOnly) => (ctx.dummy().clone(), WeightStorage::F16TextureOnly, Some(t)),
-                    (Some(t), _) => (ctx.upload_bytes(label, values)?, WeightStorage::F16Texture, Some(t)),
-                    (None, _) => (ctx.upload_bytes(label, values)?, WeightStorage::F16, None),
-                }
+                let only = storage == WeightStorage::F16TextureOnly;
+                let kinds = [WeightStorage::F16TextureOnly, WeightStorage::F16Texture, WeightStorage::F16];
+                upload_textured(ctx, label, f16_panels(w_t, k, n), wgpu::TextureFormat::Rgba32Uint, only, kinds)?
             }
             WeightStorage::F16 => (ctx.upload_bytes(label, bytemuck::cast_slice(&f16_panels(w_t, k, n)))?, WeightStorage::F16, None),
         };
         Ok(Self { w_t: GpuTensor { buffer, shape: vec![k, n] }, bias, storage, texture })
     }
+}
+
+/// `panels` as a texture of `format`, with a buffer beside it unless `only`; a weight too large
+/// for one texture gets the buffer alone. `kinds`: the storage of each outcome (texture only,
+/// texture and buffer, buffer only).
+fn upload_textured<T: bytemuck::Pod + Default>(
+    ctx: &GpuContext,
+    label: &str,
+    mut panels: Vec<T>,
+    format: wgpu::TextureFormat,
+    only: bool,
+    kinds: [WeightStorage; 3],
+) -> Result<(wgpu::Buffer, WeightStorage, Option<wgpu::TextureView>)> {
+    let len = panels.len();
+    let texture = texture_upload(ctx, label, &mut panels, format)?;
+    let values = bytemuck::cast_slice(&panels[..len]);
+    Ok(match texture {
+        Some(t) if only => (ctx.dummy().clone(), kinds[0], Some(t)),
+        Some(t) => (ctx.upload_bytes(label, values)?, kinds[1], Some(t)),
+        None => (ctx.upload_bytes(label, values)?, kinds[2], None),
+    })
 }
 
 /// `values` (f32 or f16 panels) as a texture of `format` (rgba32float, or rgba32uint for halves:
