@@ -56,23 +56,36 @@
 // on the decoder's row-vector shapes. W 4 (`*_f16_texture`, WeightStorage::F16Texture*): the f16
 // panels' bytes as rgba32uint texels, 8 halves a texel; within noise of W 2 on the decoder's
 // shapes (a vec4<u64> already moves 16 halves per load), 1.1x on the tall ones.
-#variant matmul_cpu CPL=8 W=0
-#variant matmul_cpu_panels CPL=8 W=1
-#variant matmul_cpu_f16 CPL=8 W=2
-#variant matmul_cpu_texture CPL=8 W=3
-#variant matmul_cpu_gemv CPL=16 W=0
-#variant matmul_cpu_gemv_panels CPL=16 W=1
-#variant matmul_cpu_gemv_f16 CPL=16 W=2
-#variant matmul_cpu_f16_texture CPL=8 W=4
-#variant matmul_cpu_gemv_texture CPL=16 W=3
-#variant matmul_cpu_gemv_f16_texture CPL=16 W=4
+// XT 1 (`*_xtex`, tiles only): x is read from a read-only rgba32float storage texture that holds a
+// copy of the x buffer's floats from the product's first element on (rows of TEXTURE_WIDTH
+// texels; the host copies them with copy_buffer_to_texture just before the dispatch), for the
+// same reason as the weights: a row's 8 values are two texel loads instead of one vec4<u64>
+// storage load, which costs about twice as much. x_offset counts from the start of the copy. The
+// host picks it only for aligned x (X_ALIGNED), which it then ignores.
+#variant matmul_cpu CPL=8 W=0 XT=0
+#variant matmul_cpu_panels CPL=8 W=1 XT=0
+#variant matmul_cpu_f16 CPL=8 W=2 XT=0
+#variant matmul_cpu_texture CPL=8 W=3 XT=0
+#variant matmul_cpu_gemv CPL=16 W=0 XT=0
+#variant matmul_cpu_gemv_panels CPL=16 W=1 XT=0
+#variant matmul_cpu_gemv_f16 CPL=16 W=2 XT=0
+#variant matmul_cpu_f16_texture CPL=8 W=4 XT=0
+#variant matmul_cpu_gemv_texture CPL=16 W=3 XT=0
+#variant matmul_cpu_gemv_f16_texture CPL=16 W=4 XT=0
+#variant matmul_cpu_f16_xtex CPL=8 W=2 XT=1
+#variant matmul_cpu_texture_xtex CPL=8 W=3 XT=1
+#variant matmul_cpu_f16_texture_xtex CPL=8 W=4 XT=1
 #define NV CPL / 4
 // f16 panels, from a buffer (W 2) or a texture (W 4): the same element indexing.
 #define HALVES W == 2 || W == 4
 #include "common/activation.wgsl"
 #params MatmulParams
 @group(0) @binding(0) var<uniform> p: Params;
+#if XT
+@group(0) @binding(1) var xt: texture_storage_2d<rgba32float, read>;   // x, 4 floats per texel
+#else
 @group(0) @binding(1) var<storage, read> x8: array<vec4<u64>>;   // x, 8 floats per element
+#endif
 #if W == 2 && CPL == 8
 @group(0) @binding(2) var<storage, read> w8: array<vec4<u32>>;   // w in 64-column panels, 8 halves per element
 #elif W == 2
@@ -131,11 +144,17 @@ fn shift8(a: mat2x4<f32>, b: mat2x4<f32>, s: u32) -> mat2x4<f32> {
 // 8 values of the row whose first float is x[xi], at k = 8 kb ..
 fn load_x(xi: u32, kb: u32) -> mat2x4<f32> {
     let e = xi / 8u + kb;
+#if XT
+    // Element e is texels 2e and 2e + 1, in one row (the width is even).
+    let c = texel(2u * e);
+    return mat2x4<f32>(textureLoad(xt, c), textureLoad(xt, c + vec2<i32>(1, 0)));
+#else
     var v = unpack8(x8[e]);
     if (!X_ALIGNED) {
         v = shift8(v, unpack8(x8[e + 1u]), xi % 8u);
     }
     return v;
+#endif
 }
 
 // Keep the first `valid` of the 8 values, zero the rest (past the end of K).
@@ -145,9 +164,9 @@ fn mask8(v: mat2x4<f32>, valid: u32) -> mat2x4<f32> {
                        select(z, v[1], vec4(4u, 5u, 6u, 7u) < vec4(valid)));
 }
 
-#if W >= 3
+#if W >= 3 || XT
 
-// Texel t of the weight texture (rows of TEXTURE_WIDTH texels).
+// Texel t of a weight or x texture (rows of TEXTURE_WIDTH texels).
 fn texel(t: u32) -> vec2<i32> {
     return vec2<i32>(i32(t % {{TEXTURE_WIDTH}}u), i32(t / {{TEXTURE_WIDTH}}u));
 }

@@ -62,12 +62,19 @@ fn a_batch_reports_its_submission_and_shares_the_vit() {
         assert!(r["passes"].as_u64().is_some() && r["copies"].as_u64().is_some(), "{r}");
     }
     let (one, two) = (&rows[0]["stages"], &rows[1]["stages"]);
-    // The ViT runs once over every robot's images; the UVFormer and the LSTM once per robot.
+    // The ViT runs once over every robot's images; the UVFormer and the LSTM once per robot. A
+    // stage is one compute pass plus one more per copy of a matmul's x into a texture (the CPU
+    // tile kernels' `CpuTilesXTexture`), which splits its pass.
     assert_eq!(count(two, "vit", "dispatches"), count(one, "vit", "dispatches"), "{j}");
-    assert_eq!(count(two, "vit", "passes"), 1, "{j}");
+    assert_eq!(count(two, "vit", "passes"), count(one, "vit", "passes"), "{j}");
     for s in ["uvformer", "lstm"] {
         assert_eq!(count(two, s, "dispatches"), 2 * count(one, s, "dispatches"), "{s}: {j}");
-        assert_eq!(count(two, s, "passes"), 2, "{s}: {j}");
+        assert_eq!(count(two, s, "passes"), 2 * count(one, s, "passes"), "{s}: {j}");
+    }
+    for r in [one, two] {
+        for s in GPU_STAGES {
+            assert!(count(r, s, "passes") >= 1 && count(r, s, "passes") <= 1 + count(r, s, "copies"), "{s}: {j}");
+        }
     }
 }
 

@@ -184,7 +184,7 @@ fn matmul_texture_only_weights_run_the_cpu_kernels() {
         [(514, 64, 96), (257, 1024, 100), (17, 64, 65), (2, 8, 7), (40, 24, 200), (33, 16, 64), (3, 5, 7), (31, 100, 129), (1, 1, 1)];
     for storage in [WeightStorage::F32TextureOnly, WeightStorage::F16TextureOnly] {
         for (i, &(m, k, n)) in shapes.iter().enumerate() {
-            for variant in [MatmulVariant::Cpu, MatmulVariant::CpuTiles, MatmulVariant::CpuGemv] {
+            for variant in [MatmulVariant::Cpu, MatmulVariant::CpuTiles, MatmulVariant::CpuTilesXTexture, MatmulVariant::CpuGemv] {
                 check_matmul(&ctx, variant, storage, m, k, n, acts()[i % 6], i % 2 == 0, i % 3 == 0, &mut rng);
             }
         }
@@ -196,6 +196,46 @@ fn matmul_texture_only_weights_run_the_cpu_kernels() {
             let err = matmul_with(&mut plan, variant, x.mat(), 40, &lin, y.mat(), Activation::None, false).unwrap_err().to_string();
             assert!(err.contains("[64, 96]") && err.contains("texture"), "{storage:?} {variant:?}: {err}");
         }
+    }
+}
+
+/// x read from the context's x texture (`matmul_cpu*_xtex`, a copy recorded before each
+/// product) with f16 weights in buffers and f32 and f16 weights in textures, on the family's
+/// shapes (x over many texture rows with a partial last one: 130 x 1024; unaligned x runs the
+/// buffer kernel); then one plan of products that share the texture: each copies its own x,
+/// the second reads what the first wrote, the third needs a taller texture than the first two,
+/// and x views start at row offsets of a wider buffer.
+#[test]
+fn matmul_cpu_tiles_x_texture_match_reference() {
+    for storage in [WeightStorage::F16, WeightStorage::F32Texture, WeightStorage::F16Texture] {
+        matmul_family_in(MatmulVariant::CpuTilesXTexture, storage);
+    }
+    let ctx = context();
+    let mut rng = Rng::new(21);
+    let storage = if ops::texture_only_supported(&ctx) { WeightStorage::F32TextureOnly } else { WeightStorage::F16 };
+    // y1 = x1 w1 (40 x 64 -> 40 x 72); y2 = y1 w2 (72 -> 48); y3 = x3[rows 3..] w3, x3 rows of
+    // 4096 floats of which the first 2056 are used (K = 2056, a K tail of 0, 4 x 1024 texels).
+    let (w1, w2, w3) = (rng.vec(64 * 72, 0.2), rng.vec(72 * 48, 0.2), rng.vec(2056 * 40, 0.03));
+    let (l1, l2, l3) =
+        (linear(&ctx, 64, 72, &w1, None, storage), linear(&ctx, 72, 48, &w2, None, storage), linear(&ctx, 2056, 40, &w3, None, storage));
+    let x1 = rng.vec(40 * 64, 1.0);
+    let x3 = rng.vec(70 * 4096, 1.0);
+    let (x1t, x3t) = (ctx.upload("x1", &[40, 64], &x1).unwrap(), ctx.upload("x3", &[70, 4096], &x3).unwrap());
+    let (y1, y2, y3) = (ctx.tensor("y1", &[40, 72]).unwrap(), ctx.tensor("y2", &[40, 48]).unwrap(), ctx.tensor("y3", &[67, 40]).unwrap());
+    let mut plan = PlanBuilder::new(&ctx);
+    let v = MatmulVariant::CpuTilesXTexture;
+    matmul_with(&mut plan, v, x1t.mat(), 40, &l1, y1.mat(), Activation::None, false).unwrap();
+    matmul_with(&mut plan, v, y1.mat(), 40, &l2, y2.mat(), Activation::Relu, false).unwrap();
+    matmul_with(&mut plan, v, MatView { t: &x3t, offset: 3 * 4096, ld: 4096 }, 67, &l3, y3.mat(), Activation::None, false).unwrap();
+    plan.finish().unwrap().run(&ctx).unwrap();
+    let (w1r, w2r, w3r) = (stored(&w1, storage), stored(&w2, storage), stored(&w3, storage));
+    let want1 = matmul_ref(&x1, &w1r, None, 40, 64, 72, 0, None);
+    let want2 = matmul_ref(&want1, &w2r, None, 40, 72, 48, 3, None);
+    let x3v: Vec<f32> = (3..70).flat_map(|r| x3[r * 4096..r * 4096 + 2056].to_vec()).collect();
+    let want3 = matmul_ref(&x3v, &w3r, None, 67, 2056, 40, 0, None);
+    for (name, t, want) in [("y1", &y1, want1), ("y2", &y2, want2), ("y3", &y3, want3)] {
+        let (rel, abs) = rel_err(&ctx.read(t).unwrap(), &want);
+        assert!(rel <= TOL, "{storage:?} {name}: rel {rel:e} abs {abs:e}");
     }
 }
 
@@ -416,7 +456,7 @@ fn matmul_strided_views() {
 }
 
 /// The tiled kernels (everything but the naive reference).
-const TILED: [MatmulVariant; 3] = [MatmulVariant::CpuTiles, MatmulVariant::CpuGemv, MatmulVariant::Gpu];
+const TILED: [MatmulVariant; 4] = [MatmulVariant::CpuTiles, MatmulVariant::CpuTilesXTexture, MatmulVariant::CpuGemv, MatmulVariant::Gpu];
 
 /// Shapes the CPU register-tile kernel takes (N % 8 == 0): ragged M across its 32-row blocks and
 /// remainders of 1, 2 or a multiple of 4 rows, ragged K (tails of 1..7), M = 1, every activation, bias, accumulate.
@@ -478,13 +518,32 @@ fn matmul_cpu_family_picks_gemv_for_few_rows() {
     if !ctx.features.contains(wgpu::Features::SUBGROUP | wgpu::Features::SHADER_INT64) || ctx.info.subgroup_min_size < 8 {
         return;
     }
-    let lin = linear(&ctx, 64, 64, &vec![0.1; 64 * 64], None, WeightStorage::F32Panels);
-    for (m, want) in [(1, "matmul_cpu_gemv_panels"), (32, "matmul_cpu_gemv_panels"), (33, "matmul_cpu_panels")] {
+    // Above 32 rows, f16 weights and weights in textures read x from a texture too, copied in
+    // first (a stage of its own when profiling).
+    let cases = [
+        (WeightStorage::F32Panels, 1, "matmul_cpu_gemv_panels"),
+        (WeightStorage::F32Panels, 32, "matmul_cpu_gemv_panels"),
+        (WeightStorage::F32Panels, 33, "matmul_cpu_panels"),
+        (WeightStorage::F16, 12, "matmul_cpu_gemv_f16"),
+        (WeightStorage::F16, 33, "matmul_cpu_f16_xtex"),
+        (WeightStorage::F32Texture, 33, "matmul_cpu_texture_xtex"),
+        (WeightStorage::F16Texture, 40, "matmul_cpu_f16_texture_xtex"),
+    ];
+    for (storage, m, want) in cases {
+        if want.ends_with("_xtex") && !ops::texture_only_supported(&ctx) {
+            continue;
+        }
+        let lin = linear(&ctx, 64, 64, &vec![0.1; 64 * 64], None, storage);
         let (x, y) = (ctx.tensor("x", &[m, 64]).unwrap(), ctx.tensor("y", &[m, 64]).unwrap());
         let mut plan = PlanBuilder::profiling(&ctx);
         ops::matmul(&mut plan, x.mat(), m, &lin, y.mat(), Activation::None, false).unwrap();
         let names = plan.finish().unwrap().stage_names().iter().map(|s| s.to_string()).collect::<Vec<_>>();
-        assert!(names.iter().all(|s| s.ends_with(&format!("/{want}"))), "M = {m}: {names:?}, want {want}");
+        let copies = if want.ends_with("_xtex") { 1 } else { 0 };
+        assert_eq!(names.iter().filter(|s| s.ends_with("/copy_to_texture")).count(), copies, "{storage:?} M = {m}: {names:?}");
+        assert!(
+            names.iter().filter(|s| !s.ends_with("/copy_to_texture")).all(|s| s.ends_with(&format!("/{want}"))),
+            "{storage:?} M = {m}: {names:?}, want {want}"
+        );
     }
 }
 

@@ -162,6 +162,8 @@ pub struct GpuContext {
     lost: Arc<Mutex<Option<String>>>,
     dummy: wgpu::Buffer,
     staged: AtomicU64,
+    /// See [`Self::matmul_x_texture`].
+    x_texture: Mutex<Option<(wgpu::Texture, wgpu::TextureView)>>,
 }
 
 /// Queued uploads are flushed past this many bytes, so loading a multi-GB model does not hold
@@ -297,6 +299,7 @@ impl GpuContext {
         });
         Ok(Self {
             staged: AtomicU64::new(0),
+            x_texture: Mutex::new(None),
             dummy,
             instance,
             adapter,
@@ -314,6 +317,47 @@ impl GpuContext {
             texture_bytes: AtomicU64::new(0),
             lost,
         })
+    }
+
+    /// The rgba32float texture, `width` texels a row and at least `height` rows, that the CPU tile
+    /// kernels read x from (`MatmulVariant::CpuTilesXTexture`). One texture serves every product
+    /// of every plan: each copies its x in just before its dispatch, and the queue runs them in
+    /// order. A product that needs more rows replaces it with a taller one (plans recorded
+    /// before keep the old one, which their copies and bind groups hold).
+    pub fn matmul_x_texture(&self, width: u32, height: u32) -> Result<(wgpu::Texture, wgpu::TextureView)> {
+        let mut slot = self.x_texture.lock().map_err(|_| Error::Gpu("x texture poisoned".into()))?;
+        let height = height.max(1);
+        if let Some((t, v)) = slot.as_ref() {
+            if t.width() == width && t.height() >= height {
+                return Ok((t.clone(), v.clone()));
+            }
+        }
+        let height = slot.as_ref().filter(|(t, _)| t.width() == width).map_or(height, |(t, _)| height.max(t.height()));
+        let max = self.limits.max_texture_dimension_2d;
+        if width > max || height > max {
+            return Err(Error::TooLarge {
+                what: "the matmul x texture".into(),
+                message: format!("{width} x {height} texels, the adapter allows {max} a side"),
+            });
+        }
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let texture = self.device.create_texture(&wgpu::TextureDescriptor {
+            label: Some("matmul x"),
+            size: wgpu::Extent3d { width, height, depth_or_array_layers: 1 },
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: wgpu::TextureFormat::Rgba32Float,
+            usage: wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::COPY_DST,
+            view_formats: &[],
+        });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::OutOfMemory(format!("the matmul x texture ({width} x {height} texels): {e}")));
+        }
+        self.count_texture_bytes(u64::from(width) * u64::from(height) * 16);
+        let view = texture.create_view(&wgpu::TextureViewDescriptor::default());
+        *slot = Some((texture.clone(), view.clone()));
+        Ok((texture, view))
     }
 
     /// A 16-byte storage buffer to bind where an optional input is absent.

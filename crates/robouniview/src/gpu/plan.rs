@@ -2,8 +2,8 @@
 //!
 //! Every dispatch's small parameters live in one uniform buffer at aligned offsets, bind groups
 //! are built once, and a run records all dispatches into one command encoder and submits once.
-//! Dispatches are grouped into named stages (one compute pass each), which get GPU timestamps
-//! when the adapter offers them.
+//! Dispatches are grouped into named stages (one compute pass each, split where a copy into a
+//! texture sits between two dispatches), which get GPU timestamps when the adapter offers them.
 
 use super::kernels::Kernel;
 use super::GpuContext;
@@ -17,12 +17,17 @@ pub enum Binding {
     Texture(wgpu::TextureView),
 }
 
-struct Pending {
+struct PendingDispatch {
     pipeline: wgpu::ComputePipeline,
     bindings: Vec<Binding>,
     uniform_offset: u64,
     uniform_size: u64,
     groups: [u32; 3],
+}
+
+enum Pending {
+    Dispatch(PendingDispatch),
+    Copy(TextureCopy),
 }
 
 struct Dispatch {
@@ -31,8 +36,65 @@ struct Dispatch {
     groups: [u32; 3],
 }
 
+/// A buffer's floats copied into the first texels of a rows-of-`width` rgba32float texture
+/// (`copy_buffer_to_texture`, between compute passes): whole rows, then what is left of the last.
+#[derive(Clone, Debug)]
+struct TextureCopy {
+    buffer: wgpu::Buffer,
+    /// Bytes into the buffer: a multiple of 16.
+    offset: u64,
+    texture: wgpu::Texture,
+    texels: u32,
+}
+
+impl TextureCopy {
+    /// The copies it records (one or two).
+    fn count(&self) -> usize {
+        let width = self.texture.width();
+        usize::from(self.texels >= width) + usize::from(!self.texels.is_multiple_of(width))
+    }
+
+    fn encode(&self, enc: &mut wgpu::CommandEncoder) {
+        let width = self.texture.width();
+        let (rows, tail) = (self.texels / width, self.texels % width);
+        let row_bytes = u64::from(width) * 16;
+        let copy = |enc: &mut wgpu::CommandEncoder, row: u32, w: u32, h: u32| {
+            enc.copy_buffer_to_texture(
+                wgpu::TexelCopyBufferInfo {
+                    buffer: &self.buffer,
+                    layout: wgpu::TexelCopyBufferLayout {
+                        offset: self.offset + u64::from(row) * row_bytes,
+                        bytes_per_row: Some(width * 16),
+                        rows_per_image: Some(h),
+                    },
+                },
+                wgpu::TexelCopyTextureInfo {
+                    texture: &self.texture,
+                    mip_level: 0,
+                    origin: wgpu::Origin3d { x: 0, y: row, z: 0 },
+                    aspect: wgpu::TextureAspect::All,
+                },
+                wgpu::Extent3d { width: w, height: h, depth_or_array_layers: 1 },
+            );
+        };
+        if rows > 0 {
+            copy(enc, 0, width, rows);
+        }
+        if tail > 0 {
+            copy(enc, rows, tail, 1);
+        }
+    }
+}
+
+/// What a plan replays, in order: dispatches, and copies that end one compute pass and start
+/// the next.
+enum Step {
+    Dispatch(Dispatch),
+    Copy(TextureCopy),
+}
+
 /// What a stage records into a command encoder: compute dispatches, compute passes and
-/// buffer copies (`copy_buffer_to_buffer`).
+/// copies (`copy_buffer_to_buffer`, and `copy_buffer_to_texture` for the CPU tile kernels' x).
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct StageCounts {
     pub name: String,
@@ -185,13 +247,27 @@ impl<'a> PlanBuilder<'a> {
         self.uniforms.extend_from_slice(bytes);
         let size = bytes.len().next_multiple_of(16);
         self.uniforms.resize(offset + size, 0);
-        self.pending.push(Pending {
+        self.pending.push(Pending::Dispatch(PendingDispatch {
             pipeline: pipeline.clone(),
             bindings,
             uniform_offset: offset as u64,
             uniform_size: size as u64,
             groups,
-        });
+        }));
+    }
+
+    /// Copy `texels` x 16 bytes of `buffer`, from byte `offset` (a multiple of 16), into the
+    /// first texels of `texture` (rgba32float, rows of its width), before the next dispatch: the
+    /// pass is ended, the copy recorded, a new pass begun. In profile mode it is a stage of its
+    /// own, `stage/copy_to_texture`.
+    pub fn copy_to_texture(&mut self, buffer: &wgpu::Buffer, offset: u64, texels: u32, texture: &wgpu::Texture) {
+        if self.profile {
+            let name = format!("{}/copy_to_texture", self.current);
+            self.push_stage(&name);
+        } else if self.stages.is_empty() {
+            self.stage("main");
+        }
+        self.pending.push(Pending::Copy(TextureCopy { buffer: buffer.clone(), offset, texture: texture.clone(), texels }));
     }
 
     pub fn finish(mut self) -> Result<Plan> {
@@ -209,8 +285,15 @@ impl<'a> PlanBuilder<'a> {
             ctx.queue.write_buffer(&uniform, 0, &self.uniforms);
         }
         let scope = ctx.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let mut dispatches = Vec::with_capacity(n);
+        let mut steps = Vec::with_capacity(n);
         for p in self.pending {
+            let p = match p {
+                Pending::Dispatch(p) => p,
+                Pending::Copy(c) => {
+                    steps.push(Step::Copy(c));
+                    continue;
+                }
+            };
             let layout = p.pipeline.get_bind_group_layout(0);
             let mut entries = vec![wgpu::BindGroupEntry {
                 binding: 0,
@@ -228,7 +311,7 @@ impl<'a> PlanBuilder<'a> {
                 entries.push(wgpu::BindGroupEntry { binding: i as u32 + 1, resource });
             }
             let bind_group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor { label: None, layout: &layout, entries: &entries });
-            dispatches.push(Dispatch { pipeline: p.pipeline, bind_group, groups: p.groups });
+            steps.push(Step::Dispatch(Dispatch { pipeline: p.pipeline, bind_group, groups: p.groups }));
         }
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::Gpu(format!("building the dispatch plan: {e}")));
@@ -238,7 +321,7 @@ impl<'a> PlanBuilder<'a> {
         } else {
             None
         };
-        Ok(Plan { dispatches, stages: self.stages, _uniform: uniform, timestamps })
+        Ok(Plan { steps, stages: self.stages, _uniform: uniform, timestamps })
     }
 }
 
@@ -266,7 +349,7 @@ impl Timestamps {
 
 /// A recorded forward pass.
 pub struct Plan {
-    dispatches: Vec<Dispatch>,
+    steps: Vec<Step>,
     stages: Vec<Stage>,
     _uniform: wgpu::Buffer,
     timestamps: Option<Timestamps>,
@@ -278,7 +361,16 @@ impl Plan {
     }
 
     pub fn dispatch_count(&self) -> usize {
-        self.dispatches.len()
+        self.steps.iter().filter(|s| matches!(s, Step::Dispatch(_))).count()
+    }
+
+    /// A stage's dispatches, passes and copies.
+    fn stage_counts(&self, stage: &Stage) -> (usize, usize, usize) {
+        let steps = &self.steps[stage.start..stage.end];
+        let dispatches = steps.iter().filter(|s| matches!(s, Step::Dispatch(_))).count();
+        let copies: usize = steps.iter().map(|s| if let Step::Copy(c) = s { c.count() } else { 0 }).sum();
+        let splits = steps.iter().filter(|s| matches!(s, Step::Copy(_))).count();
+        (dispatches, splits + 1, copies)
     }
 
     /// What one [`Plan::encode`] records, counted as [`Plan::encode_counted`] does.
@@ -301,7 +393,8 @@ impl Plan {
     /// What [`Plan::record`] records for `range`, from the same stage spans, without an encoder.
     fn count(&self, range: std::ops::Range<usize>, stats: &mut PlanStats) {
         for stage in range.filter_map(|si| self.stages.get(si)) {
-            stats.add(&stage.name, self.dispatches[stage.start..stage.end].len(), 1, 0);
+            let (dispatches, passes, copies) = self.stage_counts(stage);
+            stats.add(&stage.name, dispatches, passes, copies);
         }
         if self.timestamps.is_some() {
             stats.other_copies += 1;
@@ -309,24 +402,43 @@ impl Plan {
     }
 
     /// Record stages `range` into `enc`; `stats`: count each pass, dispatch and copy as it is recorded.
+    /// A stage is one compute pass, or several when it copies into a texture between its
+    /// dispatches: its first pass writes the begin timestamp, its last the end one.
     fn record(&self, enc: &mut wgpu::CommandEncoder, range: std::ops::Range<usize>, mut stats: Option<&mut PlanStats>) {
         for si in range {
             let Some(stage) = self.stages.get(si) else { break };
-            let timestamp_writes = self.timestamps.as_ref().map(|t| wgpu::ComputePassTimestampWrites {
-                query_set: &t.query_set,
-                beginning_of_pass_write_index: Some(si as u32 * 2),
-                end_of_pass_write_index: Some(si as u32 * 2 + 1),
-            });
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(&stage.name), timestamp_writes });
-            let mut dispatches = 0;
-            for d in &self.dispatches[stage.start..stage.end] {
-                pass.set_pipeline(&d.pipeline);
-                pass.set_bind_group(0, &d.bind_group, &[]);
-                pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
-                dispatches += 1;
+            let steps = &self.steps[stage.start..stage.end];
+            let splits = steps.iter().filter(|s| matches!(s, Step::Copy(_))).count();
+            let (mut passes, mut dispatches, mut copies) = (0, 0, 0);
+            let mut rest = steps;
+            loop {
+                let end = rest.iter().position(|s| matches!(s, Step::Copy(_))).unwrap_or(rest.len());
+                // A pass between two copies writes neither (wgpu refuses a write with no index).
+                let timestamp_writes =
+                    self.timestamps.as_ref().filter(|_| passes == 0 || passes == splits).map(|t| wgpu::ComputePassTimestampWrites {
+                        query_set: &t.query_set,
+                        beginning_of_pass_write_index: (passes == 0).then_some(si as u32 * 2),
+                        end_of_pass_write_index: (passes == splits).then_some(si as u32 * 2 + 1),
+                    });
+                {
+                    let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(&stage.name), timestamp_writes });
+                    for step in &rest[..end] {
+                        if let Step::Dispatch(d) = step {
+                            pass.set_pipeline(&d.pipeline);
+                            pass.set_bind_group(0, &d.bind_group, &[]);
+                            pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
+                            dispatches += 1;
+                        }
+                    }
+                }
+                passes += 1;
+                let Some(Step::Copy(c)) = rest.get(end) else { break };
+                c.encode(enc);
+                copies += c.count();
+                rest = &rest[end + 1..];
             }
             if let Some(stats) = stats.as_deref_mut() {
-                stats.add(&stage.name, dispatches, 1, 0);
+                stats.add(&stage.name, dispatches, passes, copies);
             }
         }
         if let Some(t) = &self.timestamps {

@@ -25,12 +25,19 @@ pub enum MatmulVariant {
     /// One output per invocation: the reference kernel.
     Naive,
     /// The CPU family (lavapipe): [`Self::CpuGemv`] for products of at most
-    /// [`GEMV_MAX_ROWS`] rows, [`Self::CpuTiles`] for taller ones.
+    /// [`GEMV_MAX_ROWS`] rows, [`Self::CpuTilesXTexture`] (else [`Self::CpuTiles`]) for taller
+    /// ones.
     Cpu,
     /// Register tiles, no workgroup memory, no barriers (`matmul_cpu.wgsl`, 8 columns per lane).
     /// Needs 64-bit integers, subgroups of 8 or more and, for `[K, N]` row weights, N % 8 == 0;
     /// other products run `Gpu`.
     CpuTiles,
+    /// [`Self::CpuTiles`] reading x from a texture that a copy fills just before the dispatch
+    /// (`matmul_cpu*_xtex`: two texel loads per 8 values cost less than one storage load). For
+    /// f16 weights and weights in textures, x starting and striding on 8-float boundaries and
+    /// fitting one texture, on an adapter with read-only rgba32float storage textures; otherwise
+    /// `CpuTiles`. What the family runs for taller products where it can.
+    CpuTilesXTexture,
     /// Every weight read once for up to 32 rows (`matmul_cpu_gemv*`, 16 columns per lane); taller
     /// products run in blocks of 32 rows. Same requirements as `CpuTiles`.
     CpuGemv,
@@ -132,6 +139,11 @@ impl WeightStorage {
     /// Whether the weight is held as a texture alone, with no buffer.
     pub fn texture_only(self) -> bool {
         matches!(self, Self::F32TextureOnly | Self::F16TextureOnly)
+    }
+
+    /// Whether the weight is meant to be held as a texture (with or without a buffer).
+    pub fn has_texture(self) -> bool {
+        matches!(self, Self::F32Texture | Self::F32TextureOnly | Self::F16Texture | Self::F16TextureOnly)
     }
 
     /// Whether the weight is stored as halves.
@@ -267,14 +279,9 @@ fn texture_upload<T: bytemuck::Pod + Default>(
 /// every product resolves to a CPU kernel: the family's choice, and storage buffers end on 32-byte
 /// boundaries (`GpuContext::check_buffer_size`), so [`cpu_kernels_fit`] holds for every x view.
 pub fn texture_only_supported(ctx: &GpuContext) -> bool {
-    let readable = |f| {
-        let format = ctx.adapter.get_texture_format_features(f);
-        format.allowed_usages.contains(wgpu::TextureUsages::STORAGE_BINDING)
-            && format.flags.contains(wgpu::TextureFormatFeatureFlags::STORAGE_READ_ONLY)
-    };
     ctx.tier == KernelTier::Cpu
-        && readable(wgpu::TextureFormat::Rgba32Float)
-        && readable(wgpu::TextureFormat::Rgba32Uint)
+        && storage_texture_readable(ctx, wgpu::TextureFormat::Rgba32Float)
+        && storage_texture_readable(ctx, wgpu::TextureFormat::Rgba32Uint)
         && cpu_kernels_run_on(ctx)
 }
 
@@ -410,8 +417,12 @@ pub fn matmul_with(
     let buffers = [&x.t.buffer, &lin.w_t.buffer, bias, &y.t.buffer];
     let bindings: Vec<Binding> = buffers.iter().map(|b| Binding::Buffer((*b).clone())).collect();
     let w = lin.storage.layout();
-    let variant = resolve(ctx, variant, &x, m, k, n, lin.storage);
-    let cpu_variant = matches!(variant, MatmulVariant::CpuTiles | MatmulVariant::CpuGemv);
+    let variant = match resolve(ctx, variant, &x, m, k, n, lin.storage) {
+        // A Linear built by hand that says texture but holds none.
+        MatmulVariant::CpuTilesXTexture if lin.texture.is_none() && lin.storage != WeightStorage::F16 => MatmulVariant::CpuTiles,
+        v => v,
+    };
+    let cpu_variant = matches!(variant, MatmulVariant::CpuTiles | MatmulVariant::CpuTilesXTexture | MatmulVariant::CpuGemv);
     if lin.storage.texture_only() && (!cpu_variant || lin.texture.is_none()) {
         return Err(Error::shape(
             "matmul",
@@ -429,13 +440,29 @@ pub fn matmul_with(
                 ctx.kernel(pick(&[&kernels::MATMUL_NAIVE, &kernels::MATMUL_NAIVE_PANELS, &kernels::MATMUL_NAIVE_F16], w), &[])?;
             plan.dispatch(&pipeline, &params, &buffers, groups_1d(ctx, (m * n).div_ceil(64) as u32));
         }
-        MatmulVariant::CpuTiles | MatmulVariant::CpuGemv => {
+        MatmulVariant::CpuTiles | MatmulVariant::CpuTilesXTexture | MatmulVariant::CpuGemv => {
             // Blocks of 32 rows, then the remainder with ROWS rounded up to 1, 2 or a multiple of 4
             // (257 rows: 8 x 32 + 1). Each ROWS is a pipeline of its own, compiled on first use (a
             // few seconds on lavapipe).
             let mut bindings = bindings;
-            let tiles = variant == MatmulVariant::CpuTiles;
-            let (source, cols) = if let Some(t) = &lin.texture {
+            let mut params = params;
+            let tiles = variant != MatmulVariant::CpuGemv;
+            let (source, cols) = if variant == MatmulVariant::CpuTilesXTexture {
+                // x's floats from its first element on, copied into the context's x texture.
+                let texels = x_texels(&x, m, k);
+                let (texture, view) = ctx.matmul_x_texture(TEXTURE_WIDTH, texels.div_ceil(TEXTURE_WIDTH as usize) as u32)?;
+                plan.copy_to_texture(&x.t.buffer, x.offset as u64 * 4, texels as u32, &texture);
+                params.x_offset = 0;
+                bindings[0] = Binding::Texture(view);
+                match &lin.texture {
+                    Some(t) => {
+                        bindings[1] = Binding::Texture(t.clone());
+                        let f16 = lin.storage.is_f16();
+                        (if f16 { &kernels::MATMUL_CPU_F16_TEXTURE_XTEX } else { &kernels::MATMUL_CPU_TEXTURE_XTEX }, CPU_COLS)
+                    }
+                    None => (&kernels::MATMUL_CPU_F16_XTEX, CPU_COLS),
+                }
+            } else if let Some(t) = &lin.texture {
                 bindings[1] = Binding::Texture(t.clone());
                 match (tiles, lin.storage.is_f16()) {
                     (true, false) => (&kernels::MATMUL_CPU_TEXTURE, CPU_COLS),
@@ -504,7 +531,7 @@ fn resolve(ctx: &GpuContext, variant: MatmulVariant, x: &MatView, m: usize, k: u
     let f16_ops = ctx.features.contains(wgpu::Features::SHADER_F16) && storage.is_f16();
     let v = match variant {
         V::Cpu if m <= GEMV_MAX_ROWS => V::CpuGemv,
-        V::Cpu => V::CpuTiles,
+        V::Cpu => V::CpuTilesXTexture,
         V::Gpu if m <= GEMV_MAX_ROWS && subgroups => V::GpuGemv,
         V::Gpu => match ctx.tier {
             KernelTier::GpuCoop => V::GpuCoop,
@@ -514,7 +541,8 @@ fn resolve(ctx: &GpuContext, variant: MatmulVariant, x: &MatView, m: usize, k: u
         v => v,
     };
     match v {
-        V::CpuTiles | V::CpuGemv if !cpu_kernels_fit(ctx, x, m, k, n, storage) => V::GpuTiles64,
+        V::CpuTiles | V::CpuTilesXTexture | V::CpuGemv if !cpu_kernels_fit(ctx, x, m, k, n, storage) => V::GpuTiles64,
+        V::CpuTilesXTexture if !x_texture_fits(ctx, x, m, k, storage) => V::CpuTiles,
         V::GpuGemv if !subgroups => resolve(ctx, V::GpuTiles, x, m, k, n, storage),
         V::GpuCoop if !(panels && ctx.has_cooperative_f32_8x8()) => resolve(ctx, V::GpuTilesF16, x, m, k, n, storage),
         V::GpuTilesF16 if !f16_ops => resolve(ctx, V::GpuTiles, x, m, k, n, storage),
@@ -561,6 +589,32 @@ fn cpu_kernels_fit(ctx: &GpuContext, x: &MatView, m: usize, k: usize, n: usize, 
     let x_end = (x.offset + (m - 1) * x.ld + k) as u64 * 4;
     let n_ok = n.is_multiple_of(8) || storage != WeightStorage::F32;
     cpu_kernels_run_on(ctx) && n_ok && x_end <= x.t.buffer.size() / 32 * 32
+}
+
+/// Texels of x that [`MatmulVariant::CpuTilesXTexture`] copies: its floats from the product's
+/// first element to the end of its last row, 4 a texel.
+fn x_texels(x: &MatView, m: usize, k: usize) -> usize {
+    ((m - 1) * x.ld + k).div_ceil(4)
+}
+
+/// Whether [`MatmulVariant::CpuTilesXTexture`] can run this product (given [`cpu_kernels_fit`]):
+/// a variant exists for the weight's storage (f16 panels, or a weight texture), x rows start on
+/// 8-float boundaries (so a row's 8 values are two whole texels, and the copy starts on a texel),
+/// x fits one texture of [`TEXTURE_WIDTH`] texels a row, and the adapter reads rgba32float
+/// storage textures. The copy reads at most to the next 16-byte boundary past x's last float,
+/// which `cpu_kernels_fit` keeps inside the buffer.
+fn x_texture_fits(ctx: &GpuContext, x: &MatView, m: usize, k: usize, storage: WeightStorage) -> bool {
+    let layout = matches!(storage, WeightStorage::F16) || storage.has_texture();
+    let aligned = x.offset.is_multiple_of(8) && x.ld.is_multiple_of(8);
+    let max = ctx.limits.max_texture_dimension_2d as usize;
+    let rows = x_texels(x, m, k).div_ceil(TEXTURE_WIDTH as usize);
+    layout && aligned && TEXTURE_WIDTH as usize <= max && rows <= max && storage_texture_readable(ctx, wgpu::TextureFormat::Rgba32Float)
+}
+
+/// Whether the adapter binds `format` as a read-only storage texture.
+fn storage_texture_readable(ctx: &GpuContext, format: wgpu::TextureFormat) -> bool {
+    let f = ctx.adapter.get_texture_format_features(format);
+    f.allowed_usages.contains(wgpu::TextureUsages::STORAGE_BINDING) && f.flags.contains(wgpu::TextureFormatFeatureFlags::STORAGE_READ_ONLY)
 }
 
 /// The adapter half of [`cpu_kernels_fit`]: 64-bit integers (the vec4<u64> loads) and
