@@ -57,9 +57,9 @@ struct StorageArgs {
     /// stay f32). Any adapter: no shader-f16 feature needed.
     #[arg(long)]
     weights_f16: bool,
-    /// With --weights-f16: the f16 weights in textures, which the CPU kernels read (texture alone on
-    /// CPU adapters). f32 weights are textures alone by default on CPU adapters; without
-    /// --weights-f16 this keeps a texture beside each f32 weight's buffer on other tiers.
+    /// Keep a texture beside each weight's buffer (f32, or f16 with --weights-f16), which the CPU
+    /// kernels read. On CPU adapters every weight is a texture alone by default, so this changes
+    /// nothing there.
     #[arg(long)]
     weights_texture: bool,
 }

@@ -24,7 +24,7 @@ fn vit_tiny_matches_pytorch_stage_by_stage() {
     }
 }
 
-/// On the `cpu` tier with f32 weights every ViT weight lives in a texture alone (the tile kernel
+/// On the `cpu` tier every ViT weight, f32 or f16, lives in a texture alone (the tile kernel
 /// reads it, at any height): no buffer holds it, and the textures hold the panels (N padded to
 /// 64 columns) in rows of 2048 rgba texels.
 #[test]
@@ -56,13 +56,20 @@ fn vit_tiny_weights_are_textures_only_on_the_cpu_tier() {
         .sum();
     assert_eq!((ctx.texture_bytes() - textures) as usize, expect);
     // The buffers hold biases, norms, embeddings and activations, not the weights: an f16 load
-    // adds the same buffers plus its f16 weights (N is a multiple of 64 here, no padding).
-    let weights = (588 * 64 + cfg.layers * (64 * 192 + 64 * 64 + 2 * 64 * 256)) * 4;
+    // adds the same buffers, and its f16 weights as textures alone too, half the bytes (rounded
+    // to whole rows).
     let texture_only_buffers = ctx.bytes_allocated() - buffers;
+    let f16_textures = ctx.texture_bytes();
     let f16 = Vit::load(&ctx, &f, WeightStorage::F16, &cfg, 2).unwrap();
     let f16_buffers = ctx.bytes_allocated() - buffers - texture_only_buffers;
-    assert_eq!(f16_buffers, texture_only_buffers + weights as u64 / 2);
-    assert!(f16.weight_storages().iter().all(|s| *s == WeightStorage::F16));
+    assert_eq!(f16_buffers, texture_only_buffers);
+    assert!(f16.weight_storages().iter().all(|s| *s == WeightStorage::F16TextureOnly), "{:?}", f16.weight_storages());
+    let expect16: usize = [588usize * 64, 64 * 192, 64 * 64, 64 * 256, 256 * 64]
+        .iter()
+        .zip([1, cfg.layers, cfg.layers, cfg.layers, cfg.layers])
+        .map(|(values, count)| (values * 2).div_ceil(row) * row * count)
+        .sum();
+    assert_eq!((ctx.texture_bytes() - f16_textures) as usize, expect16);
 }
 
 #[test]

@@ -287,15 +287,15 @@ pub fn texture_only_supported(ctx: &GpuContext) -> bool {
 
 /// What a weight asked for in `storage` is uploaded as, `texture_only` being
 /// [`texture_only_supported`] for the context: there, every product runs a CPU kernel, and those
-/// read f32 weights from a texture faster than from a buffer, so f32 weights are held as the
-/// texture alone ([`WeightStorage::F32TextureOnly`]; docs/kernels.md, "Weights through
-/// textures"), and f16 weights asked for as textures too ([`WeightStorage::F16TextureOnly`]).
-/// Other f16 weights stay buffers: as texels they ran within noise of the buffer on the decoder.
+/// read weights from a texture faster than from a buffer, so f32 weights are held as the texture
+/// alone ([`WeightStorage::F32TextureOnly`]; docs/kernels.md, "Weights through textures"), and
+/// f16 weights too ([`WeightStorage::F16TextureOnly`]: one rgba32uint texel holds a lane's 8
+/// halves, one load where f32 takes two; docs/kernels.md, "f16 weights as textures by default").
 /// The model loader and `bench --matmul` both go through here.
 pub fn loaded_storage(storage: WeightStorage, texture_only: bool) -> WeightStorage {
     match storage {
         WeightStorage::F32 | WeightStorage::F32Panels | WeightStorage::F32Texture if texture_only => WeightStorage::F32TextureOnly,
-        WeightStorage::F16Texture if texture_only => WeightStorage::F16TextureOnly,
+        WeightStorage::F16 | WeightStorage::F16Texture if texture_only => WeightStorage::F16TextureOnly,
         s => s,
     }
 }
