@@ -47,14 +47,16 @@ fn vit_tiny_weights_are_textures_only_on_the_cpu_tier() {
     assert_eq!(storages.len(), 1 + 4 * cfg.layers);
     assert!(storages.iter().all(|s| *s == WeightStorage::F32TextureOnly), "{storages:?}");
     // conv1 588 x 64, then per block 64 x 192, 64 x 64, 64 x 256, 256 x 64 (K x N): each texture
-    // is whole rows of 2048 texels x 16 bytes, here one row each.
+    // is whole rows of 2048 texels x 16 bytes, here one row each; `bytes` a value (4 or 2).
     let row: usize = 2048 * 16;
-    let expect: usize = [588usize * 64, 64 * 192, 64 * 64, 64 * 256, 256 * 64]
-        .iter()
-        .zip([1, cfg.layers, cfg.layers, cfg.layers, cfg.layers])
-        .map(|(values, count)| (values * 4).div_ceil(row) * row * count)
-        .sum();
-    assert_eq!((ctx.texture_bytes() - textures) as usize, expect);
+    let expect = |bytes: usize| -> usize {
+        [588usize * 64, 64 * 192, 64 * 64, 64 * 256, 256 * 64]
+            .iter()
+            .zip([1, cfg.layers, cfg.layers, cfg.layers, cfg.layers])
+            .map(|(values, count)| (values * bytes).div_ceil(row) * row * count)
+            .sum()
+    };
+    assert_eq!((ctx.texture_bytes() - textures) as usize, expect(4));
     // The buffers hold biases, norms, embeddings and activations, not the weights: an f16 load
     // adds the same buffers, and its f16 weights as textures alone too, half the bytes (rounded
     // to whole rows).
@@ -64,12 +66,7 @@ fn vit_tiny_weights_are_textures_only_on_the_cpu_tier() {
     let f16_buffers = ctx.bytes_allocated() - buffers - texture_only_buffers;
     assert_eq!(f16_buffers, texture_only_buffers);
     assert!(f16.weight_storages().iter().all(|s| *s == WeightStorage::F16TextureOnly), "{:?}", f16.weight_storages());
-    let expect16: usize = [588usize * 64, 64 * 192, 64 * 64, 64 * 256, 256 * 64]
-        .iter()
-        .zip([1, cfg.layers, cfg.layers, cfg.layers, cfg.layers])
-        .map(|(values, count)| (values * 2).div_ceil(row) * row * count)
-        .sum();
-    assert_eq!((ctx.texture_bytes() - f16_textures) as usize, expect16);
+    assert_eq!((ctx.texture_bytes() - f16_textures) as usize, expect(2));
 }
 
 #[test]
