@@ -71,10 +71,10 @@ fn a_batch_reports_its_submission_and_shares_the_vit() {
         assert_eq!(count(two, s, "dispatches"), 2 * count(one, s, "dispatches"), "{s}: {j}");
         assert_eq!(count(two, s, "passes"), 2 * count(one, s, "passes"), "{s}: {j}");
     }
-    for r in [one, two] {
-        for s in GPU_STAGES {
-            assert!(count(r, s, "passes") >= 1 && count(r, s, "passes") <= 1 + count(r, s, "copies"), "{s}: {j}");
-        }
+    for s in GPU_STAGES {
+        // One robot: each stage recorded once, so at most one more pass than its copies (a
+        // product's x copy is one or two copies and splits the pass once).
+        assert!(count(one, s, "passes") >= 1 && count(one, s, "passes") <= 1 + count(one, s, "copies"), "{s}: {j}");
     }
 }
 

@@ -9,7 +9,7 @@
 //! it until the pipeline is compiled and caches are warm, then times submit + wait of each run.
 //! Prints median and p90 and one greppable line per result: `matmul MxKxN variant median_ms
 //! gflops`, the variant suffixed `-f16` for f16 weights (`cpugemv-f16`) and `-rows` for rows.
-//! Variants: cpu (the CPU family's choice), cputiles, cpugemv, gpu, naive.
+//! Variants: cpu (the CPU family's choice), cputiles, cputilesxtexture (x read from a texture), cpugemv, gpu, naive.
 //! The naive kernel runs only for small shapes (under 0.5 GFLOP) unless `--naive` is given.
 use std::time::{Duration, Instant};
 
@@ -101,7 +101,8 @@ fn main() {
             .collect();
         drop(w);
         let y = ctx.tensor("y", &[m, n]).unwrap();
-        let mut variants = vec![MatmulVariant::Cpu, MatmulVariant::CpuTiles, MatmulVariant::CpuGemv, MatmulVariant::Gpu];
+        let mut variants =
+            vec![MatmulVariant::Cpu, MatmulVariant::CpuTiles, MatmulVariant::CpuTilesXTexture, MatmulVariant::CpuGemv, MatmulVariant::Gpu];
         if force_naive || flop <= NAIVE_MAX_FLOP || only.as_ref().is_some_and(|o| o.iter().any(|v| v == "naive")) {
             variants.push(MatmulVariant::Naive);
         }
