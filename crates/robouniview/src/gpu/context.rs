@@ -326,38 +326,45 @@ impl GpuContext {
     /// before keep the old one, which their copies and bind groups hold).
     pub fn matmul_x_texture(&self, width: u32, height: u32) -> Result<(wgpu::Texture, wgpu::TextureView)> {
         let mut slot = self.x_texture.lock().map_err(|_| Error::Gpu("x texture poisoned".into()))?;
-        let height = height.max(1);
         if let Some((t, v)) = slot.as_ref() {
             if t.width() == width && t.height() >= height {
                 return Ok((t.clone(), v.clone()));
             }
         }
-        let height = slot.as_ref().filter(|(t, _)| t.width() == width).map_or(height, |(t, _)| height.max(t.height()));
+        let texture = self.create_texture("matmul x", width, height.max(1), wgpu::TextureFormat::Rgba32Float)?;
+        let view = texture.create_view(&wgpu::TextureViewDescriptor::default());
+        *slot = Some((texture.clone(), view.clone()));
+        Ok((texture, view))
+    }
+
+    /// Every texture goes through here, as buffers go through [`Self::create_buffer`]: a 2-D
+    /// `width` x `height` texture of `format` that kernels read as a storage texture and copies
+    /// fill; checked against the adapter's size limit, counted, allocation errors captured.
+    pub fn create_texture(&self, label: &str, width: u32, height: u32, format: wgpu::TextureFormat) -> Result<wgpu::Texture> {
         let max = self.limits.max_texture_dimension_2d;
         if width > max || height > max {
             return Err(Error::TooLarge {
-                what: "the matmul x texture".into(),
+                what: format!("texture `{label}`"),
                 message: format!("{width} x {height} texels, the adapter allows {max} a side"),
             });
         }
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let texture = self.device.create_texture(&wgpu::TextureDescriptor {
-            label: Some("matmul x"),
+            label: Some(label),
             size: wgpu::Extent3d { width, height, depth_or_array_layers: 1 },
             mip_level_count: 1,
             sample_count: 1,
             dimension: wgpu::TextureDimension::D2,
-            format: wgpu::TextureFormat::Rgba32Float,
+            format,
             usage: wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::COPY_DST,
             view_formats: &[],
         });
         if let Some(e) = pollster::block_on(scope.pop()) {
-            return Err(Error::OutOfMemory(format!("the matmul x texture ({width} x {height} texels): {e}")));
+            return Err(Error::OutOfMemory(format!("texture `{label}` ({width} x {height} texels): {e}")));
         }
-        self.count_texture_bytes(u64::from(width) * u64::from(height) * 16);
-        let view = texture.create_view(&wgpu::TextureViewDescriptor::default());
-        *slot = Some((texture.clone(), view.clone()));
-        Ok((texture, view))
+        let bytes = format.block_copy_size(None).unwrap_or(16);
+        self.count_texture_bytes(u64::from(width) * u64::from(height) * u64::from(bytes));
+        Ok(texture)
     }
 
     /// A 16-byte storage buffer to bind where an optional input is absent.
@@ -432,7 +439,7 @@ impl GpuContext {
         self.texture_bytes.load(Ordering::Relaxed)
     }
 
-    pub(crate) fn count_texture_bytes(&self, bytes: u64) {
+    fn count_texture_bytes(&self, bytes: u64) {
         self.texture_bytes.fetch_add(bytes, Ordering::Relaxed);
     }
 

@@ -93,6 +93,11 @@ enum Step {
     Copy(TextureCopy),
 }
 
+/// The compute passes a stage's `steps` take: one, plus one after each copy.
+fn passes(steps: &[Step]) -> usize {
+    1 + steps.iter().filter(|s| matches!(s, Step::Copy(_))).count()
+}
+
 /// What a stage records into a command encoder: compute dispatches, compute passes and
 /// copies (`copy_buffer_to_buffer`, and `copy_buffer_to_texture` for the CPU tile kernels' x).
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
@@ -369,8 +374,7 @@ impl Plan {
         let steps = &self.steps[stage.start..stage.end];
         let dispatches = steps.iter().filter(|s| matches!(s, Step::Dispatch(_))).count();
         let copies: usize = steps.iter().map(|s| if let Step::Copy(c) = s { c.count() } else { 0 }).sum();
-        let splits = steps.iter().filter(|s| matches!(s, Step::Copy(_))).count();
-        (dispatches, splits + 1, copies)
+        (dispatches, passes(steps), copies)
     }
 
     /// What one [`Plan::encode`] records, counted as [`Plan::encode_counted`] does.
@@ -408,17 +412,17 @@ impl Plan {
         for si in range {
             let Some(stage) = self.stages.get(si) else { break };
             let steps = &self.steps[stage.start..stage.end];
-            let splits = steps.iter().filter(|s| matches!(s, Step::Copy(_))).count();
-            let (mut passes, mut dispatches, mut copies) = (0, 0, 0);
+            let last = passes(steps) - 1;
+            let (mut pass, mut dispatches, mut copies) = (0, 0, 0);
             let mut rest = steps;
             loop {
                 let end = rest.iter().position(|s| matches!(s, Step::Copy(_))).unwrap_or(rest.len());
                 // A pass between two copies writes neither (wgpu refuses a write with no index).
                 let timestamp_writes =
-                    self.timestamps.as_ref().filter(|_| passes == 0 || passes == splits).map(|t| wgpu::ComputePassTimestampWrites {
+                    self.timestamps.as_ref().filter(|_| pass == 0 || pass == last).map(|t| wgpu::ComputePassTimestampWrites {
                         query_set: &t.query_set,
-                        beginning_of_pass_write_index: (passes == 0).then_some(si as u32 * 2),
-                        end_of_pass_write_index: (passes == splits).then_some(si as u32 * 2 + 1),
+                        beginning_of_pass_write_index: (pass == 0).then_some(si as u32 * 2),
+                        end_of_pass_write_index: (pass == last).then_some(si as u32 * 2 + 1),
                     });
                 {
                     let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(&stage.name), timestamp_writes });
@@ -431,14 +435,14 @@ impl Plan {
                         }
                     }
                 }
-                passes += 1;
+                pass += 1;
                 let Some(Step::Copy(c)) = rest.get(end) else { break };
                 c.encode(enc);
                 copies += c.count();
                 rest = &rest[end + 1..];
             }
             if let Some(stats) = stats.as_deref_mut() {
-                stats.add(&stage.name, dispatches, passes, copies);
+                stats.add(&stage.name, dispatches, pass, copies);
             }
         }
         if let Some(t) = &self.timestamps {

@@ -141,11 +141,6 @@ impl WeightStorage {
         matches!(self, Self::F32TextureOnly | Self::F16TextureOnly)
     }
 
-    /// Whether the weight is meant to be held as a texture (with or without a buffer).
-    pub fn has_texture(self) -> bool {
-        matches!(self, Self::F32Texture | Self::F32TextureOnly | Self::F16Texture | Self::F16TextureOnly)
-    }
-
     /// Whether the weight is stored as halves.
     pub fn is_f16(self) -> bool {
         matches!(self, Self::F16 | Self::F16Texture | Self::F16TextureOnly)
@@ -248,19 +243,9 @@ fn texture_upload<T: bytemuck::Pod + Default>(
     if width > ctx.limits.max_texture_dimension_2d as usize || height > ctx.limits.max_texture_dimension_2d as usize {
         return Ok(None);
     }
-    ctx.count_texture_bytes((height * width * 16) as u64);
     values.resize(height * width * per_texel, T::default());
-    let size = wgpu::Extent3d { width: width as u32, height: height as u32, depth_or_array_layers: 1 };
-    let texture = ctx.device.create_texture(&wgpu::TextureDescriptor {
-        label: Some(label),
-        size,
-        mip_level_count: 1,
-        sample_count: 1,
-        dimension: wgpu::TextureDimension::D2,
-        format,
-        usage: wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::COPY_DST,
-        view_formats: &[],
-    });
+    let texture = ctx.create_texture(label, width as u32, height as u32, format)?;
+    let size = texture.size();
     ctx.queue.write_texture(
         wgpu::TexelCopyTextureInfo { texture: &texture, mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
         bytemuck::cast_slice(values),
@@ -417,11 +402,7 @@ pub fn matmul_with(
     let buffers = [&x.t.buffer, &lin.w_t.buffer, bias, &y.t.buffer];
     let bindings: Vec<Binding> = buffers.iter().map(|b| Binding::Buffer((*b).clone())).collect();
     let w = lin.storage.layout();
-    let variant = match resolve(ctx, variant, &x, m, k, n, lin.storage) {
-        // A Linear built by hand that says texture but holds none.
-        MatmulVariant::CpuTilesXTexture if lin.texture.is_none() && lin.storage != WeightStorage::F16 => MatmulVariant::CpuTiles,
-        v => v,
-    };
+    let variant = resolve(ctx, variant, &x, m, lin);
     let cpu_variant = matches!(variant, MatmulVariant::CpuTiles | MatmulVariant::CpuTilesXTexture | MatmulVariant::CpuGemv);
     if lin.storage.texture_only() && (!cpu_variant || lin.texture.is_none()) {
         return Err(Error::shape(
@@ -460,6 +441,7 @@ pub fn matmul_with(
                         let f16 = lin.storage.is_f16();
                         (if f16 { &kernels::MATMUL_CPU_F16_TEXTURE_XTEX } else { &kernels::MATMUL_CPU_TEXTURE_XTEX }, CPU_COLS)
                     }
+                    // f16 panels in a buffer (`x_texture_fits` lets nothing else through).
                     None => (&kernels::MATMUL_CPU_F16_XTEX, CPU_COLS),
                 }
             } else if let Some(t) = &lin.texture {
@@ -524,8 +506,9 @@ pub fn matmul_with(
 
 /// The kernel that runs a product: a family (`Cpu`, `Gpu`) resolved by rows and tier, and every
 /// kernel the product or adapter does not suit replaced by its fallback.
-fn resolve(ctx: &GpuContext, variant: MatmulVariant, x: &MatView, m: usize, k: usize, n: usize, storage: WeightStorage) -> MatmulVariant {
+fn resolve(ctx: &GpuContext, variant: MatmulVariant, x: &MatView, m: usize, lin: &Linear) -> MatmulVariant {
     use MatmulVariant as V;
+    let (k, n, storage) = (lin.k(), lin.n(), lin.storage);
     let panels = storage != WeightStorage::F32;
     let subgroups = ctx.features.contains(wgpu::Features::SUBGROUP);
     let f16_ops = ctx.features.contains(wgpu::Features::SHADER_F16) && storage.is_f16();
@@ -542,10 +525,10 @@ fn resolve(ctx: &GpuContext, variant: MatmulVariant, x: &MatView, m: usize, k: u
     };
     match v {
         V::CpuTiles | V::CpuTilesXTexture | V::CpuGemv if !cpu_kernels_fit(ctx, x, m, k, n, storage) => V::GpuTiles64,
-        V::CpuTilesXTexture if !x_texture_fits(ctx, x, m, k, storage) => V::CpuTiles,
-        V::GpuGemv if !subgroups => resolve(ctx, V::GpuTiles, x, m, k, n, storage),
-        V::GpuCoop if !(panels && ctx.has_cooperative_f32_8x8()) => resolve(ctx, V::GpuTilesF16, x, m, k, n, storage),
-        V::GpuTilesF16 if !f16_ops => resolve(ctx, V::GpuTiles, x, m, k, n, storage),
+        V::CpuTilesXTexture if !x_texture_fits(ctx, x, m, lin) => V::CpuTiles,
+        V::GpuGemv if !subgroups => resolve(ctx, V::GpuTiles, x, m, lin),
+        V::GpuCoop if !(panels && ctx.has_cooperative_f32_8x8()) => resolve(ctx, V::GpuTilesF16, x, m, lin),
+        V::GpuTilesF16 if !f16_ops => resolve(ctx, V::GpuTiles, x, m, lin),
         V::GpuTiles | V::GpuTilesF16 if !panels => V::GpuTiles64,
         v => v,
     }
@@ -598,13 +581,14 @@ fn x_texels(x: &MatView, m: usize, k: usize) -> usize {
 }
 
 /// Whether [`MatmulVariant::CpuTilesXTexture`] can run this product (given [`cpu_kernels_fit`]):
-/// a variant exists for the weight's storage (f16 panels, or a weight texture), x rows start on
+/// a variant exists for how the weight is held (a texture, or f16 panels in a buffer), x rows start on
 /// 8-float boundaries (so a row's 8 values are two whole texels, and the copy starts on a texel),
 /// x fits one texture of [`TEXTURE_WIDTH`] texels a row, and the adapter reads rgba32float
 /// storage textures. The copy reads at most to the next 16-byte boundary past x's last float,
 /// which `cpu_kernels_fit` keeps inside the buffer.
-fn x_texture_fits(ctx: &GpuContext, x: &MatView, m: usize, k: usize, storage: WeightStorage) -> bool {
-    let layout = matches!(storage, WeightStorage::F16) || storage.has_texture();
+fn x_texture_fits(ctx: &GpuContext, x: &MatView, m: usize, lin: &Linear) -> bool {
+    let layout = lin.texture.is_some() || lin.storage == WeightStorage::F16;
+    let k = lin.k();
     let aligned = x.offset.is_multiple_of(8) && x.ld.is_multiple_of(8);
     let max = ctx.limits.max_texture_dimension_2d as usize;
     let rows = x_texels(x, m, k).div_ceil(TEXTURE_WIDTH as usize);
