@@ -31,9 +31,10 @@
 //   floats per vec4<u64>). 10x2048x8192, CPU time: f16 panels 25.6 ms with CPL 8 and ROWS 16,
 //   14.4 ms with this shape; f32 51 ms with CPL 8 on [K, N] rows, 18.8 ms on panels.
 // ROWS is any count from 1 to 32; rows past it are compiled out and, in a partial block of 8
-// rows, only the lanes whose rows exist load x. The host uses 8, 16, 24 or 32 for tiles and 1, 2
-// or a multiple of 4 for the row-vector shape: every ROWS is a pipeline of its own, compiled for
-// seconds on lavapipe, while a padded row costs as much arithmetic as a real one.
+// rows, only the lanes whose rows exist load x. The host uses 32 for whole blocks and, for the
+// rest and the row-vector shape, the exact count up to 16, a multiple of 4 above: every ROWS is
+// a pipeline of its own, compiled for about a second on lavapipe, while a padded row costs as
+// much arithmetic as a real one.
 // The K loop has no masks: a last partial block of k (K % 8 != 0) is a second copy of the body
 // after the loop (K_TAIL), which zeroes the missing x and w values.
 //

@@ -10,7 +10,7 @@
 // (`subgroup_id`), so the host dispatches enough workgroups for the largest subgroup size the
 // adapter reports and subgroups past N only skip their stores. Neighbouring subgroups read
 // neighbouring 16 bytes of the same weight rows. Any M (blocks of ROWS rows, workgroup y), N, K,
-// x/y offset and stride. ROWS is 1, 2 or a multiple of 4 up to 32 (the host rounds up).
+// x/y offset and stride. ROWS is 1 to 32 (the host uses the exact count up to 16, a multiple of 4 above).
 //
 // Weight layouts (W): 0 f32 [K, N] rows (scalar loads, each column checked); 1 f32 in 64-column
 // panels; 2 f16 in the same panels, widened to f32 (panels: element (k, n) at

@@ -459,7 +459,7 @@ fn matmul_strided_views() {
 const TILED: [MatmulVariant; 4] = [MatmulVariant::CpuTiles, MatmulVariant::CpuTilesXTexture, MatmulVariant::CpuGemv, MatmulVariant::Gpu];
 
 /// Shapes the CPU register-tile kernel takes (N % 8 == 0): ragged M across its 32-row blocks and
-/// remainders of 1, 2 or a multiple of 4 rows, ragged K (tails of 1..7), M = 1, every activation, bias, accumulate.
+/// remainders of 1 to 31 rows, ragged K (tails of 1..7), M = 1, every activation, bias, accumulate.
 /// The GPU kernel gets the same shapes (ragged against its 64x64 tiles).
 #[test]
 fn matmul_tiled_ragged_shapes() {
@@ -489,7 +489,7 @@ fn matmul_tiled_ragged_shapes() {
     }
 }
 
-/// The row-vector kernel on every ROWS it compiles (1, 2, 4, 8, ..., 32: M = 1..=32 rounded up)
+/// The row-vector kernel on every ROWS it compiles (M = 1..=16 exact, 17..=32 rounded up to 4s)
 /// with f16 weights (the decoder's), a subset with f32 panels and rows (every pipeline compiles
 /// for seconds on lavapipe); blocks of 32 rows plus a rest (M = 33, 45, 70), K tails of 1..7, N
 /// not a multiple of its 16 columns per lane, with an odd number of 64-column panels (the second
@@ -499,7 +499,7 @@ fn matmul_tiled_ragged_shapes() {
 fn matmul_gemv_ragged_shapes() {
     let ctx = context();
     let mut rng = Rng::new(11);
-    let all = [1, 2, 3, 4, 5, 7, 8, 9, 10, 12, 13, 16, 17, 21, 24, 27, 29, 31, 32, 33, 45, 70];
+    let all = [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 21, 24, 27, 29, 31, 32, 33, 45, 70];
     for (storage, ms) in
         [(WeightStorage::F16, &all[..]), (WeightStorage::F32Panels, &[1, 3, 10, 13, 32, 45]), (WeightStorage::F32, &[2, 9, 27, 70])]
     {

@@ -422,8 +422,8 @@ pub fn matmul_with(
             plan.dispatch(&pipeline, &params, &buffers, groups_1d(ctx, (m * n).div_ceil(64) as u32));
         }
         MatmulVariant::CpuTiles | MatmulVariant::CpuTilesXTexture | MatmulVariant::CpuGemv => {
-            // Blocks of 32 rows, then the remainder with ROWS rounded up to 1, 2 or a multiple of 4
-            // (257 rows: 8 x 32 + 1). Each ROWS is a pipeline of its own, compiled on first use (a
+            // Blocks of 32 rows, then the remainder with its own ROWS (`cpu_rows`; 257 rows:
+            // 8 x 32 + 1). Each ROWS is a pipeline of its own, compiled on first use (a
             // few seconds on lavapipe).
             let mut bindings = bindings;
             let mut params = params;
@@ -553,12 +553,15 @@ const COOP_TILE: usize = 32;
 // The panel kernels find a tile's weights as one or two whole panels.
 const _: () = assert!(PANEL == CPU_COLS && PANEL == GPU_TILE && 2 * PANEL == GEMV_COLS && 2 * PANEL == GPU_BIG_TILE);
 
-/// The CPU kernels' ROWS for a block of `rows` (at most 32): 1, 2, or `rows` rounded up to a
-/// multiple of 4. A padded row costs as much as a real one, and every ROWS is a pipeline of its
-/// own: multiples of 4 keep that to 10 pipelines per kernel variant.
+/// The kernels' ROWS for a block of `rows` (at most 32): `rows` itself up to 16, above that
+/// rounded up to a multiple of 4. A padded row costs as much as a real one (the decoder's 10
+/// tokens at ROWS 12: 11.4 ms per 10x2048x8192 product with f16 weights, one core; a row is
+/// about 0.8 ms of it), and every ROWS is a pipeline of its own (0.3-1.2 s to compile on
+/// lavapipe, each prompt length's at load): 20 pipelines per kernel variant. Prompts are mostly
+/// short, so the short ones are exact.
 pub fn cpu_rows(rows: usize) -> usize {
     match rows {
-        0..=2 => rows.max(1),
+        0..=16 => rows.max(1),
         _ => rows.next_multiple_of(4).min(GEMV_MAX_ROWS),
     }
 }
