@@ -9,7 +9,9 @@
 // barrier). Perceiver LayerNorms of the paper model: 24.8 ms -> 11.4 ms per step.
 // Needs subgroups of at least 8 (a workgroup is then one subgroup), dim, offsets and strides
 // multiples of 4; ops::layernorm runs layernorm.wgsl otherwise.
-// flags: bit 0 has beta (bias). x and y may be the same rows of different buffers.
+// flags: bit 0 has beta (bias). x and y may be the same rows of different buffers. A row holds
+// p.groups LayerNorms of p.dim side by side (group g: values and gamma/beta g * dim ..), each its
+// own workgroup.
 #params LayerNormParams
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
@@ -20,22 +22,24 @@
 @compute @workgroup_size(8)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
         @builtin(subgroup_invocation_id) lane: u32) {
-    let row = wg.y * nwg.x + wg.x;
+    let item = wg.y * nwg.x + wg.x;
     // Uniform per workgroup: the whole subgroup leaves together.
-    if (row >= p.rows) { return; }
+    if (item >= p.rows * p.groups) { return; }
+    let row = item / p.groups;
     let d4 = p.dim / 4u;
-    let xb = (p.x_offset + row * p.ldx) / 4u;
+    let g4 = (item % p.groups) * d4;   // this group's first vec4 in its row and in gamma/beta
+    let xb = (p.x_offset + row * p.ldx) / 4u + g4;
     var s = vec4<f32>();
     for (var i = lane; i < d4; i += 8u) { s += x[xb + i]; }
     let mean = subgroupAdd(s.x + s.y + s.z + s.w) / f32(p.dim);
     var v = vec4<f32>();
     for (var i = lane; i < d4; i += 8u) { let d = x[xb + i] - mean; v += d * d; }
     let inv = inverseSqrt(subgroupAdd(v.x + v.y + v.z + v.w) / f32(p.dim) + p.eps);
-    let yb = (p.y_offset + row * p.ldy) / 4u;
+    let yb = (p.y_offset + row * p.ldy) / 4u + g4;
     let has_beta = (p.flags & 1u) != 0u;
     for (var i = lane; i < d4; i += 8u) {
-        var o = (x[xb + i] - mean) * inv * gamma[i];
-        if (has_beta) { o += beta[i]; }
+        var o = (x[xb + i] - mean) * inv * gamma[g4 + i];
+        if (has_beta) { o += beta[g4 + i]; }
         y[yb + i] = o;
     }
 }

@@ -2,11 +2,14 @@
 // LayerNorm over the last dimension: y = (x - mean) / sqrt(var + eps) * gamma (+ beta).
 // One invocation per row, two passes (mean, then centred variance) as PyTorch's result is
 // the exact biased variance. No workgroup memory: cheap on CPU adapters and the rows are few.
-// flags: bit 0 has beta (bias). x and y may be the same rows of different buffers.
+// flags: bit 0 has beta (bias). x and y may be the same rows of different buffers. A row holds
+// p.groups LayerNorms of p.dim side by side (group g: values and gamma/beta g * dim ..), each its
+// own invocation.
 // Params: robouniview::ops::params::LayerNormParams (written from the Rust struct)
 struct Params {
-    rows: u32, dim: u32, flags: u32, eps: f32,
-    x_offset: u32, ldx: u32, y_offset: u32, ldy: u32,
+    rows: u32, dim: u32, groups: u32, flags: u32,
+    eps: f32, x_offset: u32, ldx: u32, y_offset: u32,
+    ldy: u32,
 }
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
@@ -16,20 +19,22 @@ struct Params {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let row = gid.y * nwg.x * 64u + gid.x;
-    if (row >= p.rows) { return; }
-    let xb = p.x_offset + row * p.ldx;
+    let item = gid.y * nwg.x * 64u + gid.x;
+    if (item >= p.rows * p.groups) { return; }
+    let row = item / p.groups;
+    let g0 = (item % p.groups) * p.dim;   // this group's first value in its row and in gamma/beta
+    let xb = p.x_offset + row * p.ldx + g0;
     var s = 0.0;
     for (var i = 0u; i < p.dim; i++) { s += x[xb + i]; }
     let mean = s / f32(p.dim);
     var v = 0.0;
     for (var i = 0u; i < p.dim; i++) { let d = x[xb + i] - mean; v += d * d; }
     let inv = inverseSqrt(v / f32(p.dim) + p.eps);
-    let yb = p.y_offset + row * p.ldy;
+    let yb = p.y_offset + row * p.ldy + g0;
     let has_beta = (p.flags & 1u) != 0u;
     for (var i = 0u; i < p.dim; i++) {
-        var o = (x[xb + i] - mean) * inv * gamma[i];
-        if (has_beta) { o += beta[i]; }
+        var o = (x[xb + i] - mean) * inv * gamma[g0 + i];
+        if (has_beta) { o += beta[g0 + i]; }
         y[yb + i] = o;
     }
 }

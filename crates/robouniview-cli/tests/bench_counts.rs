@@ -8,6 +8,7 @@ use std::process::{Command, Stdio};
 
 use common::repo_path;
 use robouniview::model::config::ModelConfig;
+use robouniview::model::decoder::HiddenLayers;
 use serde_json::Value;
 
 const BIN: &str = env!("CARGO_BIN_EXE_robouniview");
@@ -35,6 +36,13 @@ fn a_step_reports_the_dispatches_its_plans_record() {
     // blocks patchify, conv1, class token + positions, ln_pre.
     let layers = ModelConfig::tiny().vision.layers as u64;
     assert_eq!(count(stages, "vit", "dispatches"), 4 + 7 * layers, "{stages}");
+    // docs/model.md §6: per layer the gated cross-attention (norm, to_q, to_kv, attention, to_out,
+    // ff norm, two FF Linears) and the MPT block (ln_1, Wqkv, the q and k LayerNorms as one
+    // grouped dispatch, attention, out_proj, ln_2, two MLP Linears); then ln_f (llm-foundry
+    // MPT only) and the guard's finiteness check.
+    let dec = ModelConfig::tiny().decoder.expect("the tiny model has a decoder");
+    let final_norm = u64::from(dec.hidden_layers == HiddenLayers::FinalNorm);
+    assert_eq!(count(stages, "decoder", "dispatches"), 16 * dec.used_layers() as u64 + final_norm + 1, "{stages}");
     let (mut dispatches, mut passes, mut copies) = (0, 0, 0);
     for s in GPU_STAGES {
         assert!(count(stages, s, "dispatches") > 0, "{s}: {stages}");

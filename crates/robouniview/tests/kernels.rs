@@ -14,7 +14,7 @@ mod common;
 
 use common::*;
 use robouniview::gpu::{AdapterKind, GpuContext, KernelTier, PlanBuilder};
-use robouniview::ops::layernorm::{layernorm_with, LayerNormVariant, LayerNormW};
+use robouniview::ops::layernorm::{layernorm_groups_with, layernorm_with, LayerNormVariant, LayerNormW};
 use robouniview::ops::{self, matmul::matmul_with, matmul::MatView, Activation, AttentionShape, Linear, MatmulVariant, WeightStorage};
 
 const TOL: f64 = 1e-5;
@@ -587,45 +587,72 @@ fn layernorm_matches_reference() {
     let ctx = context();
     let mut rng = Rng::new(3);
     // Both kernels; the CPU one takes vec4-aligned layouts (dim 33 and the odd offsets run the
-    // generic one through its fallback). Rows sit at `offset + r * ld` in x and y.
+    // generic one through its fallback). Rows sit at `offset + r * ld` in x and y. `groups`
+    // LayerNorms of dim side by side in each row (the decoder's q and k in a qkv row: 2 groups,
+    // ld 3 dim), each with its own slice of gamma and beta; 1 runs `layernorm_with`.
     let shapes = [
-        (1, 1, true, 0, 0),
-        (7, 33, false, 0, 0),
-        (65, 64, true, 0, 0),
-        (130, 1024, true, 0, 0),
-        (3, 2048, false, 0, 0),
-        (9, 12, true, 8, 20),
-        (70, 1028, false, 4, 1036),
-        (5, 64, true, 3, 67),
+        (1, 1, true, 0, 0, 1),
+        (7, 33, false, 0, 0, 1),
+        (65, 64, true, 0, 0, 1),
+        (130, 1024, true, 0, 0, 1),
+        (3, 2048, false, 0, 0, 1),
+        (9, 12, true, 8, 20, 1),
+        (70, 1028, false, 4, 1036, 1),
+        (5, 64, true, 3, 67, 1),
+        (10, 64, false, 0, 192, 2),
+        (6, 12, true, 4, 40, 3),
+        (3, 33, true, 0, 0, 2),
+        (33, 256, false, 8, 776, 2),
     ];
     for variant in [LayerNormVariant::Generic, LayerNormVariant::Cpu] {
-        for &(rows, dim, with_bias, offset, ld) in &shapes {
-            let ld = if ld == 0 { dim } else { ld };
-            let x: Vec<f32> = rng.vec(rows * dim, 2.0).iter().map(|v| v + 0.7).collect();
-            let g = rng.vec(dim, 1.0);
-            let b = rng.vec(dim, 1.0);
+        for &(rows, dim, with_bias, offset, ld, groups) in &shapes {
+            let width = groups * dim;
+            let ld = if ld == 0 { width } else { ld };
+            let x: Vec<f32> = rng.vec(rows * width, 2.0).iter().map(|v| v + 0.7).collect();
+            let g = rng.vec(width, 1.0);
+            let b = rng.vec(width, 1.0);
             let mut xs = vec![0f32; offset + rows * ld];
             for r in 0..rows {
-                xs[offset + r * ld..offset + r * ld + dim].copy_from_slice(&x[r * dim..(r + 1) * dim]);
+                xs[offset + r * ld..offset + r * ld + width].copy_from_slice(&x[r * width..(r + 1) * width]);
             }
             let xt = ctx.upload("x", &[xs.len()], &xs).unwrap();
             let yt = ctx.tensor("y", &[xs.len()]).unwrap();
             let ln = LayerNormW {
-                gamma: ctx.upload("g", &[dim], &g).unwrap(),
-                beta: if with_bias { Some(ctx.upload("b", &[dim], &b).unwrap()) } else { None },
+                gamma: ctx.upload("g", &[width], &g).unwrap(),
+                beta: if with_bias { Some(ctx.upload("b", &[width], &b).unwrap()) } else { None },
                 eps: 1e-5,
             };
             let view = |t| MatView { t, offset, ld };
             let mut plan = PlanBuilder::new(&ctx);
-            layernorm_with(&mut plan, variant, view(&xt), rows, &ln, view(&yt)).unwrap();
+            if groups == 1 {
+                layernorm_with(&mut plan, variant, view(&xt), rows, &ln, view(&yt)).unwrap();
+            } else {
+                layernorm_groups_with(&mut plan, variant, view(&xt), rows, groups, &ln, view(&yt)).unwrap();
+            }
             plan.finish().unwrap().run(&ctx).unwrap();
             let ys = ctx.read(&yt).unwrap();
-            let got: Vec<f32> = (0..rows).flat_map(|r| ys[offset + r * ld..offset + r * ld + dim].to_vec()).collect();
-            let want = layernorm_ref(&x, dim, &g, with_bias.then_some(&b[..]), 1e-5);
-            let (rel, _) = rel_err(&got, &want);
-            assert!(rel <= TOL, "layernorm {variant:?} {rows}x{dim} offset {offset} ld {ld} bias {with_bias}: rel {rel:e}");
+            for gi in 0..groups {
+                let cols = gi * dim..(gi + 1) * dim;
+                let got: Vec<f32> = (0..rows).flat_map(|r| ys[offset + r * ld + cols.start..offset + r * ld + cols.end].to_vec()).collect();
+                let xg: Vec<f32> = (0..rows).flat_map(|r| x[r * width + cols.start..r * width + cols.end].to_vec()).collect();
+                let want = layernorm_ref(&xg, dim, &g[cols.clone()], with_bias.then_some(&b[cols.clone()]), 1e-5);
+                let (rel, _) = rel_err(&got, &want);
+                assert!(
+                    rel <= TOL,
+                    "layernorm {variant:?} {rows}x{groups}x{dim} group {gi} offset {offset} ld {ld} bias {with_bias}: rel {rel:e}"
+                );
+            }
         }
     }
+    // A gamma that does not split into the groups, and groups that overrun the row.
+    let xt = ctx.tensor("x", &[4 * 24]).unwrap();
+    let ln = LayerNormW { gamma: ctx.tensor("g", &[24]).unwrap(), beta: None, eps: 1e-5 };
+    let mut plan = PlanBuilder::new(&ctx);
+    let view = MatView { t: &xt, offset: 0, ld: 24 };
+    assert!(layernorm_groups_with(&mut plan, LayerNormVariant::Cpu, view, 4, 5, &ln, view).is_err());
+    assert!(layernorm_groups_with(&mut plan, LayerNormVariant::Cpu, view, 4, 0, &ln, view).is_err());
+    let narrow = MatView { t: &xt, offset: 0, ld: 12 };
+    assert!(layernorm_groups_with(&mut plan, LayerNormVariant::Cpu, narrow, 4, 2, &ln, narrow).is_err());
 }
 
 fn run_attention(

@@ -10,6 +10,7 @@ use super::loader::{Gpu, Kind, LinearParts, Scope};
 use super::perceiver::HEAD_DIM;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuTensor, PlanBuilder};
+use crate::ops::layernorm::LayerNormW;
 use crate::ops::matmul::MatView;
 use crate::ops::{self, Activation, AttentionShape};
 use crate::weights::Init;
@@ -195,6 +196,9 @@ pub(crate) struct Decoder {
     cfg: DecoderConfig,
     media_rows: usize,
     w: Weights<Gpu>,
+    /// Per MPT block, its q and k LayerNorms as one grouped LayerNorm (`ops::layernorm_groups`):
+    /// the two gammas side by side, `[2 d]`, so both run in one dispatch over the qkv rows.
+    qk_ln: Vec<LayerNormW>,
     /// This step's prompt embeddings (host gather from `wte`).
     embed: Vec<f32>,
     /// The prompt length last written (the first robot's, after a batch).
@@ -210,8 +214,8 @@ pub(crate) struct Decoder {
     attn: GpuTensor,
     ff: GpuTensor,
     qkv: GpuTensor,
-    qn: GpuTensor,
-    kn: GpuTensor,
+    /// The normalised q and k, side by side: `[batch * 32, 2 d]`.
+    qk: GpuTensor,
     /// Output for the final-norm variant.
     out: GpuTensor,
 }
@@ -225,10 +229,21 @@ impl Decoder {
         let inner = c.cross_heads * c.cross_dim_head;
         let batch = batch.max(1);
         let t = MAX_TOKENS * batch;
+        // The q and k gammas side by side, copied on the GPU once at load.
+        let mut plan = PlanBuilder::new(ctx).without_timestamps();
+        let mut qk_ln = Vec::with_capacity(w.blocks.len());
+        for (i, b) in w.blocks.iter().enumerate() {
+            let gamma = ctx.tensor(&format!("decoder.blocks.{i}.qk_ln"), &[2 * d])?;
+            ops::copy(&mut plan, &b.q_ln.gamma, 0, &gamma, 0, d)?;
+            ops::copy(&mut plan, &b.k_ln.gamma, 0, &gamma, d, d)?;
+            qk_ln.push(LayerNormW { gamma, beta: None, eps: b.q_ln.eps });
+        }
+        plan.finish()?.run(ctx)?;
         Ok(Self {
             cfg: c.clone(),
             media_rows,
             w,
+            qk_ln,
             embed: Vec::with_capacity(t * d),
             tokens: 0,
             batch,
@@ -239,8 +254,7 @@ impl Decoder {
             attn: ctx.tensor("decoder.attn", &[t, d.max(inner)])?,
             ff: ctx.tensor("decoder.ff", &[t, d * c.mlp_ratio.max(c.cross_ff_mult)])?,
             qkv: ctx.tensor("decoder.qkv", &[t, 3 * d])?,
-            qn: ctx.tensor("decoder.qn", &[t, d])?,
-            kn: ctx.tensor("decoder.kn", &[t, d])?,
+            qk: ctx.tensor("decoder.qk", &[t, 2 * d])?,
             out: ctx.tensor("decoder.out", &[t, d])?,
         })
     }
@@ -330,7 +344,7 @@ impl Decoder {
         let c = &self.cfg;
         let d = c.d_model;
         let inner = c.cross_heads * c.cross_dim_head;
-        for (xa, b) in self.w.cross.iter().zip(&self.w.blocks) {
+        for ((xa, b), qk_ln) in self.w.cross.iter().zip(&self.w.blocks).zip(&self.qk_ln) {
             // Gated cross-attention: x += tanh(g) * to_out(attn(to_q(LN x), to_kv(media))).
             ops::layernorm(plan, self.x.mat(), t, &xa.norm, self.h.mat())?;
             ops::matmul(plan, self.h.mat(), t, &xa.to_q, self.q.mat(), Activation::None, false)?;
@@ -363,8 +377,8 @@ impl Decoder {
             // MPT block: causal ALiBi attention with q/k LayerNorms, then the GELU MLP.
             ops::layernorm(plan, self.x.mat(), t, &b.ln_1, self.h.mat())?;
             ops::matmul(plan, self.h.mat(), t, &b.wqkv, self.qkv.mat(), Activation::None, false)?;
-            ops::layernorm(plan, MatView { t: &self.qkv, offset: 0, ld: 3 * d }, t, &b.q_ln, self.qn.mat())?;
-            ops::layernorm(plan, MatView { t: &self.qkv, offset: d, ld: 3 * d }, t, &b.k_ln, self.kn.mat())?;
+            // q_ln(q) and k_ln(k): the first 2 d values of each qkv row, one dispatch.
+            ops::layernorm_groups(plan, MatView { t: &self.qkv, offset: 0, ld: 3 * d }, t, 2, qk_ln, self.qk.mat())?;
             let hd = c.head_dim();
             let selfattn = AttentionShape {
                 batch,
@@ -373,10 +387,10 @@ impl Decoder {
                 seq_q: seq_t,
                 seq_k: seq_t,
                 q_offset: 0,
-                q_stride: d,
-                k_offset: 0,
+                q_stride: 2 * d,
+                k_offset: d,
                 v_offset: 2 * d,
-                k_stride: d,
+                k_stride: 2 * d,
                 v_stride: 3 * d,
                 o_stride: d,
                 scale: 1.0 / (hd as f32).sqrt(),
@@ -384,7 +398,7 @@ impl Decoder {
                 alibi_max: c.alibi_bias_max,
             };
             let attn_d = MatView { t: &self.attn, offset: 0, ld: d };
-            ops::attention_kv(plan, &selfattn, &self.qn, &self.kn, &self.qkv, None, &self.attn)?;
+            ops::attention_kv(plan, &selfattn, &self.qk, &self.qk, &self.qkv, None, &self.attn)?;
             ops::matmul(plan, attn_d, t, &b.out_proj, self.x.mat(), Activation::None, true)?;
             ops::layernorm(plan, self.x.mat(), t, &b.ln_2, self.h.mat())?;
             let mlp_view = MatView { t: &self.ff, offset: 0, ld: d * c.mlp_ratio };

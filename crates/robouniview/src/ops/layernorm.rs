@@ -35,8 +35,16 @@ pub struct LayerNormW {
 
 /// Record `y[0..rows] = LN(x[0..rows])`.
 pub fn layernorm(plan: &mut PlanBuilder, x: MatView, rows: usize, ln: &LayerNormW, y: MatView) -> Result<()> {
+    layernorm_groups(plan, x, rows, 1, ln, y)
+}
+
+/// Record `groups` LayerNorms side by side in one dispatch: each row's first `groups * dim`
+/// values are `groups` vectors of `dim` (dim = gamma's length / groups), vector g normalised with
+/// gamma and beta `g * dim .. (g + 1) * dim` (MPT's q and k LayerNorms over one qkv row: their
+/// gammas concatenated, one dispatch instead of two).
+pub fn layernorm_groups(plan: &mut PlanBuilder, x: MatView, rows: usize, groups: usize, ln: &LayerNormW, y: MatView) -> Result<()> {
     let variant = LayerNormVariant::for_kind(plan.ctx().kind);
-    layernorm_with(plan, variant, x, rows, ln, y)
+    layernorm_groups_with(plan, variant, x, rows, groups, ln, y)
 }
 
 /// [`layernorm`] with the kernel forced (tests and benchmarks).
@@ -48,11 +56,29 @@ pub fn layernorm_with(
     ln: &LayerNormW,
     y: MatView,
 ) -> Result<()> {
-    let dim = ln.gamma.numel();
+    layernorm_groups_with(plan, variant, x, rows, 1, ln, y)
+}
+
+/// [`layernorm_groups`] with the kernel forced (tests and benchmarks).
+pub fn layernorm_groups_with(
+    plan: &mut PlanBuilder,
+    variant: LayerNormVariant,
+    x: MatView,
+    rows: usize,
+    groups: usize,
+    ln: &LayerNormW,
+    y: MatView,
+) -> Result<()> {
+    let width = ln.gamma.numel();
+    if groups == 0 || !width.is_multiple_of(groups) || ln.beta.as_ref().is_some_and(|b| b.numel() != width) {
+        let beta = ln.beta.as_ref().map(|b| b.numel());
+        return Err(Error::shape("layernorm", format!("{groups} groups over gamma of {width} (beta {beta:?})")));
+    }
+    let dim = width / groups;
     for (what, v) in [("input", &x), ("output", &y)] {
-        let need = if rows == 0 { Some(0) } else { (rows - 1).checked_mul(v.ld).and_then(|r| r.checked_add(v.offset)?.checked_add(dim)) };
-        if need.is_none_or(|n| n > v.t.numel()) || v.ld < dim {
-            return Err(Error::shape("layernorm", format!("{what}: {rows}x{dim} exceeds tensor {:?}", v.t.shape)));
+        let need = if rows == 0 { Some(0) } else { (rows - 1).checked_mul(v.ld).and_then(|r| r.checked_add(v.offset)?.checked_add(width)) };
+        if need.is_none_or(|n| n > v.t.numel()) || v.ld < width {
+            return Err(Error::shape("layernorm", format!("{what}: {rows}x{groups}x{dim} exceeds tensor {:?}", v.t.shape)));
         }
     }
     let ctx = plan.ctx();
@@ -60,6 +86,7 @@ pub fn layernorm_with(
     let params = LayerNormParams {
         rows: u("rows", rows)?,
         dim: u("dim", dim)?,
+        groups: u("groups", groups)?,
         flags: u32::from(ln.beta.is_some()),
         eps: ln.eps,
         x_offset: u("x offset", x.offset)?,
@@ -71,11 +98,11 @@ pub fn layernorm_with(
     let buffers = [&x.t.buffer, &ln.gamma.buffer, beta, &y.t.buffer];
     if variant == LayerNormVariant::Cpu && cpu_kernel_fits(ctx, dim, &x, &y) {
         let pipeline = ctx.kernel(&kernels::LAYERNORM_CPU, &[])?;
-        plan.dispatch(&pipeline, &params, &buffers, groups_1d(ctx, u("rows", rows)?));
+        plan.dispatch(&pipeline, &params, &buffers, groups_1d(ctx, u("rows x groups", rows * groups)?));
         return Ok(());
     }
     let pipeline = ctx.kernel(&kernels::LAYERNORM, &[])?;
-    plan.dispatch(&pipeline, &params, &buffers, groups_for("layernorm", ctx, rows)?);
+    plan.dispatch(&pipeline, &params, &buffers, groups_for("layernorm", ctx, rows * groups)?);
     Ok(())
 }
 

@@ -94,6 +94,6 @@ pub(crate) fn groups_for(op: &'static str, ctx: &GpuContext, n: usize) -> Result
 pub use attention::{attention, attention_kv, attention_with, AttentionShape, AttentionVariant};
 pub use elementwise::{add, add_slices, copy, lstm_cell, max_rows, patchify, scale_rows, vit_embed};
 pub use finite::check_finite;
-pub use layernorm::layernorm;
+pub use layernorm::{layernorm, layernorm_groups};
 pub use matmul::{loaded_storage, matmul, texture_only_supported, Linear, MatmulVariant, WeightStorage};
 pub use params::Activation;

@@ -75,10 +75,12 @@ kernel_params! {
         pub pad2: u32,
     }
 
-    /// `layernorm`: flags bit 0: a beta (bias) is bound.
+    /// `layernorm`: flags bit 0: a beta (bias) is bound. Each row holds `groups` LayerNorms of
+    /// `dim` side by side, group g normalised with gamma/beta `g * dim ..`.
     pub struct LayerNormParams {
         pub rows: u32,
         pub dim: u32,
+        pub groups: u32,
         pub flags: u32,
         pub eps: f32,
         pub x_offset: u32,
