@@ -329,8 +329,9 @@ pub fn bench_model(
             report.stages.push(timing(name, t, &[]));
         }
     }
+    // A profile reports kernels, not GPU stages (their rows would have no samples).
     for (i, n) in names.iter().enumerate() {
-        if wanted[i] {
+        if wanted[i] && !profile {
             report.stages.push(timing(n, &wall[i], &gpu[i]));
         }
     }

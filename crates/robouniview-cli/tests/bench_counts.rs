@@ -102,3 +102,13 @@ fn the_language_half_benches_alone_and_by_kernel() {
         assert!(kernels.keys().any(|k| k.starts_with(s) && k.contains("matmul")), "no {s} matmul in {kernels:?}");
     }
 }
+
+#[test]
+fn a_vision_profile_reports_kernels_not_empty_stages() {
+    let p = bench_json(&["bench", "--model", "tiny", "--stage", "vit", "--steps", "1", "--warmup", "0", "--json", "--profile"]);
+    let kernels = p["profile_gpu_median_ms"].as_object().unwrap_or_else(|| panic!("no profile in {p}"));
+    assert!(kernels.iter().any(|(k, v)| k.starts_with("vit/") && v.as_f64().is_some_and(|ms| ms > 0.0)), "{kernels:?}");
+    // Every dispatch is timed on its own, so the stage has no wall or GPU samples of its own: no
+    // row with empty (NaN) medians.
+    assert!(p["stages"].get("vit").is_none(), "{p}");
+}
