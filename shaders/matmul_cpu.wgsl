@@ -63,19 +63,28 @@
 // same reason as the weights: a row's 8 values are two texel loads instead of one vec4<u64>
 // storage load, which costs about twice as much. x_offset counts from the start of the copy. The
 // host picks it only for aligned x (X_ALIGNED), which it then ignores.
-#variant matmul_cpu CPL=8 W=0 XT=0
-#variant matmul_cpu_panels CPL=8 W=1 XT=0
-#variant matmul_cpu_f16 CPL=8 W=2 XT=0
-#variant matmul_cpu_texture CPL=8 W=3 XT=0
-#variant matmul_cpu_gemv CPL=16 W=0 XT=0
-#variant matmul_cpu_gemv_panels CPL=16 W=1 XT=0
-#variant matmul_cpu_gemv_f16 CPL=16 W=2 XT=0
-#variant matmul_cpu_f16_texture CPL=8 W=4 XT=0
-#variant matmul_cpu_gemv_texture CPL=16 W=3 XT=0
-#variant matmul_cpu_gemv_f16_texture CPL=16 W=4 XT=0
-#variant matmul_cpu_f16_xtex CPL=8 W=2 XT=1
-#variant matmul_cpu_texture_xtex CPL=8 W=3 XT=1
-#variant matmul_cpu_f16_texture_xtex CPL=8 W=4 XT=1
+// LSTM 1 (`matmul_cpu_gemv_lstm*`, one row): an LSTM's recurrent product with the cell step in
+// its epilogue (`ops::matmul::matmul_lstm`). The gates (y += h_prev W_hh, y holding W_ih x + b)
+// are stored as always, for the non-finite guard, and each lane then steps the 4 units whose
+// gates its 16 columns hold (the host interleaves the gates at load: column 4 u + q is gate q of
+// unit u): c[u] in place, h[h_offset + u]. One dispatch per position instead of two.
+#variant matmul_cpu CPL=8 W=0 XT=0 LSTM=0
+#variant matmul_cpu_panels CPL=8 W=1 XT=0 LSTM=0
+#variant matmul_cpu_f16 CPL=8 W=2 XT=0 LSTM=0
+#variant matmul_cpu_texture CPL=8 W=3 XT=0 LSTM=0
+#variant matmul_cpu_gemv CPL=16 W=0 XT=0 LSTM=0
+#variant matmul_cpu_gemv_panels CPL=16 W=1 XT=0 LSTM=0
+#variant matmul_cpu_gemv_f16 CPL=16 W=2 XT=0 LSTM=0
+#variant matmul_cpu_f16_texture CPL=8 W=4 XT=0 LSTM=0
+#variant matmul_cpu_gemv_texture CPL=16 W=3 XT=0 LSTM=0
+#variant matmul_cpu_gemv_f16_texture CPL=16 W=4 XT=0 LSTM=0
+#variant matmul_cpu_f16_xtex CPL=8 W=2 XT=1 LSTM=0
+#variant matmul_cpu_texture_xtex CPL=8 W=3 XT=1 LSTM=0
+#variant matmul_cpu_f16_texture_xtex CPL=8 W=4 XT=1 LSTM=0
+#variant matmul_cpu_gemv_lstm_panels CPL=16 W=1 XT=0 LSTM=1
+#variant matmul_cpu_gemv_lstm_f16 CPL=16 W=2 XT=0 LSTM=1
+#variant matmul_cpu_gemv_lstm_texture CPL=16 W=3 XT=0 LSTM=1
+#variant matmul_cpu_gemv_lstm_f16_texture CPL=16 W=4 XT=0 LSTM=1
 #define NV CPL / 4
 // f16 panels, from a buffer (W 2) or a texture (W 4): the same element indexing.
 #define HALVES W == 2 || W == 4
@@ -84,6 +93,9 @@
 @group(0) @binding(0) var<uniform> p: Params;
 #if XT
 @group(0) @binding(1) var xt: texture_storage_2d<rgba32float, read>;   // x, 4 floats per texel
+#elif LSTM
+// read_write: x is the previous position's h, in the buffer this kernel writes h into (another row).
+@group(0) @binding(1) var<storage, read_write> x8: array<vec4<u64>>;   // x, 8 floats per element
 #else
 @group(0) @binding(1) var<storage, read> x8: array<vec4<u64>>;   // x, 8 floats per element
 #endif
@@ -102,6 +114,11 @@
 #endif
 @group(0) @binding(3) var<storage, read> bias: array<f32>;       // [N], or a dummy
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
+#if LSTM
+@group(0) @binding(5) var<storage, read_write> cell: array<f32>;   // [N / 4]: c, updated in place
+@group(0) @binding(6) var<storage, read_write> hout: array<f32>;   // h, written at p.h_offset
+#include "common/lstm.wgsl"
+#endif
 
 // Rows per workgroup: 1 to 32.
 override ROWS: u32 = 32u;
@@ -366,12 +383,27 @@ fn store(row: u32, col0: u32, acc: array<vec4<f32>, {{NV}}>, bv: array<vec4<f32>
     let o = p.y_offset + row * p.ldy + col0;
 #for v in 0..NV
     let v{{v}} = activate4(acc[{{v}}] + bv[{{v}}], act);
+#if LSTM
+    var g{{v}} = v{{v}};
+#endif
 #for e in 0..4
     if (col0 + {{4 * v + e}}u < p.n) {
         var s = v{{v}}[{{e}}];
         if (add) { s += y[o + {{4 * v + e}}u]; }
         y[o + {{4 * v + e}}u] = s;
+#if LSTM
+        g{{v}}[{{e}}] = s;
+#endif
     }
 #endfor
+#if LSTM
+    // Unit (col0 + 4v) / 4: its four gates are this vec4 (N = 4 hidden, col0 % 16 == 0).
+    if (col0 + {{4 * v + 3}}u < p.n) {
+        let u = (col0 + {{4 * v}}u) / 4u;
+        let ch = lstm_update(g{{v}}, cell[u]);
+        cell[u] = ch.x;
+        hout[p.h_offset + u] = ch.y;
+    }
+#endif
 #endfor
 }

@@ -14,13 +14,24 @@
 // Weight layouts (W): 0 f32 [K, N] rows (scalar loads, each column checked); 1 f32 in 64-column
 // panels; 2 f16 in the same panels, widened to f32 (panels: element (k, n) at
 // ((n / 64) * K + k) * 64 + n % 64, N padded with zero columns to a multiple of 64).
-#variant matmul_gpu_gemv W=0
-#variant matmul_gpu_gemv_panels W=1
-#variant matmul_gpu_gemv_f16 W=2
+// LSTM 1 (`matmul_gpu_gemv_lstm*`, one row): an LSTM's recurrent product with the cell step in
+// its epilogue (`ops::matmul::matmul_lstm`): a subgroup's 4 columns are one unit's gates (the
+// host interleaves them at load), so after storing them lane 0 steps that unit: c[u] in place,
+// h[h_offset + u].
+#variant matmul_gpu_gemv W=0 LSTM=0
+#variant matmul_gpu_gemv_panels W=1 LSTM=0
+#variant matmul_gpu_gemv_f16 W=2 LSTM=0
+#variant matmul_gpu_gemv_lstm_panels W=1 LSTM=1
+#variant matmul_gpu_gemv_lstm_f16 W=2 LSTM=1
 #include "common/activation.wgsl"
 #params MatmulParams
 @group(0) @binding(0) var<uniform> p: Params;
+#if LSTM
+// read_write: x is the previous position's h, in the buffer this kernel writes h into (another row).
+@group(0) @binding(1) var<storage, read_write> x: array<f32>;
+#else
 @group(0) @binding(1) var<storage, read> x: array<f32>;
+#endif
 #if W == 2
 @group(0) @binding(2) var<storage, read> w: array<vec2<u32>>;   // 4 halves per element, 64-column panels
 #elif W == 1
@@ -30,6 +41,11 @@
 #endif
 @group(0) @binding(3) var<storage, read> bias: array<f32>;      // [N], or a dummy
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
+#if LSTM
+@group(0) @binding(5) var<storage, read_write> cell: array<f32>;   // [N / 4]: c, updated in place
+@group(0) @binding(6) var<storage, read_write> hout: array<f32>;   // h, written at p.h_offset
+#include "common/lstm.wgsl"
+#endif
 
 // Rows per workgroup: 1 to 32.
 override ROWS: u32 = 32u;
@@ -93,11 +109,26 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
 fn store(row: u32, c0: u32, v: vec4<f32>) {
     if (row >= p.m) { return; }
     let o = p.y_offset + row * p.ldy + c0;
+#if LSTM
+    var g = v;
+#endif
     for (var j = 0u; j < 4u; j++) {
         if (c0 + j < p.n) {
             var s = v[j];
             if ((p.flags & {{MATMUL_ACCUMULATE}}u) != 0u) { s += y[o + j]; }
             y[o + j] = s;
+#if LSTM
+            g[j] = s;
+#endif
         }
     }
+#if LSTM
+    // Unit c0 / 4: its four gates are these columns (N = 4 hidden).
+    if (c0 + 3u < p.n) {
+        let u = c0 / 4u;
+        let ch = lstm_update(g, cell[u]);
+        cell[u] = ch.x;
+        hout[p.h_offset + u] = ch.y;
+    }
+#endif
 }

@@ -48,6 +48,7 @@ fn activate4(v: vec4<f32>, act: u32) -> vec4<f32> {
 struct Params {
     m: u32, n: u32, k: u32, flags: u32,
     x_offset: u32, ldx: u32, y_offset: u32, ldy: u32,
+    h_offset: u32,
 }
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;

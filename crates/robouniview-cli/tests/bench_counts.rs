@@ -43,6 +43,14 @@ fn a_step_reports_the_dispatches_its_plans_record() {
     let dec = ModelConfig::tiny().decoder.expect("the tiny model has a decoder");
     let final_norm = u64::from(dec.hidden_layers == HiddenLayers::FinalNorm);
     assert_eq!(count(stages, "decoder", "dispatches"), 16 * dec.used_layers() as u64 + final_norm + 1, "{stages}");
+    // docs/model.md §7, a full history of `window` positions: the history shift and this step's
+    // W_ih0 product; per LSTM layer its input product (layer 0: a copy), the first position's
+    // cell, one dispatch per later position (the recurrent product with the cell fused, which the
+    // row-vector kernel does on lavapipe: it has subgroups) and the guard's check; the output
+    // copy; the two MLP heads (a Linear per width, a check after each hidden one).
+    let pol = ModelConfig::tiny().policy.expect("the tiny model has a policy head");
+    let (layers, window, heads) = (pol.lstm_layers as u64, pol.window as u64, 2 * (2 * (pol.mlp.len() as u64 + 1) - 1));
+    assert_eq!(count(stages, "lstm", "dispatches"), 2 + layers * (3 + window - 1) + 1 + heads, "{stages}");
     let (mut dispatches, mut passes, mut copies) = (0, 0, 0);
     for s in GPU_STAGES {
         assert!(count(stages, s, "dispatches") > 0, "{s}: {stages}");

@@ -938,3 +938,92 @@ fn attention_with_separate_k_and_v_buffers() {
     let (rel, _) = rel_err(&ctx.read(&ot).unwrap(), &want);
     assert!(rel <= TOL, "separate k/v: rel {rel:e}");
 }
+
+/// One LSTM position (`ops::matmul::matmul_lstm_with`): gates += h_prev W_hh, then the cell step,
+/// against an f64 reference (gates interleaved: column 4 u + q is gate q of unit u; PyTorch's
+/// i, f, g, o). The row-vector kernels fuse the step into their epilogue (one dispatch, an
+/// `_lstm` kernel); other variants and `[K, N]` rows run the product and `lstm_cell`. Hidden sizes
+/// below one 64-column panel, across a partial workgroup (36: 144 columns), and the paper's 1024
+/// in f16; the gates row, h_prev and the h output at offsets of wider buffers.
+#[test]
+fn matmul_lstm_matches_reference() {
+    let ctx = context();
+    let mut rng = Rng::new(19);
+    let cpu = ops::texture_only_supported(&ctx);
+    let mut cases = vec![];
+    for variant in [MatmulVariant::CpuGemv, MatmulVariant::Gpu, MatmulVariant::Naive] {
+        for storage in
+            [WeightStorage::F32, WeightStorage::F32Panels, WeightStorage::F16, WeightStorage::F32Texture, WeightStorage::F16Texture]
+        {
+            cases.push((variant, storage, [8, 36][cases.len() % 2]));
+        }
+    }
+    if cpu {
+        cases.push((MatmulVariant::CpuGemv, WeightStorage::F32TextureOnly, 36));
+        cases.push((MatmulVariant::CpuGemv, WeightStorage::F16TextureOnly, 1024));
+    }
+    cases.push((MatmulVariant::Gpu, WeightStorage::F16, 1024));
+    for (variant, storage, h) in cases {
+        let n = 4 * h;
+        let w = rng.vec(h * n, 1.0 / (h as f32).sqrt());
+        let lin = linear(&ctx, h, n, &w, None, storage);
+        let w_ref = stored(&w, storage);
+        // As in the LSTM: h_prev in row 1 and the output h in row 2 of one [4, h] buffer; the
+        // gates in row 2 of [3, n].
+        let hbuf = rng.vec(4 * h, 1.0);
+        let gates0 = rng.vec(3 * n, 1.0);
+        let c0: Vec<f32> = rng.vec(h, 2.0);
+        let (ht, gt, ct) =
+            (ctx.upload("h", &[4, h], &hbuf).unwrap(), ctx.upload("g", &[3, n], &gates0).unwrap(), ctx.upload("c", &[h], &c0).unwrap());
+        let out = &ht;
+        let mut plan = PlanBuilder::profiling(&ctx);
+        let cell = ops::matmul::LstmCell { c: &ct, h: out, h_offset: 2 * h };
+        let prev = MatView { t: &ht, offset: h, ld: h };
+        ops::matmul::matmul_lstm_with(&mut plan, variant, prev, &lin, MatView { t: &gt, offset: 2 * n, ld: n }, cell).unwrap();
+        let plan = plan.finish().unwrap();
+        let names: Vec<String> = plan.stage_names().iter().map(|s| s.to_string()).collect();
+        plan.run(&ctx).unwrap();
+
+        let g = matmul_ref(&hbuf[h..2 * h], &w_ref, None, 1, h, n, 0, Some(&gates0[2 * n..]));
+        let sig = |x: f64| 1.0 / (1.0 + (-x).exp());
+        let (mut c_want, mut h_want) = (vec![0f32; h], vec![0f32; h]);
+        for u in 0..h {
+            let q = |i: usize| g[4 * u + i] as f64;
+            let c = sig(q(1)) * c0[u] as f64 + sig(q(0)) * q(2).tanh();
+            c_want[u] = c as f32;
+            h_want[u] = (sig(q(3)) * c.tanh()) as f32;
+        }
+        let what = format!("{variant:?} {storage:?} hidden {h} ({names:?})");
+        let gates = ctx.read(&gt).unwrap();
+        assert_eq!(gates[..2 * n], gates0[..2 * n], "{what}: rows before the gates row");
+        for (name, got, want) in [
+            ("gates", &gates[2 * n..], &g[..]),
+            ("c", &ctx.read(&ct).unwrap()[..], &c_want[..]),
+            ("h", &ctx.read(out).unwrap()[2 * h..3 * h], &h_want[..]),
+        ] {
+            let (rel, abs) = rel_err(got, want);
+            assert!(rel <= TOL, "{what}: {name} rel {rel:e} abs {abs:e}");
+        }
+        let hs = ctx.read(out).unwrap();
+        assert!(hs[..2 * h] == hbuf[..2 * h] && hs[3 * h..] == hbuf[3 * h..], "{what}: h written outside its row");
+        // Which path ran: one fused dispatch, or the product and the cell.
+        let fused = names.iter().any(|s| s.contains("_lstm"));
+        let want_fused = match variant {
+            MatmulVariant::CpuGemv => storage != WeightStorage::F32 && cpu,
+            MatmulVariant::Gpu => storage != WeightStorage::F32 && ctx.features.contains(wgpu::Features::SUBGROUP),
+            _ => false,
+        };
+        assert_eq!(fused, want_fused, "{what}");
+        assert_eq!(names.iter().filter(|s| s.ends_with("/lstm_cell")).count(), usize::from(!fused), "{what}");
+    }
+    // A W_hh whose shape is not [hidden, 4 hidden] of the cell, and an h row past the buffer.
+    let lin = linear(&ctx, 8, 32, &vec![0.1; 8 * 32], None, WeightStorage::F32Panels);
+    let (x, g, c, hout) =
+        (ctx.tensor("x", &[8]).unwrap(), ctx.tensor("g", &[32]).unwrap(), ctx.tensor("c", &[4]).unwrap(), ctx.tensor("h", &[8]).unwrap());
+    let mut plan = PlanBuilder::new(&ctx);
+    let cell = ops::matmul::LstmCell { c: &c, h: &hout, h_offset: 0 };
+    assert!(ops::matmul::matmul_lstm(&mut plan, x.mat(), &lin, g.mat(), cell).is_err());
+    let c8 = ctx.tensor("c8", &[8]).unwrap();
+    let cell = ops::matmul::LstmCell { c: &c8, h: &hout, h_offset: 1 };
+    assert!(ops::matmul::matmul_lstm(&mut plan, x.mat(), &lin, g.mat(), cell).is_err());
+}

@@ -70,11 +70,22 @@ pub struct LinearParts {
     /// cross-attention: the gate is a constant at inference, so it is folded into the weight;
     /// with f16 storage the scaled weight is what gets rounded).
     tanh_gate: Option<TensorSpec>,
+    /// Outputs reordered at load from `groups` blocks of n / groups (PyTorch's LSTM: the i, f, g,
+    /// o gates of every unit, block after block) to the blocks interleaved: output
+    /// `groups * u + q` is output `q * (n / groups) + u` of the file, for weight rows and bias
+    /// alike. 1: as stored. The fused LSTM step (`ops::matmul::matmul_lstm`) needs a unit's gates
+    /// side by side.
+    interleave: usize,
 }
 
 impl LinearParts {
     pub fn new(weight: TensorSpec) -> Self {
-        Self { weight, biases: Vec::new(), tanh_gate: None }
+        Self { weight, biases: Vec::new(), tanh_gate: None, interleave: 1 }
+    }
+    /// See the `interleave` field: `groups` blocks of outputs interleaved at load.
+    pub fn interleave_gates(mut self, groups: usize) -> Self {
+        self.interleave = groups.max(1);
+        self
     }
     pub fn bias(mut self, bias: TensorSpec) -> Self {
         self.biases.push(bias);
@@ -232,6 +243,23 @@ pub fn expected<W: HasWeights>(w: &W) -> Result<Vec<TensorSpec>> {
     Ok(c.into_specs())
 }
 
+/// The rows of a row-major `[n, k]` matrix in `groups` blocks of n / groups, interleaved: row
+/// `groups * u + q` of the result is row `q * (n / groups) + u` (n a multiple of groups; 1: a copy).
+pub fn interleave(v: &[f32], n: usize, k: usize, groups: usize) -> Vec<f32> {
+    if groups <= 1 {
+        return v.to_vec();
+    }
+    let per = n / groups;
+    let mut out = Vec::with_capacity(v.len());
+    for u in 0..per {
+        for q in 0..groups {
+            let r = q * per + u;
+            out.extend_from_slice(&v[r * k..(r + 1) * k]);
+        }
+    }
+    out
+}
+
 /// Transpose a row-major [rows, cols] matrix.
 pub fn transpose(v: &[f32], rows: usize, cols: usize) -> Vec<f32> {
     let mut out = vec![0f32; v.len()];
@@ -382,6 +410,11 @@ impl Store<Gpu> for Loader<'_> {
         if scale != 1.0 {
             v.iter_mut().for_each(|x| *x *= scale);
         }
+        let groups = parts.interleave;
+        if groups > 1 && !n.is_multiple_of(groups) {
+            return Err(Error::shape("loader", format!("`{}`: {n} outputs do not split into {groups} gate blocks", w.name)));
+        }
+        let v = interleave(&v, n, k, groups);
         let storage = crate::ops::loaded_storage(self.storage, self.texture_only);
         let mut lin = Linear::upload(self.ctx, &w.name, k, n, &transpose(&v, n, k), None, storage)?;
         drop(v);
@@ -396,7 +429,7 @@ impl Store<Gpu> for Loader<'_> {
                     self.uploaded(b);
                     sum.iter_mut().zip(&v).for_each(|(s, x)| *s += x);
                 }
-                Some(self.ctx.upload(&first.name, &first.shape, &sum)?)
+                Some(self.ctx.upload(&first.name, &first.shape, &interleave(&sum, n, 1, groups))?)
             }
         };
         Ok(lin)

@@ -7,7 +7,7 @@ use super::loader::{Gpu, Kind, LinearParts, Scope};
 use super::probe::Probe;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuTensor, PlanBuilder};
-use crate::ops::matmul::MatView;
+use crate::ops::matmul::{LstmCell, MatView};
 use crate::ops::{self, Activation, Linear};
 use crate::weights::Init;
 
@@ -78,14 +78,18 @@ pub(crate) fn weights<K: Kind>(vb: &Scope<K>, c: &PolicyConfig, d: usize) -> Res
     c.validate()?;
     let h = c.lstm_hidden;
     let head = vb.pp("lm_head");
-    // torch.nn.LSTM: `rnn.{weight_ih,weight_hh,bias_ih,bias_hh}_l{layer}`, gate rows i, f, g, o.
+    // torch.nn.LSTM: `rnn.{weight_ih,weight_hh,bias_ih,bias_hh}_l{layer}`, gate rows i, f, g, o,
+    // each a block of h. Loaded with the blocks interleaved (a unit's four gates side by side),
+    // which the fused step of `ops::matmul::matmul_lstm` and `lstm_cell` read.
     let rnn = head.pp("rnn");
     let lstm_layer = |l: usize| -> Result<LstmLayer<K>> {
         let input = if l == 0 { d } else { h };
         let bias = |which: &str| rnn.spec(&format!("bias_{which}_l{l}"), &[4 * h], Init::Small);
-        let w_ih =
-            LinearParts::new(rnn.spec(&format!("weight_ih_l{l}"), &[4 * h, input], Init::FanIn(h))).bias(bias("ih")).bias(bias("hh"));
-        let w_hh = LinearParts::new(rnn.spec(&format!("weight_hh_l{l}"), &[4 * h, h], Init::FanIn(h)));
+        let w_ih = LinearParts::new(rnn.spec(&format!("weight_ih_l{l}"), &[4 * h, input], Init::FanIn(h)))
+            .bias(bias("ih"))
+            .bias(bias("hh"))
+            .interleave_gates(4);
+        let w_hh = LinearParts::new(rnn.spec(&format!("weight_hh_l{l}"), &[4 * h, h], Init::FanIn(h))).interleave_gates(4);
         Ok(LstmLayer { w_ih: rnn.linear_parts(w_ih)?, w_hh: rnn.linear_parts(w_hh)? })
     };
     // MLPTanhHead / MLPSigmoidHead: Linear, ReLU, ..., Linear at `mlp.{0,2,4,...}`.
@@ -314,13 +318,13 @@ impl PolicyHead {
             } else {
                 ops::matmul(plan, input.mat(), n, &layer.w_ih, self.pre.mat(), Activation::None, false)?;
             }
-            for t in 0..n {
-                if t > 0 {
-                    let prev = MatView { t: hout, offset: (t - 1) * h, ld: h };
-                    let gates = MatView { t: &self.pre, offset: t * 4 * h, ld: 4 * h };
-                    ops::matmul(plan, prev, 1, &layer.w_hh, gates, Activation::None, true)?;
-                }
-                ops::lstm_cell(plan, &self.pre, t * 4 * h, &self.c, hout, t * h, t == 0)?;
+            // Position 0 from a zero state; then each position's recurrent product with the cell
+            // step fused where a row-vector kernel takes it.
+            ops::lstm_cell(plan, &self.pre, 0, &self.c, hout, 0, true)?;
+            for t in 1..n {
+                let prev = MatView { t: hout, offset: (t - 1) * h, ld: h };
+                let gates = MatView { t: &self.pre, offset: t * 4 * h, ld: 4 * h };
+                ops::matmul_lstm(plan, prev, &layer.w_hh, gates, LstmCell { c: &self.c, h: hout, h_offset: t * h })?;
             }
             // Finite gates give a finite cell state and output (|c| grows by at most 1 per position).
             ops::check_finite(plan, &self.pre, 0, n * 4 * h, lstm_bit, flags)?;

@@ -368,7 +368,85 @@ pub fn matmul_with(
     act: Activation,
     accumulate: bool,
 ) -> Result<()> {
+    record(plan, variant, x, m, lin, y, act, accumulate, None)
+}
+
+/// The LSTM cell that [`matmul_lstm`] steps after its product.
+#[derive(Clone, Copy, Debug)]
+pub struct LstmCell<'a> {
+    /// `[hidden]`: the cell state, read and updated in place.
+    pub c: &'a GpuTensor,
+    /// The output h: `hidden` values from `h_offset`.
+    pub h: &'a GpuTensor,
+    pub h_offset: usize,
+}
+
+/// Record one LSTM position after the first: `gates += h_prev W_hh` (one row; `gates` already
+/// holds `W_ih x + b`), then the cell step into `cell` (as `ops::lstm_cell`, from the stored
+/// c). `w_hh`'s columns, like the gates row, hold the gates interleaved: column 4 u + q is gate q
+/// (i, f, g, o) of unit u (`LinearParts::interleave_gates` at load). Where a row-vector kernel
+/// takes the product (the CPU family's, or the GPU one with subgroups; weights in panels or
+/// textures), the step runs in its epilogue: one dispatch instead of two per position (44 of the
+/// paper LSTM's 117). Otherwise the product and `lstm_cell`, with the same result.
+pub fn matmul_lstm(plan: &mut PlanBuilder, h_prev: MatView, w_hh: &Linear, gates: MatView, cell: LstmCell) -> Result<()> {
+    let v = MatmulVariant::for_tier(plan.ctx().tier);
+    matmul_lstm_with(plan, v, h_prev, w_hh, gates, cell)
+}
+
+/// [`matmul_lstm`] with the kernel forced (tests and benchmarks); a variant that cannot fuse runs
+/// the product and `lstm_cell`.
+pub fn matmul_lstm_with(
+    plan: &mut PlanBuilder,
+    variant: MatmulVariant,
+    h_prev: MatView,
+    w_hh: &Linear,
+    gates: MatView,
+    cell: LstmCell,
+) -> Result<()> {
+    let hidden = cell.c.numel();
+    let h_end = cell.h_offset.checked_add(hidden);
+    if w_hh.n() != 4 * hidden || w_hh.k() != hidden || h_end.is_none_or(|e| e > cell.h.numel()) {
+        return Err(Error::shape(
+            "matmul_lstm",
+            format!(
+                "W_hh {}x{} for a cell of {hidden} (c {:?}), h {:?} from {}",
+                w_hh.k(),
+                w_hh.n(),
+                cell.c.shape,
+                cell.h.shape,
+                cell.h_offset
+            ),
+        ));
+    }
+    let resolved = resolve(plan.ctx(), variant, &h_prev, 1, w_hh);
+    if matches!(resolved, MatmulVariant::CpuGemv | MatmulVariant::GpuGemv) && w_hh.storage.layout() != 0 {
+        return record(plan, resolved, h_prev, 1, w_hh, gates, Activation::None, true, Some(cell));
+    }
+    record(plan, variant, h_prev, 1, w_hh, gates, Activation::None, true, None)?;
+    super::lstm_cell(plan, gates.t, gates.offset, cell.c, cell.h, cell.h_offset, false)
+}
+
+/// [`matmul_with`], and with `lstm` the row-vector kernels' `LSTM` variants (the caller has
+/// checked that `variant` resolves to one of them).
+#[allow(clippy::too_many_arguments)]
+fn record(
+    plan: &mut PlanBuilder,
+    variant: MatmulVariant,
+    x: MatView,
+    m: usize,
+    lin: &Linear,
+    y: MatView,
+    act: Activation,
+    accumulate: bool,
+    lstm: Option<LstmCell>,
+) -> Result<()> {
     let (k, n) = (lin.k(), lin.n());
+    if lstm.is_some() && (m != 1 || lin.storage.layout() == 0 || act != Activation::None || !accumulate) {
+        return Err(Error::shape(
+            "matmul_lstm",
+            format!("a fused cell needs one accumulated row on panels, not {m} rows of {:?}", lin.storage),
+        ));
+    }
     check_view("input", &x, m, k)?;
     check_view("output", &y, m, n)?;
     if let Some(b) = &lin.bias {
@@ -387,6 +465,7 @@ pub fn matmul_with(
         ldx: x.ld as u32,
         y_offset: y.offset as u32,
         ldy: y.ld as u32,
+        h_offset: lstm.map_or(0, |c| c.h_offset as u32),
     };
     if m == 0 || n == 0 {
         return Ok(());
@@ -400,7 +479,10 @@ pub fn matmul_with(
     }
     let bias = lin.bias.as_ref().map(|b| &b.buffer).unwrap_or(ctx.dummy());
     let buffers = [&x.t.buffer, &lin.w_t.buffer, bias, &y.t.buffer];
-    let bindings: Vec<Binding> = buffers.iter().map(|b| Binding::Buffer((*b).clone())).collect();
+    let mut bindings: Vec<Binding> = buffers.iter().map(|b| Binding::Buffer((*b).clone())).collect();
+    if let Some(c) = &lstm {
+        bindings.extend([Binding::Buffer(c.c.buffer.clone()), Binding::Buffer(c.h.buffer.clone())]);
+    }
     let w = lin.storage.layout();
     let variant = resolve(ctx, variant, &x, m, lin);
     let cpu_variant = matches!(variant, MatmulVariant::CpuTiles | MatmulVariant::CpuTilesXTexture | MatmulVariant::CpuGemv);
@@ -425,7 +507,6 @@ pub fn matmul_with(
             // Blocks of 32 rows, then the remainder with its own ROWS (`cpu_rows`; 257 rows:
             // 8 x 32 + 1). Each ROWS is a pipeline of its own, compiled on first use (a
             // few seconds on lavapipe).
-            let mut bindings = bindings;
             let mut params = params;
             let tiles = variant != MatmulVariant::CpuGemv;
             let (source, cols) = if variant == MatmulVariant::CpuTilesXTexture {
@@ -446,12 +527,23 @@ pub fn matmul_with(
                 }
             } else if let Some(t) = &lin.texture {
                 bindings[1] = Binding::Texture(t.clone());
-                match (tiles, lin.storage.is_f16()) {
-                    (true, false) => (&kernels::MATMUL_CPU_TEXTURE, CPU_COLS),
-                    (true, true) => (&kernels::MATMUL_CPU_F16_TEXTURE, CPU_COLS),
-                    (false, false) => (&kernels::MATMUL_CPU_GEMV_TEXTURE, GEMV_COLS),
-                    (false, true) => (&kernels::MATMUL_CPU_GEMV_F16_TEXTURE, GEMV_COLS),
+                match (tiles, lin.storage.is_f16(), lstm.is_some()) {
+                    (true, false, _) => (&kernels::MATMUL_CPU_TEXTURE, CPU_COLS),
+                    (true, true, _) => (&kernels::MATMUL_CPU_F16_TEXTURE, CPU_COLS),
+                    (false, false, false) => (&kernels::MATMUL_CPU_GEMV_TEXTURE, GEMV_COLS),
+                    (false, true, false) => (&kernels::MATMUL_CPU_GEMV_F16_TEXTURE, GEMV_COLS),
+                    (false, false, true) => (&kernels::MATMUL_CPU_GEMV_LSTM_TEXTURE, GEMV_COLS),
+                    (false, true, true) => (&kernels::MATMUL_CPU_GEMV_LSTM_F16_TEXTURE, GEMV_COLS),
                 }
+            } else if lstm.is_some() {
+                // Panels (matmul_lstm_with lets no rows layout through).
+                (
+                    pick(
+                        &[&kernels::MATMUL_CPU_GEMV_LSTM_PANELS, &kernels::MATMUL_CPU_GEMV_LSTM_PANELS, &kernels::MATMUL_CPU_GEMV_LSTM_F16],
+                        w,
+                    ),
+                    GEMV_COLS,
+                )
             } else if tiles {
                 (pick(&[&kernels::MATMUL_CPU, &kernels::MATMUL_CPU_PANELS, &kernels::MATMUL_CPU_F16], w), CPU_COLS)
             } else {
@@ -468,7 +560,12 @@ pub fn matmul_with(
             }
         }
         MatmulVariant::GpuGemv => {
-            let source = pick(&[&kernels::MATMUL_GPU_GEMV, &kernels::MATMUL_GPU_GEMV_PANELS, &kernels::MATMUL_GPU_GEMV_F16], w);
+            let source = if lstm.is_some() {
+                // Panels (matmul_lstm_with lets no rows layout through).
+                pick(&[&kernels::MATMUL_GPU_GEMV_LSTM_PANELS, &kernels::MATMUL_GPU_GEMV_LSTM_PANELS, &kernels::MATMUL_GPU_GEMV_LSTM_F16], w)
+            } else {
+                pick(&[&kernels::MATMUL_GPU_GEMV, &kernels::MATMUL_GPU_GEMV_PANELS, &kernels::MATMUL_GPU_GEMV_F16], w)
+            };
             // 4 columns per subgroup, 64 / S subgroups per workgroup: enough workgroups for the
             // largest subgroup size S the adapter may use.
             let per_group = (64 / ctx.info.subgroup_max_size.max(1) as usize).max(1);

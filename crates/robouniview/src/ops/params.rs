@@ -38,6 +38,7 @@ kernel_constants! {
 kernel_params! {
     /// `matmul_*`: y rows at `y_offset + row * ldy`, x rows at `x_offset + row * ldx` (f32
     /// elements); flags: [`MATMUL_ACT_MASK`], [`MATMUL_HAS_BIAS`], [`MATMUL_ACCUMULATE`].
+    /// `h_offset`: the `LSTM` variants' first h output (the others ignore it).
     pub struct MatmulParams {
         pub m: u32,
         pub n: u32,
@@ -47,6 +48,7 @@ kernel_params! {
         pub ldx: u32,
         pub y_offset: u32,
         pub ldy: u32,
+        pub h_offset: u32,
     }
 
     /// `attention` and `attention_cpu`: offsets and strides in vec4 units;
