@@ -8,8 +8,8 @@
 #params LstmCellParams
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> gates: array<f32>;
-@group(0) @binding(2) var<storage, read_write> c: array<f32>;  // [hidden], updated in place
-@group(0) @binding(3) var<storage, read_write> h: array<f32>;  // output row at h_offset
+@group(0) @binding(2) var<storage, read_write> cell: array<f32>;  // c, [hidden], updated in place
+@group(0) @binding(3) var<storage, read_write> hout: array<f32>;  // h, the row at h_offset
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -17,9 +17,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (j >= p.hidden) { return; }
     let g0 = p.gates_offset + 4u * j;
     let g = vec4(gates[g0], gates[g0 + 1u], gates[g0 + 2u], gates[g0 + 3u]);
-    var c_prev = c[j];
+    var c_prev = cell[j];
     if ((p.flags & 1u) != 0u) { c_prev = 0.0; }
-    let ch = lstm_update(g, c_prev);
-    c[j] = ch.x;
-    h[p.h_offset + j] = ch.y;
+    lstm_step(j, g, c_prev);
 }

@@ -400,9 +400,7 @@ fn store(row: u32, col0: u32, acc: array<vec4<f32>, {{NV}}>, bv: array<vec4<f32>
     // Unit (col0 + 4v) / 4: its four gates are this vec4 (N = 4 hidden, col0 % 16 == 0).
     if (col0 + {{4 * v + 3}}u < p.n) {
         let u = (col0 + {{4 * v}}u) / 4u;
-        let ch = lstm_update(g{{v}}, cell[u]);
-        cell[u] = ch.x;
-        hout[p.h_offset + u] = ch.y;
+        lstm_step(u, g{{v}}, cell[u]);
     }
 #endif
 #endfor

@@ -125,10 +125,7 @@ fn store(row: u32, c0: u32, v: vec4<f32>) {
 #if LSTM
     // Unit c0 / 4: its four gates are these columns (N = 4 hidden).
     if (c0 + 3u < p.n) {
-        let u = c0 / 4u;
-        let ch = lstm_update(g, cell[u]);
-        cell[u] = ch.x;
-        hout[p.h_offset + u] = ch.y;
+        lstm_step(c0 / 4u, g, cell[c0 / 4u]);
     }
 #endif
 }

@@ -9,12 +9,16 @@
 // matmul variants that fuse the cell into the recurrent product (`LSTM=1`), so both compute the
 // same bits: c = sigmoid(f) * c_prev + sigmoid(i) * tanh(g), h = sigmoid(o) * tanh(c).
 // `gates` are one unit's four pre-activations side by side (the host interleaves the gate rows
-// of W_ih, W_hh and the biases at load: output 4 u + q is gate q of unit u). Returns (c, h).
+// of W_ih, W_hh and the biases at load: output 4 u + q is gate q of unit u).
+// The including kernel declares `cell` (c, [hidden], updated in place), `hout` (h, written from
+// `p.h_offset`) and a `p` with that field.
 fn lstm_sigmoid(x: f32) -> f32 { return 1.0 / (1.0 + exp(-x)); }
 
-fn lstm_update(gates: vec4<f32>, c_prev: f32) -> vec2<f32> {
+// Unit u's step from its gates and previous c: c into `cell`, h into `hout`.
+fn lstm_step(u: u32, gates: vec4<f32>, c_prev: f32) {
     let c = lstm_sigmoid(gates.y) * c_prev + lstm_sigmoid(gates.x) * tanh(gates.z);
-    return vec2(c, lstm_sigmoid(gates.w) * tanh(c));
+    cell[u] = c;
+    hout[p.h_offset + u] = lstm_sigmoid(gates.w) * tanh(c);
 }
 // Params: robouniview::ops::params::LstmCellParams (written from the Rust struct)
 struct Params {
@@ -22,8 +26,8 @@ struct Params {
 }
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> gates: array<f32>;
-@group(0) @binding(2) var<storage, read_write> c: array<f32>;  // [hidden], updated in place
-@group(0) @binding(3) var<storage, read_write> h: array<f32>;  // output row at h_offset
+@group(0) @binding(2) var<storage, read_write> cell: array<f32>;  // c, [hidden], updated in place
+@group(0) @binding(3) var<storage, read_write> hout: array<f32>;  // h, the row at h_offset
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -31,9 +35,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (j >= p.hidden) { return; }
     let g0 = p.gates_offset + 4u * j;
     let g = vec4(gates[g0], gates[g0 + 1u], gates[g0 + 2u], gates[g0 + 3u]);
-    var c_prev = c[j];
+    var c_prev = cell[j];
     if ((p.flags & 1u) != 0u) { c_prev = 0.0; }
-    let ch = lstm_update(g, c_prev);
-    c[j] = ch.x;
-    h[p.h_offset + j] = ch.y;
+    lstm_step(j, g, c_prev);
 }

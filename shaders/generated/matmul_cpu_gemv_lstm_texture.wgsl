@@ -122,12 +122,16 @@ struct Params {
 // matmul variants that fuse the cell into the recurrent product (`LSTM=1`), so both compute the
 // same bits: c = sigmoid(f) * c_prev + sigmoid(i) * tanh(g), h = sigmoid(o) * tanh(c).
 // `gates` are one unit's four pre-activations side by side (the host interleaves the gate rows
-// of W_ih, W_hh and the biases at load: output 4 u + q is gate q of unit u). Returns (c, h).
+// of W_ih, W_hh and the biases at load: output 4 u + q is gate q of unit u).
+// The including kernel declares `cell` (c, [hidden], updated in place), `hout` (h, written from
+// `p.h_offset`) and a `p` with that field.
 fn lstm_sigmoid(x: f32) -> f32 { return 1.0 / (1.0 + exp(-x)); }
 
-fn lstm_update(gates: vec4<f32>, c_prev: f32) -> vec2<f32> {
+// Unit u's step from its gates and previous c: c into `cell`, h into `hout`.
+fn lstm_step(u: u32, gates: vec4<f32>, c_prev: f32) {
     let c = lstm_sigmoid(gates.y) * c_prev + lstm_sigmoid(gates.x) * tanh(gates.z);
-    return vec2(c, lstm_sigmoid(gates.w) * tanh(c));
+    cell[u] = c;
+    hout[p.h_offset + u] = lstm_sigmoid(gates.w) * tanh(c);
 }
 
 // Rows per workgroup: 1 to 32.
@@ -1276,9 +1280,7 @@ fn store(row: u32, col0: u32, acc: array<vec4<f32>, 4>, bv: array<vec4<f32>, 4>)
     // Unit (col0 + 4v) / 4: its four gates are this vec4 (N = 4 hidden, col0 % 16 == 0).
     if (col0 + 3u < p.n) {
         let u = (col0 + 0u) / 4u;
-        let ch = lstm_update(g0, cell[u]);
-        cell[u] = ch.x;
-        hout[p.h_offset + u] = ch.y;
+        lstm_step(u, g0, cell[u]);
     }
     let v1 = activate4(acc[1] + bv[1], act);
     var g1 = v1;
@@ -1309,9 +1311,7 @@ fn store(row: u32, col0: u32, acc: array<vec4<f32>, 4>, bv: array<vec4<f32>, 4>)
     // Unit (col0 + 4v) / 4: its four gates are this vec4 (N = 4 hidden, col0 % 16 == 0).
     if (col0 + 7u < p.n) {
         let u = (col0 + 4u) / 4u;
-        let ch = lstm_update(g1, cell[u]);
-        cell[u] = ch.x;
-        hout[p.h_offset + u] = ch.y;
+        lstm_step(u, g1, cell[u]);
     }
     let v2 = activate4(acc[2] + bv[2], act);
     var g2 = v2;
@@ -1342,9 +1342,7 @@ fn store(row: u32, col0: u32, acc: array<vec4<f32>, 4>, bv: array<vec4<f32>, 4>)
     // Unit (col0 + 4v) / 4: its four gates are this vec4 (N = 4 hidden, col0 % 16 == 0).
     if (col0 + 11u < p.n) {
         let u = (col0 + 8u) / 4u;
-        let ch = lstm_update(g2, cell[u]);
-        cell[u] = ch.x;
-        hout[p.h_offset + u] = ch.y;
+        lstm_step(u, g2, cell[u]);
     }
     let v3 = activate4(acc[3] + bv[3], act);
     var g3 = v3;
@@ -1375,8 +1373,6 @@ fn store(row: u32, col0: u32, acc: array<vec4<f32>, 4>, bv: array<vec4<f32>, 4>)
     // Unit (col0 + 4v) / 4: its four gates are this vec4 (N = 4 hidden, col0 % 16 == 0).
     if (col0 + 15u < p.n) {
         let u = (col0 + 12u) / 4u;
-        let ch = lstm_update(g3, cell[u]);
-        cell[u] = ch.x;
-        hout[p.h_offset + u] = ch.y;
+        lstm_step(u, g3, cell[u]);
     }
 }

@@ -71,12 +71,16 @@ struct Params {
 // matmul variants that fuse the cell into the recurrent product (`LSTM=1`), so both compute the
 // same bits: c = sigmoid(f) * c_prev + sigmoid(i) * tanh(g), h = sigmoid(o) * tanh(c).
 // `gates` are one unit's four pre-activations side by side (the host interleaves the gate rows
-// of W_ih, W_hh and the biases at load: output 4 u + q is gate q of unit u). Returns (c, h).
+// of W_ih, W_hh and the biases at load: output 4 u + q is gate q of unit u).
+// The including kernel declares `cell` (c, [hidden], updated in place), `hout` (h, written from
+// `p.h_offset`) and a `p` with that field.
 fn lstm_sigmoid(x: f32) -> f32 { return 1.0 / (1.0 + exp(-x)); }
 
-fn lstm_update(gates: vec4<f32>, c_prev: f32) -> vec2<f32> {
+// Unit u's step from its gates and previous c: c into `cell`, h into `hout`.
+fn lstm_step(u: u32, gates: vec4<f32>, c_prev: f32) {
     let c = lstm_sigmoid(gates.y) * c_prev + lstm_sigmoid(gates.x) * tanh(gates.z);
-    return vec2(c, lstm_sigmoid(gates.w) * tanh(c));
+    cell[u] = c;
+    hout[p.h_offset + u] = lstm_sigmoid(gates.w) * tanh(c);
 }
 
 // Rows per workgroup: 1 to 32.
@@ -350,9 +354,6 @@ fn store(row: u32, c0: u32, v: vec4<f32>) {
     }
     // Unit c0 / 4: its four gates are these columns (N = 4 hidden).
     if (c0 + 3u < p.n) {
-        let u = c0 / 4u;
-        let ch = lstm_update(g, cell[u]);
-        cell[u] = ch.x;
-        hout[p.h_offset + u] = ch.y;
+        lstm_step(c0 / 4u, g, cell[c0 / 4u]);
     }
 }

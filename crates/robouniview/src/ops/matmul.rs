@@ -418,16 +418,12 @@ pub fn matmul_lstm_with(
             ),
         ));
     }
-    let resolved = resolve(plan.ctx(), variant, &h_prev, 1, w_hh);
-    if matches!(resolved, MatmulVariant::CpuGemv | MatmulVariant::GpuGemv) && w_hh.storage.layout() != 0 {
-        return record(plan, resolved, h_prev, 1, w_hh, gates, Activation::None, true, Some(cell));
-    }
-    record(plan, variant, h_prev, 1, w_hh, gates, Activation::None, true, None)?;
-    super::lstm_cell(plan, gates.t, gates.offset, cell.c, cell.h, cell.h_offset, false)
+    record(plan, variant, h_prev, 1, w_hh, gates, Activation::None, true, Some(cell))
 }
 
-/// [`matmul_with`], and with `lstm` the row-vector kernels' `LSTM` variants (the caller has
-/// checked that `variant` resolves to one of them).
+/// [`matmul_with`], and with `lstm` ([`matmul_lstm_with`]: one accumulated row) the cell step
+/// after the product: in the row-vector kernels' `LSTM` variants where the product resolves to
+/// one on panels or textures, else the product and `lstm_cell`.
 #[allow(clippy::too_many_arguments)]
 fn record(
     plan: &mut PlanBuilder,
@@ -441,11 +437,8 @@ fn record(
     lstm: Option<LstmCell>,
 ) -> Result<()> {
     let (k, n) = (lin.k(), lin.n());
-    if lstm.is_some() && (m != 1 || lin.storage.layout() == 0 || act != Activation::None || !accumulate) {
-        return Err(Error::shape(
-            "matmul_lstm",
-            format!("a fused cell needs one accumulated row on panels, not {m} rows of {:?}", lin.storage),
-        ));
+    if lstm.is_some() && (m != 1 || act != Activation::None || !accumulate) {
+        return Err(Error::shape("matmul_lstm", format!("a fused cell needs one accumulated row, not {m} rows with {act:?}")));
     }
     check_view("input", &x, m, k)?;
     check_view("output", &y, m, n)?;
@@ -470,6 +463,15 @@ fn record(
     if m == 0 || n == 0 {
         return Ok(());
     }
+    let w = lin.storage.layout();
+    let variant = resolve(ctx, variant, &x, m, lin);
+    if let Some(cell) = lstm {
+        if !matches!(variant, MatmulVariant::CpuGemv | MatmulVariant::GpuGemv) || w == 0 {
+            // No LSTM variant for this kernel or for `[K, N]` rows.
+            record(plan, variant, x, m, lin, y, act, accumulate, None)?;
+            return super::lstm_cell(plan, y.t, y.offset, cell.c, cell.h, cell.h_offset, false);
+        }
+    }
     let need = lin.storage.bytes(k, n) as u64;
     if !lin.storage.texture_only() && lin.w_t.buffer.size() < need {
         return Err(Error::shape(
@@ -483,8 +485,6 @@ fn record(
     if let Some(c) = &lstm {
         bindings.extend([Binding::Buffer(c.c.buffer.clone()), Binding::Buffer(c.h.buffer.clone())]);
     }
-    let w = lin.storage.layout();
-    let variant = resolve(ctx, variant, &x, m, lin);
     let cpu_variant = matches!(variant, MatmulVariant::CpuTiles | MatmulVariant::CpuTilesXTexture | MatmulVariant::CpuGemv);
     if lin.storage.texture_only() && (!cpu_variant || lin.texture.is_none()) {
         return Err(Error::shape(
@@ -536,14 +536,8 @@ fn record(
                     (false, true, true) => (&kernels::MATMUL_CPU_GEMV_LSTM_F16_TEXTURE, GEMV_COLS),
                 }
             } else if lstm.is_some() {
-                // Panels (matmul_lstm_with lets no rows layout through).
-                (
-                    pick(
-                        &[&kernels::MATMUL_CPU_GEMV_LSTM_PANELS, &kernels::MATMUL_CPU_GEMV_LSTM_PANELS, &kernels::MATMUL_CPU_GEMV_LSTM_F16],
-                        w,
-                    ),
-                    GEMV_COLS,
-                )
+                // Panels: rows ran the unfused path above.
+                (if lin.storage.is_f16() { &kernels::MATMUL_CPU_GEMV_LSTM_F16 } else { &kernels::MATMUL_CPU_GEMV_LSTM_PANELS }, GEMV_COLS)
             } else if tiles {
                 (pick(&[&kernels::MATMUL_CPU, &kernels::MATMUL_CPU_PANELS, &kernels::MATMUL_CPU_F16], w), CPU_COLS)
             } else {
@@ -561,8 +555,12 @@ fn record(
         }
         MatmulVariant::GpuGemv => {
             let source = if lstm.is_some() {
-                // Panels (matmul_lstm_with lets no rows layout through).
-                pick(&[&kernels::MATMUL_GPU_GEMV_LSTM_PANELS, &kernels::MATMUL_GPU_GEMV_LSTM_PANELS, &kernels::MATMUL_GPU_GEMV_LSTM_F16], w)
+                // Panels: rows ran the unfused path above.
+                if lin.storage.is_f16() {
+                    &kernels::MATMUL_GPU_GEMV_LSTM_F16
+                } else {
+                    &kernels::MATMUL_GPU_GEMV_LSTM_PANELS
+                }
             } else {
                 pick(&[&kernels::MATMUL_GPU_GEMV, &kernels::MATMUL_GPU_GEMV_PANELS, &kernels::MATMUL_GPU_GEMV_F16], w)
             };
