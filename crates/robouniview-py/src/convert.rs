@@ -133,3 +133,15 @@ pub fn robot_obs(what: &str, obj: &Bound<'_, PyAny>) -> PyResult<Vec<f32>> {
         }
     }
 }
+
+/// The instruction: a `str` (`TypeError` otherwise). A `str` that is not valid Unicode text (a
+/// lone surrogate, e.g. from `surrogateescape` decoding) is a `ValueError`: it is the right kind
+/// of value with unusable contents.
+pub fn instruction(what: &str, obj: &Bound<'_, PyAny>) -> PyResult<String> {
+    let Ok(text) = obj.cast::<pyo3::types::PyString>() else {
+        return Err(bad_type(what, format!("expected a str, got {}", type_name(obj))));
+    };
+    text.to_cow()
+        .map(|t| t.into_owned())
+        .map_err(|_| bad_input(what, "not valid Unicode text (it holds a lone surrogate, which UTF-8 cannot encode)"))
+}

@@ -154,7 +154,7 @@ impl<'py> Request<'py> {
             calib_static: camera("calib_static", calib_static)?,
             calib_gripper: camera("calib_gripper", calib_gripper)?,
             robot_obs: convert::robot_obs("robot state", robot_obs)?,
-            instruction: instruction.extract().map_err(|_| bad_type("instruction", "expected a str"))?,
+            instruction: convert::instruction("instruction", instruction)?,
         })
     }
 

@@ -85,6 +85,9 @@ def test_bad_step_inputs_are_named_value_errors(policy):
     bad(lambda: step(policy, robot_obs=np.zeros(15, np.int64)), ValueError, "robot state", "float32 or float64")
     bad(lambda: step(policy, robot_obs=np.zeros((3, 5), np.float32)), ValueError, "robot state", "(3, 5)")
     bad(lambda: step(policy, robot_obs="fifteen values"), TypeError, "robot state")
+    bad(lambda: step(policy, instruction=b"open the drawer"), TypeError, "instruction", "expected a str", "bytes")
+    # A str Python can hold but UTF-8 cannot encode: the right kind with unusable contents.
+    bad(lambda: step(policy, instruction="open the \udc80drawer"), ValueError, "instruction", "surrogate")
     with pytest.raises(TypeError):
         step(policy, calib_static={"extrinsic": np.eye(4)})
 
