@@ -29,6 +29,8 @@ fi
 
 cargo fmt --all --check
 cargo clippy --workspace --all-targets --release --locked -- -D warnings
+# The API documentation builds with every intra-doc link resolved (rustdoc's warnings are errors).
+RUSTDOCFLAGS="-D warnings" cargo doc --workspace --no-deps --release --locked
 cargo build --release --locked
 ./target/release/robouniview info
 ./target/release/robouniview verify --weights tests/fixtures/policy_tiny.safetensors tests/fixtures/*.safetensors

@@ -589,7 +589,7 @@ impl BenchReport {
     }
 }
 
-/// Full control steps through [`Policy`]: every stage's GPU time (timestamps, when offered),
+/// Full control steps through [`Policy`](robouniview::policy::Policy): every stage's GPU time (timestamps, when offered),
 /// the host parts, and the whole step's wall-clock latency.
 pub fn bench_policy(
     gpu: &robouniview::gpu::GpuOptions,

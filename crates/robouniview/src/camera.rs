@@ -16,7 +16,7 @@ impl Camera {
     /// From CALVIN / PyBullet data: a 16-float OpenGL view matrix (column-major, as PyBullet
     /// returns it), the vertical field of view in degrees and the square image size.
     /// E = viewMatrix.reshape(4,4).T with rows 1 and 2 negated (OpenGL -> OpenCV axes);
-    /// K = [[f,0,H/2],[0,f,H/2],[0,0,1]], f = H / (2 tan(fov/2)).
+    /// `K = [[f,0,H/2],[0,f,H/2],[0,0,1]]`, `f = H / (2 tan(fov/2))`.
     pub fn from_calvin(view_matrix: &[f64; 16], fov_deg: f64, width: usize, height: usize) -> Self {
         let mut e = [[0f64; 4]; 4];
         for r in 0..4 {

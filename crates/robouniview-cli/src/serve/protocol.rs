@@ -418,7 +418,7 @@ impl ServerTiming {
     }
 }
 
-/// A step's reply: `actions` (float32 [7]: arm 6, gripper +1 / -1), `gripper_prob`, `warnings`,
+/// A step's reply: `actions` (float32 `[7]`: arm 6, gripper +1 / -1), `gripper_prob`, `warnings`,
 /// `robot_steps` (this robot's steps since its reset), `server_timing`.
 pub fn step_reply(a: &Action, ignored: &[String], robot_steps: usize, timing: &ServerTiming) -> Vec<u8> {
     let mut warnings: Vec<Value> = a.warnings.iter().map(|w| Value::from(w.as_str())).collect();

@@ -119,7 +119,7 @@ struct Batched {
 ///
 /// The head's history buffers hold one robot's history at a time (the active robot's); the
 /// other robots' histories are parked in buffers of their own, allocated at load, and swapped in
-/// with GPU buffer copies when another robot steps ([`PolicyCore::select_robot`]).
+/// with GPU buffer copies when another robot steps (`PolicyCore::select_robot`).
 pub struct PolicyCore {
     decoder: Decoder,
     head: PolicyHead,

@@ -54,7 +54,7 @@ impl GridConfig {
     }
 }
 
-/// Reference points for all queries: `points[(q*L + l)*2 + {0: x, 1: y}]` in [0,1] or -99,
+/// Reference points for all queries: `points[(q*L + l)*2 + {0: x, 1: y}]` in `[0, 1]` or -99,
 /// level l = z*cams + cam; `valid[q*L + l]`; `valid_weight[q]` = valid count, at least 1.
 #[derive(Debug, Clone, Default)]
 pub struct ReferencePoints {
@@ -79,7 +79,7 @@ pub fn undistort_bounds(cam: &Camera) -> (f64, f64) {
     (undistort(0.0), undistort(cam.width as f64))
 }
 
-/// p = K (E [x, y, z, 1])[:3], in the authors' order of operations.
+/// `p = K (E [x, y, z, 1])[:3]`, in the authors' order of operations.
 pub fn homogeneous(cam: &Camera, x: f64, y: f64, z: f64) -> [f64; 3] {
     let e = &cam.extrinsic;
     let k = &cam.intrinsic;

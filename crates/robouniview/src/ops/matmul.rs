@@ -259,10 +259,10 @@ fn texture_upload<T: bytemuck::Pod + Default>(
 
 /// Whether `ctx` can hold weights as textures alone ([`WeightStorage::F32TextureOnly`],
 /// [`WeightStorage::F16TextureOnly`]): the `cpu` tier, whose kernels are the ones that read them,
-/// on an adapter where they run (64-bit integers, subgroups of 8 or more, as [`cpu_kernels_fit`]
+/// on an adapter where they run (64-bit integers, subgroups of 8 or more, as `cpu_kernels_fit`
 /// asks) and that offers read-only storage textures of rgba32float and rgba32uint. On that tier
 /// every product resolves to a CPU kernel: the family's choice, and storage buffers end on 32-byte
-/// boundaries (`GpuContext::check_buffer_size`), so [`cpu_kernels_fit`] holds for every x view.
+/// boundaries (`GpuContext::check_buffer_size`), so `cpu_kernels_fit` holds for every x view.
 pub fn texture_only_supported(ctx: &GpuContext) -> bool {
     ctx.tier == KernelTier::Cpu
         && storage_texture_readable(ctx, wgpu::TextureFormat::Rgba32Float)

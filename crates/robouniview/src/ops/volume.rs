@@ -19,7 +19,7 @@ pub struct BatchNorm<'a> {
 }
 
 /// A bias-free Conv3d (stride 1, padding k / 2) with an optional BatchNorm folded in, laid out
-/// for the kernel: weights [cin * k^3, cout_pad], bias [cout_pad].
+/// for the kernel: weights `[cin * k^3, cout_pad]`, bias `[cout_pad]`.
 pub struct Conv3d {
     pub name: String,
     pub cin: usize,
