@@ -244,10 +244,11 @@ pub fn expected<W: HasWeights>(w: &W) -> Result<Vec<TensorSpec>> {
 }
 
 /// The rows of a row-major `[n, k]` matrix in `groups` blocks of n / groups, interleaved: row
-/// `groups * u + q` of the result is row `q * (n / groups) + u` (n a multiple of groups; 1: a copy).
-pub fn interleave(v: &[f32], n: usize, k: usize, groups: usize) -> Vec<f32> {
+/// `groups * u + q` of the result is row `q * (n / groups) + u` (n a multiple of groups; 1: `v`
+/// itself, not a copy: every weight of a load passes through here).
+pub fn interleave(v: Vec<f32>, n: usize, k: usize, groups: usize) -> Vec<f32> {
     if groups <= 1 {
-        return v.to_vec();
+        return v;
     }
     let per = n / groups;
     let mut out = Vec::with_capacity(v.len());
@@ -414,7 +415,7 @@ impl Store<Gpu> for Loader<'_> {
         if groups > 1 && !n.is_multiple_of(groups) {
             return Err(Error::shape("loader", format!("`{}`: {n} outputs do not split into {groups} gate blocks", w.name)));
         }
-        let v = interleave(&v, n, k, groups);
+        let v = interleave(v, n, k, groups);
         let storage = crate::ops::loaded_storage(self.storage, self.texture_only);
         let mut lin = Linear::upload(self.ctx, &w.name, k, n, &transpose(&v, n, k), None, storage)?;
         drop(v);
@@ -429,7 +430,7 @@ impl Store<Gpu> for Loader<'_> {
                     self.uploaded(b);
                     sum.iter_mut().zip(&v).for_each(|(s, x)| *s += x);
                 }
-                Some(self.ctx.upload(&first.name, &first.shape, &interleave(&sum, n, 1, groups))?)
+                Some(self.ctx.upload(&first.name, &first.shape, &interleave(sum, n, 1, groups))?)
             }
         };
         Ok(lin)
