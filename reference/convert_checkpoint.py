@@ -87,7 +87,7 @@ class InputError(Exception):
 
 
 # --------------------------------------------------------------------------------------------
-# The tensors the engine reads (crates/robouniview/src/model/{vit,uvformer,petr,perceiver,decoder,policy_head}.rs)
+# The tensors the engine reads (crates/robouniview/src/internals/model/{vit,uvformer,petr,perceiver,decoder,policy_head}.rs)
 # --------------------------------------------------------------------------------------------
 def used_layers(dec: dict) -> int:
     return dec["layers"] - 1 if dec["hidden_layers"] == "before_last" else dec["layers"]

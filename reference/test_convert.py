@@ -393,7 +393,7 @@ MEDIUM = {  # every size different from the tiny and the paper configuration
 
 def test_tensor_list_agrees_with_the_engine():
     # The converter's list of required tensors (engine_specs) against the engine's own
-    # (the weight code in crates/robouniview/src/model/*.rs, listed by model::tensor_specs): a file with exactly the converter's list must validate, and
+    # (the weight code in crates/robouniview/src/internals/model/*.rs, listed by model::tensor_specs): a file with exactly the converter's list must validate, and
     # the engine must count as many tensors as the file holds.
     cc = mcf.cc
     for hidden in cc.HIDDEN_LAYERS:

@@ -27,12 +27,27 @@ if [ -z "${XDG_RUNTIME_DIR:-}" ] || [ ! -d "${XDG_RUNTIME_DIR}" ]; then
     mkdir -p -m 700 "$XDG_RUNTIME_DIR"
 fi
 
-cargo fmt --all --check
-cargo clippy --workspace --all-targets --release --locked -- -D warnings
+# Each step prints its wall time; the total is the last line (the budget is 15 minutes on a
+# 2-core machine, the software adapter installed).
+suite_start=$(date +%s)
+step() {
+    local name=$1 start
+    shift
+    start=$(date +%s)
+    echo "==> $name" >&2
+    "$@"
+    echo "<== $name: $(($(date +%s) - start)) s (suite $(($(date +%s) - suite_start)) s)" >&2
+}
+
+step "rustfmt" cargo fmt --all --check
+# One build of everything the later steps run (the library, the command, every test and bench
+# target), with one set of features: `cargo test` and the Python tests reuse it.
+step "build" cargo build --workspace --all-targets --release --locked
+step "clippy" cargo clippy --workspace --all-targets --release --locked -- -D warnings
 # The API documentation builds with every intra-doc link resolved (rustdoc's warnings are errors).
-RUSTDOCFLAGS="-D warnings" cargo doc --workspace --no-deps --release --locked
-cargo build --release --locked
-./target/release/robouniview info
-./target/release/robouniview verify --weights tests/fixtures/policy_tiny.safetensors tests/fixtures/*.safetensors
-cargo test --workspace --release --locked
-bash scripts/test-python.sh
+RUSTDOCFLAGS="-D warnings" step "rustdoc" cargo doc --workspace --no-deps --release --locked
+step "info" ./target/release/robouniview info
+step "verify" ./target/release/robouniview verify --weights tests/fixtures/policy_tiny.safetensors tests/fixtures/*.safetensors
+step "cargo test" cargo test --workspace --release --locked
+ROBOUNIVIEW_BIN="$PWD/target/release/robouniview" step "python" bash scripts/test-python.sh
+echo "test suite: $(($(date +%s) - suite_start)) s" >&2

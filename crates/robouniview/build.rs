@@ -1,14 +1,14 @@
 //! Expands the kernel templates `shaders/*.wgsl` into one WGSL file per variant in
 //! `$OUT_DIR/kernels/`, and writes `$OUT_DIR/kernel_sources.rs`, the list of them that
-//! `src/gpu/kernels.rs` includes. The template syntax, how to add a variant and how the sources
-//! are checked are in `docs/kernels.md`. `tests/kernel_sources.rs` includes this file as a
+//! `src/internals/gpu/kernels.rs` includes. The template syntax, how to add a variant and how the sources
+//! are checked are in `docs/kernels.md`. `tests/it/kernel_sources.rs` includes this file as a
 //! module: it regenerates every variant with the same code and tests the preprocessor itself.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-// The kernels' interface (`src/ops/params.rs`), read with macros of the same grammar as the
+// The kernels' interface (`src/internals/ops/params.rs`), read with macros of the same grammar as the
 // library's that only record names and literals.
 
 /// Name and fields (name, Rust type) of one Params struct.
@@ -38,14 +38,14 @@ macro_rules! kernel_params {
     };
 }
 
-include!("src/ops/params.rs");
+include!("src/internals/ops/params.rs");
 
 fn main() {
     let manifest = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets CARGO_MANIFEST_DIR"));
     let out = PathBuf::from(std::env::var("OUT_DIR").expect("cargo sets OUT_DIR"));
     let shaders = manifest.join("../../shaders");
     println!("cargo::rerun-if-changed={}", shaders.display());
-    println!("cargo::rerun-if-changed=src/ops/params.rs");
+    println!("cargo::rerun-if-changed=src/internals/ops/params.rs");
     if let Err(e) = write_kernels(&shaders, &out) {
         eprintln!("error: {e}");
         std::process::exit(1);
@@ -169,7 +169,7 @@ pub fn variants(file: &str, text: &str) -> Result<Vec<Variant>, String> {
 }
 
 /// The WGSL of one variant: `text` (the template) expanded with the variant's defines and the
-/// names from `src/ops/params.rs`; `load` reads included files by their path under `shaders/`.
+/// names from `src/internals/ops/params.rs`; `load` reads included files by their path under `shaders/`.
 pub fn expand(variant: &Variant, text: &str, load: &dyn Fn(&str) -> Result<String, String>) -> Result<String, String> {
     let mut scope = global_names();
     for (name, value) in &variant.defines {
@@ -424,7 +424,7 @@ impl Expander<'_> {
                     let p = PARAMS
                         .iter()
                         .find(|p| p.name == name)
-                        .ok_or_else(|| format!("{}: no Params struct `{name}` in src/ops/params.rs", at(*line)))?;
+                        .ok_or_else(|| format!("{}: no Params struct `{name}` in src/internals/ops/params.rs", at(*line)))?;
                     self.out.push_str(&params_struct(p).map_err(|e| format!("{}: {e}", at(*line)))?);
                 }
                 Node::Define { line, name, expr } => {

@@ -7,12 +7,12 @@
 //! Prints the median and p90 GPU ms of each stage over STEPS (default 30) steady-state steps and
 //! the machine's 1-minute load average before and after (the numbers are only comparable
 //! between runs at a similar load).
-use robouniview::model::config::ModelConfig;
-use robouniview::model::decoder::{DecoderConfig, HiddenLayers};
-use robouniview::model::policy_head::PolicyConfig;
+use robouniview::internals::model::config::ModelConfig;
+use robouniview::internals::model::decoder::{DecoderConfig, HiddenLayers};
+use robouniview::internals::model::policy_head::PolicyConfig;
+use robouniview::internals::tokenizer::PromptTokenizer;
+use robouniview::internals::weights::Synthetic;
 use robouniview::policy::{Policy, PolicyOptions};
-use robouniview::tokenizer::PromptTokenizer;
-use robouniview::weights::Synthetic;
 use robouniview_cli::synthetic::{SyntheticStep, TINY_TOKENIZER};
 
 fn load_average() -> String {
@@ -40,7 +40,7 @@ fn main() {
     let obs = inputs.observation().expect("observation");
     println!("adapter: {}; load average {}", policy.gpu().describe(), load_average());
     policy.step(&obs).expect("warm-up step");
-    policy.assume_full_history();
+    robouniview::internals::bench::assume_full_history(&mut policy);
     let mut per_stage: Vec<(String, Vec<f64>)> = Vec::new();
     for _ in 0..steps {
         policy.step(&obs).expect("step");

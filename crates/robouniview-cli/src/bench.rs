@@ -7,15 +7,15 @@ use std::time::Instant;
 use crate::synthetic::{synthetic_image, SyntheticStep, TINY_TOKENIZER};
 use robouniview::camera::Camera;
 use robouniview::error::{Error, Result};
-use robouniview::gpu::{GpuContext, Plan, PlanBuilder, PlanStats, StageCounts};
-use robouniview::model::config::ModelConfig;
-use robouniview::model::media::MediaEncoder;
-use robouniview::model::probe::Stepwise;
-use robouniview::model::vit::Vit;
-use robouniview::model::{expected_tensors, unused_tensors, WeightStorage};
-use robouniview::ops::{self, Activation, Linear};
+use robouniview::internals::gpu::{GpuContext, Plan, PlanBuilder, PlanStats, StageCounts};
+use robouniview::internals::model::config::ModelConfig;
+use robouniview::internals::model::media::MediaEncoder;
+use robouniview::internals::model::probe::Stepwise;
+use robouniview::internals::model::vit::Vit;
+use robouniview::internals::model::{expected_tensors, unused_tensors, WeightStorage};
+use robouniview::internals::ops::{self, Activation, Linear};
+use robouniview::internals::weights::{SafetensorsFile, Synthetic, WeightSource};
 use robouniview::preprocess::RgbImage;
-use robouniview::weights::{SafetensorsFile, Synthetic, WeightSource};
 
 /// Stages `bench` knows, in pipeline order.
 pub const STAGES: &[&str] = &["preprocess", "cameras", "vit", "uvformer", "gripper"];
@@ -40,6 +40,10 @@ pub struct BenchReport {
     pub kernels: String,
     pub model: String,
     pub load_ms: f64,
+    /// Where the load's time went (policy benchmarks), and the first step's latency (no
+    /// warm-up before it: what a robot's first action waits for after the load).
+    pub load_stats: Option<robouniview::LoadStats>,
+    pub first_step_ms: Option<f64>,
     pub steps: usize,
     pub stages: Vec<StageTiming>,
     pub matmul: Option<(String, f64, f64)>, // (shape, median ms, GFLOP/s)
@@ -96,6 +100,8 @@ fn report_base(ctx: &GpuContext, model: &str) -> BenchReport {
         kernels: ctx.describe_kernels(),
         model: model.into(),
         load_ms: 0.0,
+        load_stats: None,
+        first_step_ms: None,
         steps: 0,
         stages: Vec::new(),
         matmul: None,
@@ -352,7 +358,7 @@ pub fn bench_language(
     profile: bool,
     storage: WeightStorage,
 ) -> Result<BenchReport> {
-    use robouniview::model::language::PolicyCore;
+    use robouniview::internals::model::language::PolicyCore;
     check_profile(ctx, profile)?;
     let t_load = Instant::now();
     let source = BenchSource::open(model, seed)?;
@@ -505,6 +511,13 @@ impl BenchReport {
             "texture_mb": self.texture_bytes as f64 / 1e6,
             "model": self.model,
             "load_ms": self.load_ms,
+            "load": self.load_stats.as_ref().map(|l| serde_json::json!({
+                "check_ms": l.check_ms, "device_ms": l.device_ms, "weights_ms": l.weights_ms, "record_ms": l.record_ms,
+                "pipelines_compiled": l.pipelines_compiled, "compile_ms": l.compile_ms, "warm_up_ms": l.warm_up_ms,
+                "warm_up_pipelines": l.warm_up_pipelines, "pipeline_cache_hit": l.pipeline_cache_hit,
+                "slowest_pipelines": l.slowest_pipelines.iter().map(|(k, ms)| serde_json::json!({"kernel": k, "ms": ms})).collect::<Vec<_>>(),
+            })),
+            "first_step_ms": self.first_step_ms,
             "steps": self.steps,
             "stages": stages,
             "gflops": self.matmul.as_ref().map(|m| m.2),
@@ -546,6 +559,15 @@ impl BenchReport {
         }
         if self.load_ms > 0.0 {
             s.push_str(&format!("load: {:.0} ms\n", self.load_ms));
+            if let Some(l) = &self.load_stats {
+                s.push_str(&format!("  {}\n", l.summary()));
+                for (k, ms) in &l.slowest_pipelines {
+                    s.push_str(&format!("  slow compile: {k} {ms:.0} ms\n"));
+                }
+            }
+            if let Some(f) = self.first_step_ms {
+                s.push_str(&format!("first step: {f:.1} ms (time to first action: {:.0} ms after the load began)\n", self.load_ms + f));
+            }
         }
         if self.weight_bytes > 0 {
             s.push_str(&format!(
@@ -592,7 +614,7 @@ impl BenchReport {
 /// Full control steps through [`Policy`](robouniview::policy::Policy): every stage's GPU time (timestamps, when offered),
 /// the host parts, and the whole step's wall-clock latency.
 pub fn bench_policy(
-    gpu: &robouniview::gpu::GpuOptions,
+    gpu: &robouniview::internals::gpu::GpuOptions,
     model: &ModelChoice,
     steps: usize,
     warmup: usize,
@@ -602,11 +624,13 @@ pub fn bench_policy(
     use robouniview::policy::{Policy, PolicyOptions};
     let options = PolicyOptions { gpu: gpu.clone(), timestamps: true, weight_storage: storage, ..Default::default() };
     let synthetic = Synthetic { seed };
+    // Progress on standard error, a line per phase and per step (logs too: no carriage returns).
+    eprintln!("bench: loading the model (compiling its kernels: seconds to minutes on a CPU adapter)");
     let (mut policy, name) = match model {
         ModelChoice::Paper | ModelChoice::Tiny => {
             let (cfg, name) =
                 if matches!(model, ModelChoice::Paper) { (ModelConfig::paper(), "paper") } else { (ModelConfig::tiny(), "tiny") };
-            let tok = robouniview::tokenizer::PromptTokenizer::from_json(TINY_TOKENIZER)?;
+            let tok = robouniview::internals::tokenizer::PromptTokenizer::from_json(TINY_TOKENIZER)?;
             (Policy::from_source(&synthetic, cfg, tok, &options)?, format!("{name} (synthetic weights)"))
         }
         ModelChoice::File(p) => (Policy::load(p, None, &options)?, p.clone()),
@@ -614,6 +638,8 @@ pub fn bench_policy(
     let mut report = report_base(policy.gpu(), &name);
     report.weight_storage = storage;
     report.load_ms = policy.load_ms();
+    report.load_stats = Some(policy.load_stats().clone());
+    eprintln!("bench: {}", policy.load_stats().summary());
     report.warnings = policy.load_warnings().to_vec();
     let inputs = SyntheticStep::default();
     let mut wall = Vec::new();
@@ -624,9 +650,19 @@ pub fn bench_policy(
         if step + 1 == warmup.max(1) {
             // Time the steady state: the LSTM re-run over a full 12-step history, as every step
             // past the 12th of a subtask does (the PyTorch benchmark does the same).
-            policy.assume_full_history();
+            robouniview::internals::bench::assume_full_history(&mut policy);
         }
         let action = policy.step(&obs)?;
+        eprintln!(
+            "bench: step {}/{}: {:.1} ms{}",
+            step + 1,
+            warmup + steps.max(1),
+            action.latency_ms,
+            if step < warmup { " (warm-up)" } else { "" }
+        );
+        if step == 0 {
+            report.first_step_ms = Some(action.latency_ms);
+        }
         if step < warmup {
             continue;
         }
@@ -657,7 +693,7 @@ pub fn bench_policy(
     }
     let (median, p90) = percentiles(&wall);
     report.stages.push(StageTiming { name: "step".into(), median_ms: median, p90_ms: p90, gpu_median_ms: None });
-    report.weight_bytes = robouniview::model::tensor_specs(policy.config())?.iter().map(|s| s.numel() as u64 * 4).sum();
+    report.weight_bytes = robouniview::internals::model::tensor_specs(policy.config())?.iter().map(|s| s.numel() as u64 * 4).sum();
     report.peak_rss_bytes = crate::soak::peak_rss_bytes().unwrap_or(0);
     report.gpu_bytes = policy.gpu().bytes_allocated();
     report.texture_bytes = policy.gpu().texture_bytes();

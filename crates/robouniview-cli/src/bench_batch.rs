@@ -7,11 +7,11 @@ use std::time::Instant;
 use crate::bench::{percentiles, ModelChoice};
 use crate::synthetic::{SyntheticStep, TINY_TOKENIZER};
 use robouniview::error::{Error, Result};
-use robouniview::gpu::PlanStats;
-use robouniview::model::config::ModelConfig;
-use robouniview::model::WeightStorage;
+use robouniview::internals::gpu::PlanStats;
+use robouniview::internals::model::config::ModelConfig;
+use robouniview::internals::model::WeightStorage;
+use robouniview::internals::weights::Synthetic;
 use robouniview::policy::{Policy, PolicyOptions};
-use robouniview::weights::Synthetic;
 
 #[derive(Debug, Clone)]
 pub struct BatchTiming {
@@ -52,7 +52,7 @@ pub fn parse_batches(s: &str) -> Result<Vec<usize>> {
 
 /// `rounds` timed batches (after `warmup`) per batch size.
 pub fn bench_batches(
-    gpu: &robouniview::gpu::GpuOptions,
+    gpu: &robouniview::internals::gpu::GpuOptions,
     model: &ModelChoice,
     batches: &[usize],
     rounds: usize,
@@ -66,14 +66,14 @@ pub fn bench_batches(
         ModelChoice::Paper | ModelChoice::Tiny => {
             let (cfg, name) =
                 if matches!(model, ModelChoice::Paper) { (ModelConfig::paper(), "paper") } else { (ModelConfig::tiny(), "tiny") };
-            let tok = robouniview::tokenizer::PromptTokenizer::from_json(TINY_TOKENIZER)?;
+            let tok = robouniview::internals::tokenizer::PromptTokenizer::from_json(TINY_TOKENIZER)?;
             (Policy::from_source(&Synthetic { seed }, cfg, tok, &options)?, format!("{name} (synthetic weights)"))
         }
         ModelChoice::File(p) => (Policy::load(p, None, &options)?, p.clone()),
     };
     let inputs = SyntheticStep::default();
     // The steady state: every robot's LSTM over a full window, as past the 12th step of a subtask.
-    policy.assume_full_history();
+    robouniview::internals::bench::assume_full_history(&mut policy);
     let mut rows = Vec::new();
     for &b in batches {
         let batch: Vec<_> = (0..b).map(|r| Ok((r, inputs.observation()?))).collect::<Result<_>>()?;

@@ -4,8 +4,8 @@
 
 use robouniview::camera::Camera;
 use robouniview::error::{Error, Result};
-use robouniview::tokenizer::PromptTokenizer;
-use robouniview::weights::SafetensorsFile;
+use robouniview::internals::tokenizer::PromptTokenizer;
+use robouniview::internals::weights::SafetensorsFile;
 
 /// The step count `input.steps` (U32 `[1]`) of an episode or decoder fixture.
 pub fn steps(f: &SafetensorsFile) -> Result<usize> {

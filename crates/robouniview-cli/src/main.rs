@@ -3,8 +3,8 @@
 use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
-use robouniview::gpu::{list_adapters, BackendChoice, GpuContext, GpuOptions, KernelTier};
-use robouniview::ops::WeightStorage;
+use robouniview::internals::gpu::{list_adapters, BackendChoice, GpuContext, GpuOptions, KernelTier, PipelineCacheDir};
+use robouniview::internals::ops::WeightStorage;
 use robouniview::policy::PolicyOptions;
 use robouniview::Result;
 use robouniview_cli::bench::{self, ModelChoice};
@@ -31,6 +31,10 @@ struct DeviceArgs {
     /// (cooperative matrices, experimental). A tier whose feature is missing falls back.
     #[arg(long)]
     kernels: Option<String>,
+    /// Folder of the on-disk pipeline cache, or `off`. Default: $ROBOUNIVIEW_CACHE_DIR, else
+    /// the per-user cache folder ($XDG_CACHE_HOME/robouniview or ~/.cache/robouniview).
+    #[arg(long)]
+    pipeline_cache: Option<String>,
 }
 
 impl DeviceArgs {
@@ -42,11 +46,17 @@ impl DeviceArgs {
                 message: format!("`{t}` (use cpu, gpu, gpu-f16 or gpu-coop)"),
             })?),
         };
+        let pipeline_cache = match self.pipeline_cache.as_deref() {
+            None => PipelineCacheDir::Default,
+            Some("off") | Some("") => PipelineCacheDir::Off,
+            Some(dir) => PipelineCacheDir::At(dir.into()),
+        };
         Ok(GpuOptions {
             backend: self.backend.parse::<BackendChoice>()?,
             adapter_filter: self.adapter.clone(),
-            kernel_kind: None,
             kernel_tier,
+            pipeline_cache,
+            ..Default::default()
         })
     }
 }
@@ -84,6 +94,13 @@ enum Cmd {
     Info {
         #[command(flatten)]
         device: DeviceArgs,
+    },
+    /// The kernel variants compiled into the runtime (expanded from shaders/ by build.rs): one
+    /// line each, or with --show NAME that variant's WGSL, for review.
+    Kernels {
+        /// Print this variant's expanded WGSL.
+        #[arg(long)]
+        show: Option<String>,
     },
     /// Run every stage present in each fixture and compare with the PyTorch outputs.
     /// Weight files are validated; episodes are replayed through the policy from `--weights`.
@@ -257,14 +274,53 @@ enum Cmd {
     },
 }
 
+fn kernels(show: Option<&str>) -> Result<()> {
+    use robouniview::internals::gpu::kernels::ALL;
+    match show {
+        Some(name) => {
+            let k = ALL.iter().find(|k| k.name == name).ok_or_else(|| robouniview::Error::BadInput {
+                what: "--show".into(),
+                message: format!("no kernel variant `{name}` (`robouniview kernels` lists them)"),
+            })?;
+            outln!("// {} from shaders/{} with [{}]", k.name, k.template, k.defines.join(" "));
+            outln!("{}", k.source.trim_end());
+        }
+        None => {
+            for k in ALL {
+                outln!("{:40} shaders/{:28} {:5} lines  {}", k.name, k.template, k.source.lines().count(), k.defines.join(" "));
+            }
+        }
+    }
+    Ok(())
+}
+
 fn info(device: &DeviceArgs) -> Result<()> {
     let opts = device.options()?;
-    outln!("adapters ({:?}):", opts.backend);
-    for a in list_adapters(opts.backend) {
-        outln!("  {}", robouniview::gpu::describe_adapter(&a.get_info()));
+    outln!("adapters ({:?}; auto tries Vulkan, Metal and DX12 first, OpenGL only when none has an adapter), best first:", opts.backend);
+    let adapters = list_adapters(opts.backend);
+    let mut taken = false;
+    for a in &adapters {
+        let info = a.get_info();
+        let matches = opts.adapter_filter.as_ref().is_none_or(|f| info.name.to_lowercase().contains(&f.to_lowercase()));
+        let why = if taken {
+            "not chosen: a better one ranks first (discrete, integrated, virtual, other, CPU; Vulkan first among equals)".to_string()
+        } else if !matches {
+            format!("not chosen: its name does not contain `{}`", opts.adapter_filter.as_deref().unwrap_or_default())
+        } else {
+            taken = true;
+            "chosen".to_string()
+        };
+        outln!("  {} -- {why}", robouniview::internals::gpu::describe_adapter(&info));
+        if let Some(note) = robouniview::internals::gpu::adapter_note(&info) {
+            outln!("    warning: {note}");
+        }
     }
     let ctx = GpuContext::new(&opts)?;
     outln!("chosen: {}", ctx.describe());
+    match ctx.pipeline_cache_path() {
+        Some(p) => outln!("pipeline cache: {}", p.display()),
+        None => outln!("pipeline cache: none (switched off, or the adapter has no PIPELINE_CACHE)"),
+    }
     outln!("kernel family: {:?}, tier: {}", ctx.kind, ctx.describe_kernels());
     outln!("cooperative matrices: {:?}", ctx.cooperative_matrices);
     outln!("features: {:?}", ctx.features);
@@ -277,8 +333,7 @@ fn info(device: &DeviceArgs) -> Result<()> {
     outln!("  max_compute_invocations_per_workgroup {}", l.max_compute_invocations_per_workgroup);
     outln!("  max_compute_workgroups_per_dimension {}", l.max_compute_workgroups_per_dimension);
     outln!("  min_uniform_buffer_offset_alignment  {}", l.min_uniform_buffer_offset_alignment);
-    let ai = ctx.adapter.get_info();
-    outln!("subgroup size: {}..{}", ai.subgroup_min_size, ai.subgroup_max_size);
+    outln!("subgroup size: {}..{}", ctx.info.subgroup_min_size, ctx.info.subgroup_max_size);
     Ok(())
 }
 
@@ -291,7 +346,7 @@ fn verify(
     device: &DeviceArgs,
 ) -> Result<bool> {
     use robouniview_cli::verify::{verify_path, VerifyOptions};
-    let ctx = GpuContext::new(&device.options()?)?;
+    let ctx = GpuContext::shared(&device.options()?)?;
     outln!("adapter: {}", ctx.describe());
     let rel_tol = rel_tol.or((storage == WeightStorage::F16).then_some(robouniview_cli::verify::F16_REL_TOL));
     if storage == WeightStorage::F16 {
@@ -347,7 +402,8 @@ fn run_bench(
         && stage == "all"
         && match &model_choice {
             ModelChoice::File(p) => {
-                robouniview::model::config::ModelConfig::from_file(&robouniview::weights::SafetensorsFile::open(p)?)?.has_policy()
+                robouniview::internals::model::config::ModelConfig::from_file(&robouniview::internals::weights::SafetensorsFile::open(p)?)?
+                    .has_policy()
             }
             _ => true,
         };
@@ -551,6 +607,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.cmd {
         Cmd::Info { device } => info(device).map(|_| true),
+        Cmd::Kernels { show } => kernels(show.as_deref()).map(|_| true),
         Cmd::Verify { fixtures, weights, tokenizer, rel_tol, storage, device } => {
             verify(fixtures, weights.as_deref(), tokenizer.as_deref(), *rel_tol, storage.storage(), device)
         }

@@ -6,9 +6,9 @@
 //! growth of that rounding through 24 layers and still fails any real bug by orders of magnitude).
 
 use robouniview::error::{Error, Result};
-use robouniview::gpu::GpuContext;
-use robouniview::model::probe::{Probe, Stepwise};
-use robouniview::weights::SafetensorsFile;
+use robouniview::internals::gpu::GpuContext;
+use robouniview::internals::model::probe::{Probe, Stepwise};
+use robouniview::internals::weights::SafetensorsFile;
 
 pub const FLOAT_REL_TOL: f64 = 1e-4;
 

@@ -4,11 +4,11 @@
 use crate::synthetic::{synthetic_image, TINY_TOKENIZER};
 use robouniview::camera::Camera;
 use robouniview::error::Result;
-use robouniview::model::config::ModelConfig;
+use robouniview::internals::model::config::ModelConfig;
+use robouniview::internals::tokenizer::PromptTokenizer;
+use robouniview::internals::weights::Synthetic;
 use robouniview::policy::{Observation, Policy, PolicyOptions};
 use robouniview::preprocess::RgbImage;
-use robouniview::tokenizer::PromptTokenizer;
-use robouniview::weights::Synthetic;
 
 /// Resident set size of this process in bytes (Linux; `None` elsewhere).
 pub fn rss_bytes() -> Option<u64> {
@@ -72,7 +72,7 @@ pub fn soak(
 }
 
 /// The tiny configuration with synthetic weights (seconds to load).
-pub fn tiny_policy(gpu: &robouniview::gpu::GpuOptions) -> Result<Policy> {
+pub fn tiny_policy(gpu: &robouniview::internals::gpu::GpuOptions) -> Result<Policy> {
     let tok = PromptTokenizer::from_json(TINY_TOKENIZER)?;
     Policy::from_source(&Synthetic { seed: 0 }, ModelConfig::tiny(), tok, &PolicyOptions { gpu: gpu.clone(), ..Default::default() })
 }

@@ -7,12 +7,12 @@
 use crate::report::expect_u8;
 use crate::verify_vision::{image, verify_preprocess, verify_vit};
 use robouniview::error::{Error, Result};
-use robouniview::gpu::{GpuContext, GpuOptions};
-use robouniview::model::config::ModelConfig;
-use robouniview::model::vit::Vit;
-use robouniview::model::WeightStorage;
+use robouniview::internals::gpu::{GpuContext, GpuOptions};
+use robouniview::internals::model::config::ModelConfig;
+use robouniview::internals::model::vit::Vit;
+use robouniview::internals::model::WeightStorage;
+use robouniview::internals::weights::SafetensorsFile;
 use robouniview::policy::{check_weights, check_weights_file, PolicyOptions};
-use robouniview::weights::SafetensorsFile;
 
 pub use crate::report::{rel_err, StageReport, F16_REL_TOL, FLOAT_REL_TOL};
 
@@ -67,21 +67,21 @@ pub fn fixture_warnings(f: &SafetensorsFile) -> Result<Vec<String>> {
     let mut specs = Vec::new();
     if f.contains("input.rgb_static") {
         specs = match cfg.media() {
-            Ok(mc) => robouniview::model::expected_tensors(&mc)?,
-            Err(_) => robouniview::model::expected_tensors(&cfg.vision)?,
+            Ok(mc) => robouniview::internals::model::expected_tensors(&mc)?,
+            Err(_) => robouniview::internals::model::expected_tensors(&cfg.vision)?,
         };
     }
     if f.contains("input.step.0.media") {
-        specs.extend(robouniview::model::expected_tensors(&cfg.language()?)?);
+        specs.extend(robouniview::internals::model::expected_tensors(&cfg.language()?)?);
     }
     if f.contains(crate::verify_occupancy::INPUT) {
         if let Some(grid) = cfg.uvformer.as_ref().map(|u| u.grid_config()) {
-            if let Some(occ) = robouniview::model::occupancy::OccupancyConfig::from_file(f, &grid)? {
-                specs.extend(robouniview::model::occupancy::tensor_specs(&occ)?);
+            if let Some(occ) = robouniview::internals::model::occupancy::OccupancyConfig::from_file(f, &grid)? {
+                specs.extend(robouniview::internals::model::occupancy::tensor_specs(&occ)?);
             }
         }
     }
-    let unused = robouniview::model::unused_tensors(f, &specs, cfg.decoder.as_ref());
+    let unused = robouniview::internals::model::unused_tensors(f, &specs, cfg.decoder.as_ref());
     Ok(unused.into_iter().map(|n| format!("fixture has an unused tensor `{n}`")).collect())
 }
 

@@ -8,16 +8,16 @@ use crate::episode::{instruction, reset_flag, steps, tokenizer_of, u32s, Episode
 use crate::report::{expect_f32, expect_u8, Sink, StageReport};
 use crate::verify::FileReport;
 use robouniview::error::{Error, Result};
-use robouniview::gpu::GpuContext;
-use robouniview::model::config::{LanguageConfig, ModelConfig};
-use robouniview::model::decoder::HiddenLayers;
-use robouniview::model::language::PolicyCore;
-use robouniview::model::probe::Probe;
-use robouniview::model::reference_points::INVALID;
-use robouniview::model::uvformer::CAMERAS;
-use robouniview::model::WeightStorage;
+use robouniview::internals::gpu::GpuContext;
+use robouniview::internals::model::config::{LanguageConfig, ModelConfig};
+use robouniview::internals::model::decoder::HiddenLayers;
+use robouniview::internals::model::language::PolicyCore;
+use robouniview::internals::model::probe::Probe;
+use robouniview::internals::model::reference_points::INVALID;
+use robouniview::internals::model::uvformer::CAMERAS;
+use robouniview::internals::model::WeightStorage;
+use robouniview::internals::weights::SafetensorsFile;
 use robouniview::policy::{Policy, PolicyOptions};
-use robouniview::weights::SafetensorsFile;
 
 /// What one replayed step produced: its token ids, the action as 7 values and the gripper
 /// probability; `probe` reads its intermediate tensors.

@@ -7,15 +7,15 @@ use crate::report::{check_probe, expect_f32, expect_f64, expect_u8, StageReport}
 use crate::verify_vision::verify_vit;
 use robouniview::camera::Camera;
 use robouniview::error::{Error, Result};
-use robouniview::gpu::GpuContext;
-use robouniview::model::config::{MediaConfig, ModelConfig};
-use robouniview::model::media::MediaEncoder;
-use robouniview::model::petr;
-use robouniview::model::probe::{Part, Probe, Stepwise};
-use robouniview::model::reference_points::{homogeneous, projections, reference_points, roundtrip, undistort_bounds};
-use robouniview::model::uvformer::CAMERAS;
-use robouniview::model::WeightStorage;
-use robouniview::weights::SafetensorsFile;
+use robouniview::internals::gpu::GpuContext;
+use robouniview::internals::model::config::{MediaConfig, ModelConfig};
+use robouniview::internals::model::media::MediaEncoder;
+use robouniview::internals::model::petr;
+use robouniview::internals::model::probe::{Part, Probe, Stepwise};
+use robouniview::internals::model::reference_points::{homogeneous, projections, reference_points, roundtrip, undistort_bounds};
+use robouniview::internals::model::uvformer::CAMERAS;
+use robouniview::internals::model::WeightStorage;
+use robouniview::internals::weights::SafetensorsFile;
 
 /// Relative tolerance of the f64 camera projections (`cam.*`): the engine's and numpy's sums of
 /// four products may differ in order by a few ulp (2.2e-16), which a grid point near a camera's

@@ -4,10 +4,10 @@
 
 use crate::verify::StageReport;
 use robouniview::error::{Error, Result};
-use robouniview::gpu::{GpuContext, PlanBuilder};
-use robouniview::model::config::ModelConfig;
-use robouniview::model::occupancy::{OccupancyConfig, OccupancyHead};
-use robouniview::weights::SafetensorsFile;
+use robouniview::internals::gpu::{GpuContext, PlanBuilder};
+use robouniview::internals::model::config::ModelConfig;
+use robouniview::internals::model::occupancy::{OccupancyConfig, OccupancyHead};
+use robouniview::internals::weights::SafetensorsFile;
 
 /// The fixture's input key: the unified view [C, X, Y] before the alignment layer.
 pub const INPUT: &str = "input.occupancy.uv_feat";

@@ -3,11 +3,11 @@
 
 use crate::report::{check_probe, expect_f32, expect_u8, StageReport};
 use robouniview::error::Result;
-use robouniview::gpu::GpuContext;
-use robouniview::model::config::VisionConfig;
-use robouniview::model::probe::{Part, Probe, Stepwise};
+use robouniview::internals::gpu::GpuContext;
+use robouniview::internals::model::config::VisionConfig;
+use robouniview::internals::model::probe::{Part, Probe, Stepwise};
+use robouniview::internals::weights::SafetensorsFile;
 use robouniview::preprocess::RgbImage;
-use robouniview::weights::SafetensorsFile;
 
 pub fn image<'a>(f: &'a SafetensorsFile, key: &str) -> Result<RgbImage<'a>> {
     let (w, h, data) = f.rgb(key)?;

@@ -6,13 +6,13 @@
 use std::path::Path;
 
 use robouniview::error::{Error, Result};
-use robouniview::model::config::ModelConfig;
-use robouniview::model::occupancy::Occupancy;
-use robouniview::model::reference_points::GridConfig;
+use robouniview::internals::model::config::ModelConfig;
+use robouniview::internals::model::occupancy::Occupancy;
+use robouniview::internals::model::reference_points::GridConfig;
+use robouniview::internals::weights::SafetensorsFile;
 use robouniview::policy::PolicyOptions;
 use robouniview::preprocess::RgbImage;
 use robouniview::view::{self, Canvas, ViewCamera, ViewInput};
-use robouniview::weights::SafetensorsFile;
 
 use crate::episode::Episode;
 

@@ -5,10 +5,10 @@
 use std::time::Instant;
 
 use robouniview::error::{Error, Result};
-use robouniview::model::config::ModelConfig;
-use robouniview::model::occupancy::{Occupancy, OccupancyConfig};
+use robouniview::internals::model::config::ModelConfig;
+use robouniview::internals::model::occupancy::{Occupancy, OccupancyConfig};
+use robouniview::internals::weights::SafetensorsFile;
 use robouniview::policy::{Policy, PolicyOptions};
-use robouniview::weights::SafetensorsFile;
 
 use crate::episode::Episode;
 

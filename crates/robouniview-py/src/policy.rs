@@ -11,10 +11,10 @@ use numpy::PyArray1;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyTuple};
 use robouniview::camera::Camera;
-use robouniview::gpu::{BackendChoice, GpuOptions};
-use robouniview::ops::WeightStorage;
 use robouniview::policy::{Action, Observation, Policy, PolicyOptions, RobotId};
 use robouniview::preprocess::RgbImage;
+use robouniview::WeightStorage;
+use robouniview::{BackendChoice, GpuOptions};
 
 use crate::camera::PyCamera;
 use crate::convert::{self, Pixels};
@@ -52,14 +52,14 @@ impl PolicyInfo {
     /// Tests only: destroy the device, as a driver reset would, so the next step fails with
     /// `Error::DeviceLost`.
     fn lose_device(p: &Policy) {
-        p.gpu().device.destroy();
+        p.lose_device_for_tests();
     }
 }
 
 /// The RoboUniView policy on a GPU (or the software adapter), loaded from a `.safetensors` weight
 /// file with its configuration in the metadata.
 ///
-/// Policy(weights, tokenizer=None, backend="auto", adapter=None, weights_f16=False, max_robots=1, max_batch=1)
+/// Policy(weights, tokenizer=None, backend="auto", adapter=None, weights_f16=False, max_robots=1, max_batch=1, own_device=False)
 ///
 /// - weights: path of the weight file.
 /// - tokenizer: path of a `tokenizer.json`; None takes the one embedded in the weight file.
@@ -71,6 +71,8 @@ impl PolicyInfo {
 /// - max_robots: robot slots (ids 0..max_robots), each with its own LSTM history (at most 1024).
 /// - max_batch: robots one `step_batch` submission runs together (at least 1, at most
 ///   max_robots: a larger value is clamped; buffers for it are sized at load).
+/// - own_device: a device of its own instead of the one that policies of this process loaded
+///   with the same backend and adapter share (with their compiled kernels).
 ///
 /// Raises FileNotFoundError for a missing file, ValueError for a malformed weight file or
 /// tokenizer (the message names the tensor or field), DeviceError when no adapter matches.
@@ -230,7 +232,7 @@ impl<'a> PlainRequest<'a> {
 #[pymethods]
 impl PyPolicy {
     #[new]
-    #[pyo3(signature = (weights, tokenizer = None, backend = "auto".to_string(), adapter = None, weights_f16 = false, max_robots = 1, max_batch = 1))]
+    #[pyo3(signature = (weights, tokenizer = None, backend = "auto".to_string(), adapter = None, weights_f16 = false, max_robots = 1, max_batch = 1, own_device = false))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -241,6 +243,7 @@ impl PyPolicy {
         weights_f16: bool,
         max_robots: usize,
         max_batch: usize,
+        own_device: bool,
     ) -> PyResult<Self> {
         let weights = path_str("weights", &weights)?;
         let tokenizer = tokenizer.map(|t| path_str("tokenizer", &t)).transpose()?;
@@ -251,7 +254,7 @@ impl PyPolicy {
         }
         let backend: BackendChoice = backend.parse().map_err(to_py)?;
         let options = PolicyOptions {
-            gpu: GpuOptions { backend, adapter_filter: adapter, ..Default::default() },
+            gpu: GpuOptions { backend, adapter_filter: adapter, own_device, ..Default::default() },
             weight_storage: if weights_f16 { WeightStorage::F16 } else { WeightStorage::F32 },
             max_robots,
             max_batch,

@@ -221,7 +221,8 @@ def test_tokenizer_file_is_accepted():
 
 
 def test_lost_device_raises_device_lost_and_a_reload_works():
-    p = robouniview.Policy(WEIGHTS)
+    # A device of its own: losing the shared one would take the other tests' policies with it.
+    p = robouniview.Policy(WEIGHTS, own_device=True)
     first = p.step(**synthetic_inputs())
     p._lose_device_for_tests()
     with pytest.raises(robouniview.DeviceLost) as info:

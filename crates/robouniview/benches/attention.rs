@@ -13,8 +13,8 @@
 //! `attention BxHxSxD[-kSK] variant median_ms`.
 use std::time::{Duration, Instant};
 
-use robouniview::gpu::{GpuContext, GpuOptions, GpuTensor, PlanBuilder};
-use robouniview::ops::{attention_with, AttentionShape, AttentionVariant};
+use robouniview::internals::gpu::{GpuContext, GpuOptions, GpuTensor, PlanBuilder};
+use robouniview::internals::ops::{attention_with, AttentionShape, AttentionVariant};
 
 const RUNS: usize = 21;
 const MIN_RUNS: usize = 5;

@@ -13,9 +13,9 @@
 //! The naive kernel runs only for small shapes (under 0.5 GFLOP) unless `--naive` is given.
 use std::time::{Duration, Instant};
 
-use robouniview::gpu::{GpuContext, GpuOptions, PlanBuilder};
-use robouniview::ops::matmul::{matmul_with, MatmulVariant};
-use robouniview::ops::{Activation, Linear, WeightStorage};
+use robouniview::internals::gpu::{GpuContext, GpuOptions, PlanBuilder};
+use robouniview::internals::ops::matmul::{matmul_with, MatmulVariant};
+use robouniview::internals::ops::{Activation, Linear, WeightStorage};
 
 const DEFAULT_SHAPES: [(usize, usize, usize); 8] = [
     (257, 1024, 4096),

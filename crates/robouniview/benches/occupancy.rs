@@ -10,10 +10,10 @@
 //! greppable line: `occupancy paper median_ms`.
 use std::time::Instant;
 
-use robouniview::gpu::{GpuContext, GpuOptions, PlanBuilder};
-use robouniview::model::occupancy::{tensor_specs, OccupancyConfig, OccupancyHead};
-use robouniview::model::reference_points::GridConfig;
-use robouniview::weights::Synthetic;
+use robouniview::internals::gpu::{GpuContext, GpuOptions, PlanBuilder};
+use robouniview::internals::model::occupancy::{tensor_specs, OccupancyConfig, OccupancyHead};
+use robouniview::internals::model::reference_points::GridConfig;
+use robouniview::internals::weights::Synthetic;
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();

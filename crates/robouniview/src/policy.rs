@@ -68,6 +68,59 @@ pub type RobotId = usize;
 /// Most robot slots a policy may be loaded with.
 pub const MAX_ROBOTS: usize = 1024;
 
+/// Where a load's time went, in order ([`Policy::load_stats`]; `robouniview bench` prints it).
+/// On lavapipe nearly all of it is compiling kernels: `record_ms` (each pipeline is compiled
+/// when a plan first needs it; `compile_ms` is their sum over the threads that record side by
+/// side) and `warm_up_ms` (lavapipe compiles a pipeline to machine code at its first dispatch,
+/// which the load's warm-up makes happen before the first step). docs/cold-start.md.
+#[derive(Debug, Clone, Default)]
+pub struct LoadStats {
+    /// Reading and checking the weight file's configuration and tensors.
+    pub check_ms: f64,
+    /// Instance, adapter and device (0 when the process's shared device already existed).
+    pub device_ms: f64,
+    /// Converting and uploading the weights.
+    pub weights_ms: f64,
+    /// Recording the plans, compiling the pipelines they need.
+    pub record_ms: f64,
+    /// Pipelines this load compiled (those the device already had are shared) and their compile
+    /// time summed over threads.
+    pub pipelines_compiled: usize,
+    pub compile_ms: f64,
+    /// The device's slowest compiles so far: (kernel and constants, ms).
+    pub slowest_pipelines: Vec<(String, f64)>,
+    /// One workgroup of every distinct pipeline, run once.
+    pub warm_up_ms: f64,
+    pub warm_up_pipelines: usize,
+    /// The on-disk pipeline cache file, when the adapter offers one, and whether it was read.
+    pub pipeline_cache: Option<String>,
+    pub pipeline_cache_hit: bool,
+    pub total_ms: f64,
+}
+
+impl LoadStats {
+    /// One line: the split and the counts.
+    pub fn summary(&self) -> String {
+        format!(
+            "load {:.0} ms: check {:.0}, device {:.0}, weights {:.0}, plans {:.0} ({} pipelines compiled, {:.0} ms over threads), warm-up {:.0} ({} pipelines); pipeline cache {}",
+            self.total_ms,
+            self.check_ms,
+            self.device_ms,
+            self.weights_ms,
+            self.record_ms,
+            self.pipelines_compiled,
+            self.compile_ms,
+            self.warm_up_ms,
+            self.warm_up_pipelines,
+            match (&self.pipeline_cache, self.pipeline_cache_hit) {
+                (None, _) => "none".to_string(),
+                (Some(p), true) => format!("{p} (read)"),
+                (Some(p), false) => format!("{p} (new)"),
+            }
+        )
+    }
+}
+
 /// Host-side time of the last step's parts, in milliseconds.
 #[derive(Debug, Clone, Default)]
 pub struct StepTimings {
@@ -141,6 +194,7 @@ pub struct Policy {
     tokenizer: PromptTokenizer,
     pre: CameraPreprocessor,
     load_ms: f64,
+    load_stats: LoadStats,
     load_warnings: Vec<String>,
     timings: StepTimings,
     occupancy: Option<OccupancyHead>,
@@ -307,11 +361,16 @@ impl Policy {
             return Err(Error::BadInput { what: "max_robots".into(), message: format!("is {}, at most {MAX_ROBOTS}", options.max_robots) });
         }
         let Checked { cfg, full, specs, warnings: load_warnings } = Checked::new(src, cfg, &tokenizer, options)?;
+        let checked = Instant::now();
         let ctx = match ctx {
             Some(c) => c,
-            None => Arc::new(GpuContext::new(&options.gpu)?),
+            None if options.gpu.own_device => Arc::new(GpuContext::new(&options.gpu)?),
+            None => GpuContext::shared(&options.gpu)?,
         };
+        let compiled_before = ctx.pipeline_stats();
+        let device_ready = Instant::now();
         let w = Loader::new(&ctx, src, options.weight_storage, &specs).with_progress().load(&full)?;
+        let uploaded = Instant::now();
         if options.max_batch > MAX_ROBOTS {
             return Err(Error::BadInput { what: "max_batch".into(), message: format!("is {}, at most {MAX_ROBOTS}", options.max_batch) });
         }
@@ -336,7 +395,29 @@ impl Policy {
         }
         let pre = cfg.vision.preprocessor(2);
         ctx.wait(None)?;
-        let load_ms = start.elapsed().as_secs_f64() * 1e3;
+        let recorded = Instant::now();
+        let warmed =
+            crate::gpu::warm_up(&ctx, std::iter::once(&media_plan).chain(&vit_batch_plans).chain(&after_vit_plans).chain(core.plans()))?;
+        ctx.save_pipeline_cache();
+        let done = Instant::now();
+        let load_ms = (done - start).as_secs_f64() * 1e3;
+        let compiled = ctx.pipeline_stats();
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        let load_stats = LoadStats {
+            check_ms: ms(start, checked),
+            device_ms: ms(checked, device_ready),
+            weights_ms: ms(device_ready, uploaded),
+            record_ms: ms(uploaded, recorded),
+            pipelines_compiled: compiled.compiled - compiled_before.compiled,
+            compile_ms: compiled.compile_ms - compiled_before.compile_ms,
+            slowest_pipelines: compiled.slowest.clone(),
+            warm_up_ms: ms(recorded, done),
+            warm_up_pipelines: warmed,
+            pipeline_cache: ctx.pipeline_cache_path().map(|p| p.display().to_string()),
+            pipeline_cache_hit: compiled.cache_hit,
+            total_ms: load_ms,
+        };
+        log::info!("{}", load_stats.summary());
         let cameras = cfg.cameras.clone().unwrap_or_default();
         Ok(Self {
             ctx,
@@ -350,6 +431,7 @@ impl Policy {
             tokenizer,
             pre,
             load_ms,
+            load_stats,
             load_warnings,
             timings: StepTimings::default(),
             occupancy: None,
@@ -368,6 +450,14 @@ impl Policy {
         &self.ctx
     }
 
+    /// Tests only (fault injection): destroy the device, as a driver reset would; the next step
+    /// fails with [`Error::DeviceLost`]. Every policy on the same device (see
+    /// [`GpuContext::shared`]) loses it; later loads get a new one.
+    #[doc(hidden)]
+    pub fn lose_device_for_tests(&self) {
+        self.ctx.device.destroy();
+    }
+
     /// The adapter in words: name, backend, type, driver.
     pub fn adapter_info(&self) -> String {
         self.ctx.describe()
@@ -376,6 +466,11 @@ impl Policy {
     /// Milliseconds the load took.
     pub fn load_ms(&self) -> f64 {
         self.load_ms
+    }
+
+    /// Where the load's time went (see [`LoadStats`]).
+    pub fn load_stats(&self) -> &LoadStats {
+        &self.load_stats
     }
 
     /// What the load noticed but did not fail on (unused tensors, tokenizer settings switched off).
@@ -424,9 +519,8 @@ impl Policy {
         self.core.robot_steps(robot)
     }
 
-    /// Benchmarks only: time the steady state (LSTM over a full history) without running
-    /// `window` steps first.
-    pub fn assume_full_history(&mut self) {
+    /// Benchmarks only ([`crate::internals::bench::assume_full_history`]).
+    pub(crate) fn assume_full_history(&mut self) {
         self.core.assume_full_history();
     }
 

@@ -84,7 +84,7 @@ fn io_error(what: &str, e: std::io::Error) -> Error {
 fn metadata(policy: &Policy, options: &ServeOptions) -> Value {
     let cfg = policy.config();
     let cams = cfg.cameras.clone().unwrap_or_default();
-    let size = |c: &robouniview::model::config::CameraSize| {
+    let size = |c: &robouniview::internals::model::config::CameraSize| {
         map(vec![("width", Value::from(c.width as u64)), ("height", Value::from(c.height as u64))])
     };
     map(vec![

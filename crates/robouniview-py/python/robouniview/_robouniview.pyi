@@ -122,8 +122,11 @@ class Policy:
         weights_f16: bool = False,
         max_robots: int = 1,
         max_batch: int = 1,
+        own_device: bool = False,
     ) -> None:
-        """Load a weight file (the GIL is released while it loads).
+        """Load a weight file (the GIL is released while it loads). Policies of one process
+        loaded with the same backend and adapter share one device and its compiled kernels;
+        own_device=True gives this one a device of its own (isolates a device fault).
 
         - tokenizer: a `tokenizer.json`; None takes the one embedded in the weight file.
         - backend: "auto" (a discrete GPU, then an integrated one, then the software adapter),

@@ -1,0 +1,155 @@
+//! The robot-facing API on the tiny configuration with synthetic weights: bad input is an error
+//! naming the input (never a panic), warnings are readable (truncation, an empty instruction, a
+//! blind camera), a steady loop allocates no GPU
+//! buffer, and the same inputs give bit-identical actions.
+
+use robouniview::camera::Camera;
+use robouniview::internals::gpu::GpuOptions;
+use robouniview::internals::model::config::ModelConfig;
+use robouniview::internals::tokenizer::PromptTokenizer;
+use robouniview::internals::weights::Synthetic;
+use robouniview::policy::{Observation, Policy, PolicyOptions};
+use robouniview::preprocess::RgbImage;
+use robouniview_cli::synthetic::{synthetic_image, TINY_TOKENIZER};
+
+fn policy(seed: u64) -> Policy {
+    policy_with(seed, PolicyOptions::default())
+}
+
+fn policy_with(seed: u64, options: PolicyOptions) -> Policy {
+    let tok = PromptTokenizer::from_json(TINY_TOKENIZER).unwrap();
+    Policy::from_source(&Synthetic { seed }, ModelConfig::tiny(), tok, &options).unwrap()
+}
+
+struct Inputs {
+    s: Vec<u8>,
+    g: Vec<u8>,
+    cs: Camera,
+    cg: Camera,
+    obs: [f32; 15],
+}
+
+fn inputs() -> Inputs {
+    let mut obs = [0.1f32; 15];
+    obs[14] = -1.0;
+    Inputs {
+        s: synthetic_image(200, 200, 0),
+        g: synthetic_image(84, 84, 1),
+        cs: Camera::calvin_static(),
+        cg: Camera::example_gripper(),
+        obs,
+    }
+}
+
+fn observe<'a>(i: &'a Inputs, instruction: &'a str) -> Observation<'a> {
+    Observation {
+        rgb_static: RgbImage::new("static", 200, 200, &i.s).unwrap(),
+        rgb_gripper: RgbImage::new("gripper", 84, 84, &i.g).unwrap(),
+        calib_static: &i.cs,
+        calib_gripper: &i.cg,
+        robot_obs: &i.obs,
+        instruction,
+    }
+}
+
+#[test]
+fn bad_inputs_are_named_errors() {
+    let mut p = policy(1);
+    let i = inputs();
+    let err = |o: Observation, p: &mut Policy| p.step(&o).unwrap_err().to_string();
+
+    let mut o = observe(&i, "open the drawer");
+    let short = [0f32; 7];
+    o.robot_obs = &short;
+    let e = err(o, &mut p);
+    assert!(e.contains("robot state") && e.contains("7") && e.contains("15"), "{e}");
+
+    let mut nan = i.obs;
+    nan[3] = f32::NAN;
+    let mut o = observe(&i, "open the drawer");
+    o.robot_obs = &nan;
+    let e = err(o, &mut p);
+    assert!(e.contains("robot state") && e.contains("NaN"), "{e}");
+
+    let mut o = observe(&i, "open the drawer");
+    o.rgb_gripper = RgbImage::new("gripper", 200, 200, &i.s).unwrap();
+    let e = err(o, &mut p);
+    assert!(e.contains("gripper camera") && e.contains("200x200") && e.contains("84x84"), "{e}");
+
+    let mut bad_cam = i.cs.clone();
+    bad_cam.intrinsic[1][1] = f64::INFINITY;
+    let mut o = observe(&i, "open the drawer");
+    o.calib_static = &bad_cam;
+    let e = err(o, &mut p);
+    assert!(e.contains("static camera") && e.contains("NaN or Inf"), "{e}");
+
+    // After all that the policy still works, and no failed step advanced the history.
+    assert_eq!(p.steps_since_reset(), 0);
+    let a = p.step(&observe(&i, "open the drawer")).unwrap();
+    assert!(a.as_array().iter().all(|v| v.is_finite()));
+    assert_eq!(p.steps_since_reset(), 1);
+}
+
+#[test]
+fn warnings_for_truncation_and_blind_cameras() {
+    let mut p = policy(2);
+    let i = inputs();
+    let long = "push the pink block to the left and then ".repeat(6);
+    let a = p.step(&observe(&i, &long)).unwrap();
+    assert!(a.warnings.iter().any(|w| w.contains("truncated to 32")), "{:?}", a.warnings);
+
+    // A whitespace-only instruction runs the authors' 3-token prompt, with a warning.
+    let a = p.step(&observe(&i, " \t\n ")).unwrap();
+    let said = a.warnings.iter().any(|w| w.contains("instruction is empty") && w.contains("`<image><|endofchunk|><|endoftext|>`"));
+    assert!(said, "{:?}", a.warnings);
+    assert_eq!(p.tokenize("   ").unwrap().len(), 3);
+
+    // A gripper camera far away from the workspace sees none of the grid.
+    let far = Camera::look_at([30.0, 30.0, 0.5], [31.0, 30.0, 0.5], [0.0, 0.0, 1.0], 75.0, 84, 84);
+    let mut o = observe(&i, "open the drawer");
+    o.calib_gripper = &far;
+    let a = p.step(&o).unwrap();
+    assert!(a.warnings.iter().any(|w| w.contains("gripper camera sees none")), "{:?}", a.warnings);
+    assert!(a.as_array().iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn steady_loop_allocates_nothing_and_is_deterministic() {
+    let i = inputs();
+    let run = |steps: usize| -> (Vec<[f32; 7]>, u64, u64) {
+        // Counts the buffers its device creates: a device no other test uses.
+        let mut p = policy_with(3, PolicyOptions { gpu: GpuOptions { own_device: true, ..Default::default() }, ..Default::default() });
+        let mut actions = Vec::new();
+        let first = p.step(&observe(&i, "open the drawer")).unwrap();
+        actions.push(first.as_array());
+        let before = p.gpu().buffers_created();
+        for s in 1..steps {
+            if s == 15 {
+                p.reset();
+            }
+            actions.push(p.step(&observe(&i, "open the drawer")).unwrap().as_array());
+        }
+        (actions, before, p.gpu().buffers_created())
+    };
+    let (a, before, after) = run(30);
+    assert_eq!(before, after, "GPU buffers were created during steady-state steps");
+    let (b, _, _) = run(30);
+    let bits = |v: &Vec<[f32; 7]>| v.iter().flat_map(|a| a.iter().map(|x| x.to_bits())).collect::<Vec<_>>();
+    assert_eq!(bits(&a), bits(&b), "two runs with the same inputs differ");
+    // The history changes the output: step 2 differs from step 1 although the inputs are equal.
+    assert_ne!(a[0], a[1]);
+    // After reset (step 15) the first output repeats step 0's.
+    assert_eq!(a[15], a[0]);
+}
+
+#[test]
+fn lost_device_is_an_error_not_a_panic() {
+    // A device of its own: the other tests of this binary share theirs.
+    let mut p = policy_with(4, PolicyOptions { gpu: GpuOptions { own_device: true, ..Default::default() }, ..Default::default() });
+    let i = inputs();
+    p.step(&observe(&i, "open the drawer")).unwrap();
+    p.lose_device_for_tests();
+    let err = p.step(&observe(&i, "open the drawer")).unwrap_err();
+    assert!(matches!(err, robouniview::Error::DeviceLost(_)), "{err}");
+    assert!(err.to_string().contains("load it again"), "{err}");
+}
