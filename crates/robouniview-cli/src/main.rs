@@ -191,6 +191,8 @@ enum Cmd {
         #[arg(long, default_value_t = robouniview_cli::serve::DEFAULT_MAX_MESSAGE_BYTES)]
         max_message_bytes: usize,
         #[command(flatten)]
+        lab: robouniview_cli::serve::LabArgs,
+        #[command(flatten)]
         storage: StorageArgs,
         #[command(flatten)]
         device: DeviceArgs,
@@ -444,6 +446,7 @@ fn serve(
     batch_wait_ms: f64,
     max_robots: usize,
     max_message_bytes: usize,
+    lab: &robouniview_cli::serve::LabArgs,
     storage: WeightStorage,
     device: &DeviceArgs,
 ) -> Result<()> {
@@ -451,14 +454,15 @@ fn serve(
     if !(0.0..=10_000.0).contains(&batch_wait_ms) {
         return Err(robouniview::Error::BadInput { what: "--batch-wait-ms".into(), message: format!("{batch_wait_ms} (use 0 to 10000)") });
     }
-    let options = ServeOptions {
+    let options = lab.apply(ServeOptions {
         host: host.to_string(),
         port,
         max_batch,
         batch_wait: std::time::Duration::from_secs_f64(batch_wait_ms / 1e3),
         max_robots,
         max_message_bytes,
-    };
+        ..Default::default()
+    })?;
     let policy_options = PolicyOptions { gpu: device.options()?, weight_storage: storage, ..Default::default() };
     serve(weights, tokenizer, policy_options, options, print_listening)?;
     outln!("server stopped");
@@ -572,19 +576,22 @@ fn main() -> ExitCode {
                 view(req, out).map(|_| true)
             })
         }
-        Cmd::Serve { weights, tokenizer, host, port, max_batch, batch_wait_ms, max_robots, max_message_bytes, storage, device } => serve(
-            weights,
-            tokenizer.as_deref(),
-            host,
-            *port,
-            *max_batch,
-            *batch_wait_ms,
-            *max_robots,
-            *max_message_bytes,
-            storage.storage(),
-            device,
-        )
-        .map(|_| true),
+        Cmd::Serve { weights, tokenizer, host, port, max_batch, batch_wait_ms, max_robots, max_message_bytes, lab, storage, device } => {
+            serve(
+                weights,
+                tokenizer.as_deref(),
+                host,
+                *port,
+                *max_batch,
+                *batch_wait_ms,
+                *max_robots,
+                *max_message_bytes,
+                lab,
+                storage.storage(),
+                device,
+            )
+            .map(|_| true)
+        }
         Cmd::Bench { model, steps, warmup, seed, json, batch: Some(batch), storage, device, .. } => {
             bench_batch(model, batch, *steps, *warmup, *seed, *json, storage.storage(), device).map(|_| true)
         }

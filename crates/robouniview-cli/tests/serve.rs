@@ -5,7 +5,11 @@
 //! different step orders get what each gets alone (<= 1e-5) and are stepped in shared batches; a
 //! malformed message, an oversized one and a dropped connection leave the others served; a
 //! connection past the robot slots is refused; SIGTERM stops the server cleanly, closing open
-//! connections. Every wait is bounded (server start 180 s, each reply 120 s).
+//! connections. An oversized message gets its error frame and the 1009 close; /metrics counts
+//! steps, batches, latencies, connections and errors. On a lab-network server: an API key
+//! (missing, wrong, right; /healthz open), a client that stops reading closed after the ping
+//! timeout with its slot freed, a reading client kept past it, an idle one closed. Every wait is
+//! bounded (server start 180 s, each reply 120 s, timeouts polled for at most 20 s).
 //!
 //! The client here encodes its requests itself, as openpi's msgpack-numpy packer does (numpy
 //! arrays as maps with bin keys), independently of the server's codec.
@@ -34,9 +38,15 @@ struct Server {
 
 impl Server {
     fn start(extra: &[&str]) -> Server {
+        Self::start_env(extra, &[])
+    }
+
+    fn start_env(extra: &[&str], env: &[(&str, &str)]) -> Server {
         let child = Command::new(env!("CARGO_BIN_EXE_robouniview"))
             .args(["serve", "--weights", &repo_path("tests/fixtures/policy_tiny.safetensors"), "--host", "127.0.0.1", "--port", "0"])
             .args(extra)
+            .env_remove("ROBOUNIVIEW_API_KEY")
+            .envs(env.iter().copied())
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
             .spawn()
@@ -117,7 +127,9 @@ impl Client {
             match self.ws.read() {
                 Ok(Message::Binary(b)) => return Reply::Binary(rmpv::decode::read_value(&mut &b[..]).expect("a msgpack reply")),
                 Ok(Message::Text(t)) => return Reply::Text(t.to_string()),
-                Ok(Message::Close(c)) => return Reply::Closed(format!("{c:?}")),
+                Ok(Message::Close(c)) => {
+                    return Reply::Closed(c.map(|f| format!("close {} {}", u16::from(f.code), f.reason)).unwrap_or_else(|| "close".into()))
+                }
                 Ok(_) => continue,
                 Err(e) => return Reply::Closed(e.to_string()),
             }
@@ -389,17 +401,18 @@ fn bad_messages_and_dropped_connections_leave_the_others_served() {
     assert!(text(b.recv())["error"].as_str().unwrap().contains("binary"));
     assert_eq!(b.step(&steps[0]).0, alone[0].0, "the connection is still up after its bad messages");
 
-    // Oversized (over the 1,000,000-byte limit): that connection ends, with an error or a close.
+    // Oversized (9 MiB, over the 1,000,000-byte limit): an error frame naming the limit, then the
+    // close frame with 1009 (message too big), which must reach the client although it was
+    // still sending (the server reads away the rest before closing the socket).
     let (mut c, _) = server.connect();
-    let reply = match c.send(vec![0u8; 1_500_000]) {
-        Ok(()) => c.recv(),
-        Err(e) => Reply::Closed(e.to_string()),
-    };
-    println!("oversized message: {reply:?}");
-    match reply {
-        Reply::Text(t) => assert!(t.contains("1000000"), "{t}"),
-        Reply::Closed(why) => println!("oversized message: connection closed ({why})"),
-        Reply::Binary(v) => panic!("an oversized message was answered: {v:?}"),
+    c.send(vec![0u8; 9 << 20]).expect("the whole oversized frame is written (the server reads it away)");
+    match c.recv() {
+        Reply::Text(t) => assert!(t.contains("1000000") && t.contains("--max-message-bytes"), "{t}"),
+        other => panic!("expected the error frame, got {other:?}"),
+    }
+    match c.recv() {
+        Reply::Closed(why) => assert!(why.starts_with("close 1009"), "{why}"),
+        other => panic!("expected the 1009 close frame, got {other:?}"),
     }
 
     // Dropped without a close frame after two steps: its history goes with it.
@@ -426,4 +439,164 @@ fn bad_messages_and_dropped_connections_leave_the_others_served() {
     let port: u16 = server.addr.rsplit(':').next().unwrap().parse().unwrap();
     let report = robouniview_cli::load_test::load_test("127.0.0.1", port, 2, 3, REPLY_TIMEOUT).expect("load test runs");
     assert_eq!((report.round_trip_ms.len(), report.batch_sizes.iter().filter(|b| **b >= 1.0).count()), (6, 6));
+
+    // What /metrics counted: a: 3 steps, b: 1, d: 2, e2: 1, the load test 6 (13 steps); b's 4
+    // refused requests and 1 text frame (refused while decoding, or by the runtime's checks); c's oversized message; a, b, e2 still connected (the
+    // load test's connections are gone once the server has read their close frames).
+    let m = wait_metrics(&server.addr, None, Duration::from_secs(20), |m| metric(m, "robouniview_connected_robots") == Some(3.0));
+    assert!(m.starts_with("HTTP/1.1 200") && m.contains("text/plain; version=0.0.4"), "{m}");
+    assert_eq!(metric(&m, "robouniview_steps_total"), Some(13.0), "{m}");
+    let refused = ["bad_request", "step_failed"].map(|k| metric(&m, &format!("robouniview_errors_total{{kind=\"{k}\"}}")).unwrap());
+    assert_eq!(refused[0] + refused[1], 5.0, "{m}");
+    assert_eq!(metric(&m, "robouniview_errors_total{kind=\"message_too_big\"}"), Some(1.0), "{m}");
+    assert_eq!(metric(&m, "robouniview_connected_robots"), Some(3.0), "{m}");
+    let batches = metric(&m, "robouniview_batch_size_count").unwrap();
+    assert!(batches >= 1.0 && batches <= 13.0 && metric(&m, "robouniview_batch_size_sum") == Some(13.0), "{m}");
+    assert_eq!(metric(&m, "robouniview_queue_seconds_count"), Some(13.0), "{m}");
+    assert_eq!(metric(&m, "robouniview_step_seconds_count"), Some(batches), "{m}");
+    assert_eq!(metric(&m, "robouniview_step_seconds_bucket{le=\"+Inf\"}"), Some(batches), "{m}");
+}
+
+/// `GET path` over HTTP/1.1 with an optional Authorization header; the whole response.
+fn http_get(addr: &str, path: &str, authorization: Option<&str>) -> String {
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    let auth = authorization.map(|a| format!("Authorization: {a}\r\n")).unwrap_or_default();
+    write!(s, "GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n{auth}Connection: close\r\n\r\n").unwrap();
+    let mut out = String::new();
+    let _ = s.read_to_string(&mut out);
+    out
+}
+
+/// One sample's value from the Prometheus text (`name` with its labels, as written).
+fn metric(text: &str, name: &str) -> Option<f64> {
+    text.lines().filter(|l| !l.starts_with('#')).find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.trim().parse().ok())
+}
+
+/// A WebSocket handshake with an optional Authorization header: the connection, or the HTTP
+/// status and body of the refusal.
+fn connect_with(addr: &str, authorization: Option<&str>) -> Result<Client, (u16, String)> {
+    use tungstenite::client::IntoClientRequest;
+    let mut req = format!("ws://{addr}").into_client_request().unwrap();
+    if let Some(a) = authorization {
+        req.headers_mut().insert("Authorization", a.parse().unwrap());
+    }
+    match tungstenite::connect(req) {
+        Ok((mut ws, _)) => {
+            if let MaybeTlsStream::Plain(s) = ws.get_mut() {
+                s.set_read_timeout(Some(REPLY_TIMEOUT)).unwrap();
+            }
+            Ok(Client { ws })
+        }
+        Err(tungstenite::Error::Http(resp)) => {
+            let body = resp.body().as_ref().map(|b| String::from_utf8_lossy(b).into_owned()).unwrap_or_default();
+            Err((resp.status().as_u16(), body))
+        }
+        Err(e) => panic!("handshake failed: {e}"),
+    }
+}
+
+impl Client {
+    /// Read for `dur` with short timeouts (answering the server's pings, as any reading client
+    /// does); the pings seen, or the close that ended it.
+    fn pump(&mut self, dur: Duration) -> Result<usize, String> {
+        if let MaybeTlsStream::Plain(s) = self.ws.get_mut() {
+            s.set_read_timeout(Some(Duration::from_millis(50))).unwrap();
+        }
+        let end = std::time::Instant::now() + dur;
+        let mut pings = 0;
+        let out = loop {
+            if std::time::Instant::now() >= end {
+                break Ok(pings);
+            }
+            match self.ws.read() {
+                Ok(Message::Ping(_)) => pings += 1,
+                Ok(Message::Close(c)) => {
+                    break Err(c.map(|f| format!("close {} {}", u16::from(f.code), f.reason)).unwrap_or_else(|| "close".into()))
+                }
+                Ok(other) => break Err(format!("unexpected {other:?}")),
+                Err(tungstenite::Error::Io(e)) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {}
+                Err(e) => break Err(e.to_string()),
+            }
+        };
+        if let MaybeTlsStream::Plain(s) = self.ws.get_mut() {
+            s.set_read_timeout(Some(REPLY_TIMEOUT)).unwrap();
+        }
+        out
+    }
+}
+
+/// Polls /metrics (every 100 ms, at most `within`) until `ok` holds; the last text.
+fn wait_metrics(addr: &str, auth: Option<&str>, within: Duration, ok: impl Fn(&str) -> bool) -> String {
+    let end = std::time::Instant::now() + within;
+    loop {
+        let m = http_get(addr, "/metrics", auth);
+        if ok(&m) || std::time::Instant::now() >= end {
+            return m;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+#[test]
+fn lab_network_api_key_ping_and_idle_timeouts() {
+    let (_, steps) = episode();
+    let key = "Api-Key s3cret-key";
+    // The key from the environment variable (as --api-key would give it); one robot slot, so a
+    // slot held by a vanished client would lock everyone out.
+    let server = Server::start_env(
+        &["--max-robots", "1", "--ping-interval-s", "0.2", "--ping-timeout-s", "0.5", "--idle-timeout-s", "1.5"],
+        &[("ROBOUNIVIEW_API_KEY", "s3cret-key")],
+    );
+    let addr = server.addr.clone();
+    // healthz stays open; /metrics and the WebSocket need the key.
+    assert!(http_get(&addr, "/healthz", None).ends_with("OK\n"));
+    let denied = http_get(&addr, "/metrics", None);
+    assert!(denied.starts_with("HTTP/1.1 401") && denied.contains("Authorization: Api-Key"), "{denied}");
+    assert!(http_get(&addr, "/metrics", Some("Api-Key wrong")).starts_with("HTTP/1.1 401"));
+    assert!(http_get(&addr, "/metrics", Some(key)).starts_with("HTTP/1.1 200"));
+    match connect_with(&addr, None) {
+        Err((401, body)) => assert!(body.contains("no API key"), "{body}"),
+        Err(other) => panic!("expected 401, got {other:?}"),
+        Ok(_) => panic!("connected without the API key"),
+    }
+    for wrong in ["Api-Key s3cret-kez", "Api-Key s3cret-key2", "Api-Key ", "Bearer s3cret-key"] {
+        match connect_with(&addr, Some(wrong)) {
+            Err((401, body)) => assert!(body.contains("API key") || body.contains("Api-Key"), "{wrong}: {body}"),
+            Err(other) => panic!("{wrong}: expected 401, got {other:?}"),
+            Ok(_) => panic!("connected with {wrong:?}"),
+        }
+    }
+
+    // A client that connects and then never reads (it answers no ping): closed after the ping
+    // timeout, its slot freed.
+    let mut dead = connect_with(&addr, Some(key)).expect("the right key connects");
+    assert!(matches!(dead.recv(), Reply::Binary(_)), "metadata frame");
+    let t0 = std::time::Instant::now();
+    let auth = Some(key);
+    let m = wait_metrics(&addr, auth, Duration::from_secs(20), |m| {
+        metric(m, "robouniview_connected_robots") == Some(0.0) && metric(m, "robouniview_errors_total{kind=\"ping_timeout\"}") == Some(1.0)
+    });
+    println!("silent client closed after {:.2} s", t0.elapsed().as_secs_f64());
+    assert_eq!(metric(&m, "robouniview_connected_robots"), Some(0.0), "{m}");
+    assert_eq!(metric(&m, "robouniview_errors_total{kind=\"ping_timeout\"}"), Some(1.0), "{m}");
+    assert!(metric(&m, "robouniview_errors_total{kind=\"unauthorized\"}").unwrap() >= 7.0, "{m}");
+    drop(dead);
+
+    // A reading client answers the pings: still served well past the ping timeout.
+    let mut live = connect_with(&addr, Some(key)).expect("the freed slot is handed out");
+    assert!(matches!(live.recv(), Reply::Binary(_)), "metadata frame");
+    let pings = live.pump(Duration::from_millis(1000)).expect("a client answering pings stays connected");
+    assert!(pings >= 2, "{pings} pings in 1 s at a 0.2 s interval");
+    live.step(&steps[0]);
+    // Then idle (still answering pings): closed with 1000 after 1.5 s without a request.
+    let t0 = std::time::Instant::now();
+    let why = live.pump(Duration::from_secs(20)).expect_err("closed for idleness");
+    let idle = t0.elapsed().as_secs_f64();
+    println!("idle client: {why} after {idle:.2} s");
+    assert!(why.starts_with("close 1000") && why.contains("--idle-timeout-s"), "{why}");
+    assert!(idle >= 1.3, "closed after {idle} s, before the 1.5 s idle timeout");
+    let m = wait_metrics(&addr, auth, Duration::from_secs(10), |m| metric(m, "robouniview_connected_robots") == Some(0.0));
+    assert_eq!(metric(&m, "robouniview_errors_total{kind=\"idle_timeout\"}"), Some(1.0), "{m}");
+    assert_eq!(metric(&m, "robouniview_steps_total"), Some(1.0), "{m}");
 }

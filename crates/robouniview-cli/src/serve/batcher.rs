@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 use robouniview::policy::{Action, Policy, RobotId};
 use tokio::sync::oneshot;
 
+use super::metrics::Metrics;
 use super::protocol::{ServerTiming, StepRequest};
 
 /// The free robot slots of the policy (one per open connection).
@@ -65,6 +66,8 @@ pub struct Batcher {
     pub max_batch: usize,
     /// How long the first request of a batch waits for others.
     pub wait: Duration,
+    /// `/metrics`: steps, batch sizes, queue and batch latencies.
+    pub metrics: Arc<Metrics>,
 }
 
 impl Batcher {
@@ -105,6 +108,7 @@ impl Batcher {
     fn run_control(&mut self, job: Job) {
         match job {
             Job::Reset { robot, reply } => {
+                self.metrics.resets.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 // A slot id handed out by `Slots` is always valid.
                 let _ = self.policy.reset_robot(robot);
                 let _ = reply.send(());
@@ -125,6 +129,7 @@ impl Batcher {
         let start = Instant::now();
         for (robot, request, _, _) in &steps {
             if request.reset {
+                self.metrics.resets.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 let _ = self.policy.reset_robot(*robot);
             }
         }
@@ -149,10 +154,15 @@ impl Batcher {
         drop(batch);
         let batch_ms = start.elapsed().as_secs_f64() * 1e3;
         let size = steps.len();
+        self.metrics.steps.fetch_add(size as u64, std::sync::atomic::Ordering::Relaxed);
+        self.metrics.batch_size.observe(size as f64);
+        self.metrics.step_seconds.observe(batch_ms / 1e3);
         for ((robot, _, queued, reply), result) in steps.into_iter().zip(results) {
             let result = result.unwrap_or_else(|| Err(robouniview::Error::BadInput { what: "step".into(), message: "not run".into() }));
+            let queue_ms = start.saturating_duration_since(queued).as_secs_f64() * 1e3;
+            self.metrics.queue_seconds.observe(queue_ms / 1e3);
             let timing = ServerTiming {
-                queue_ms: start.saturating_duration_since(queued).as_secs_f64() * 1e3,
+                queue_ms,
                 infer_ms: result.as_ref().map_or(0.0, |a| a.latency_ms),
                 batch_ms,
                 batch_size: size,
