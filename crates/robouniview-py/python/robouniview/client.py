@@ -14,11 +14,12 @@ messages are openpi's (msgpack maps, numpy arrays in msgpack-numpy form), so ope
 """
 
 import json
+import os
 from typing import Any, Dict, List, Optional
 
 import numpy as np
 
-__all__ = ["PolicyClient", "RemoteAction", "ServerError", "pack", "unpack", "camera_dict"]
+__all__ = ["API_KEY_ENV", "PolicyClient", "RemoteAction", "ServerError", "pack", "unpack", "camera_dict"]
 
 
 def _deps():
@@ -108,8 +109,15 @@ class RemoteAction:
         return f"RemoteAction(arm={self.arm.tolist()}, gripper={self.gripper}, gripper_prob={self.gripper_prob:.4f})"
 
 
+#: The environment variable `robouniview serve` and `PolicyClient` read the API key from.
+API_KEY_ENV = "ROBOUNIVIEW_API_KEY"
+
+
 class PolicyClient:
-    """PolicyClient(host="127.0.0.1", port=8000, *, timeout=60.0)
+    """PolicyClient(host="127.0.0.1", port=8000, *, timeout=60.0, api_key=None)
+
+    api_key: for a server started with `--api-key` (sent as openpi's `Authorization: Api-Key
+    <key>` header); default: the ROBOUNIVIEW_API_KEY environment variable, else none.
 
     One WebSocket connection to `robouniview serve`: one robot on the server. `step` and
     `reset` as `robouniview.Policy`; `metadata` is what the server sent on connect (protocol,
@@ -118,11 +126,25 @@ class PolicyClient:
     ConnectionError when the connection ends.
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 8000, *, timeout: float = 60.0):
+    def __init__(self, host: str = "127.0.0.1", port: int = 8000, *, timeout: float = 60.0, api_key: Optional[str] = None):
         _, ws_client = _deps()
         self.uri = f"ws://{host}:{port}"
         self.timeout = timeout
-        self._ws = ws_client.connect(self.uri, compression=None, max_size=None, open_timeout=timeout)
+        if api_key is None:
+            api_key = os.environ.get(API_KEY_ENV) or None
+        headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
+        try:
+            self._ws = ws_client.connect(
+                self.uri, compression=None, max_size=None, open_timeout=timeout, additional_headers=headers
+            )
+        except Exception as e:
+            status = getattr(getattr(e, "response", None), "status_code", None)
+            if status == 401:
+                raise PermissionError(
+                    f"robouniview server at {self.uri}: the API key is "
+                    f"{'wrong' if api_key else 'missing'} (api_key= or {API_KEY_ENV})"
+                ) from e
+            raise
         self.metadata: Dict[str, Any] = unpack(self._ws.recv(timeout=timeout))
         self.robot_id: int = int(self.metadata.get("robot_id", -1))
         self.last_reply: Optional[Dict[str, Any]] = None
