@@ -121,3 +121,178 @@ class StandInEnv:
     def set_gripper_link_pose(self, position, orientation):
         g = self.cameras[1]
         self.physics.set_link_pose(g.robot_uid, g.gripper_cam_link, position, orientation)
+
+
+# --------------------------------------------------------------------------------------------
+# A stand-in CALVIN environment and harness for `robouniview.calvin.evaluate` (calvin_env is not
+# on PyPI). Deterministic and cheap; the interface is the harness's:
+# - `StandInCalvinEnv`: calvin_env's `PlayTableSimEnv` as the harness uses it: `reset(robot_obs=,
+#   scene_obs=)`, `get_obs()` ({"rgb_obs": {"rgb_static", "rgb_gripper"}, "robot_obs", ...}),
+#   `get_info()`, `step(action) -> (obs, 0, False, info)`, `cameras` (static, gripper) and the
+#   PyBullet calls of the gripper camera (`physics`). The TCP moves with the action's first
+#   three values; the images shift with the TCP (so the policy's inputs follow its actions);
+#   the gripper camera rides on the TCP. A fixed per-step cost (`step_cost_s`, slept) stands
+#   for the simulator.
+# - `StandInHarness`: the four harness pieces the evaluator takes: `sequences(n)` (chains of 5
+#   distinct CALVIN task names from fixed initial states, in the form of `get_sequences`),
+#   `initial_env_state` (calvin_agent's `get_env_state_for_initial_condition`'s robot_obs, offset
+#   per initial state), `annotation` (a two-line instruction: the evaluator keeps the first),
+#   and `task_oracle` (`StandInTasks`, the `get_task_info_for_set` of calvin_env's `Tasks`: here
+#   a task succeeds once the TCP has moved 3 cm along its own axis and sign since the subtask's
+#   start).
+# - Faults, set by the initial state's "fault" key: "raise" makes env.step raise at its 3rd step;
+#   "kill" makes the worker process exit there, once (a marker file says it happened).
+# --------------------------------------------------------------------------------------------
+
+import os
+import time
+import zlib
+
+# calvin_agent.evaluation.utils.get_env_state_for_initial_condition's robot_obs.
+CALVIN_ROBOT_OBS = np.array(
+    [0.02586889, -0.2313129, 0.5712808, 3.09045411, -0.02908596, 1.50013585, 0.07999963, -1.21779124,
+     1.03987629, 2.11978254, -2.34205014, -0.87015899, 1.64119093, 0.55344928, 1.0]
+)  # fmt: skip
+# calvin_env conf/cameras/cameras/static.yaml.
+STATIC_LOOK = (
+    [2.871459009488717, -2.166602199425597, 2.555159848480571],
+    [-0.026242351159453392, -0.0302329882979393, 0.3920000493526459],
+    [0.4041403970338857, 0.22629790978217404, 0.8862616969685161],
+)
+STANDIN_TASKS = [
+    "open_drawer", "close_drawer", "move_slider_left", "move_slider_right", "turn_on_lightbulb",
+    "turn_off_lightbulb", "turn_on_led", "turn_off_led", "push_red_block_left", "push_blue_block_right",
+    "lift_pink_block_table", "rotate_red_block_right",
+]  # fmt: skip
+MOVE_PER_STEP = 0.02  # metres per unit of action
+SUCCESS_M = 0.03
+FAULT_RAISE, FAULT_KILL = 777.0, 666.0
+
+_IMAGES = {}
+
+
+def _base_images():
+    if not _IMAGES:
+        rs = np.random.RandomState(1234)
+        _IMAGES["static"] = rs.randint(0, 256, (200, 200, 3), dtype=np.uint8)
+        _IMAGES["gripper"] = rs.randint(0, 256, (84, 84, 3), dtype=np.uint8)
+    return _IMAGES["static"], _IMAGES["gripper"]
+
+
+def task_rule(name):
+    """(axis, sign) of a stand-in task: fixed by its name."""
+    h = zlib.crc32(name.encode())
+    return h % 3, (1.0 if (h >> 3) & 1 else -1.0)
+
+
+class StandInTasks:
+    """calvin_env's `Tasks.get_task_info_for_set`: the tasks of `task_filter` achieved between
+    `start_info` and `end_info`."""
+
+    def get_task_info_for_set(self, start_info, end_info, task_filter):
+        start = np.asarray(start_info["robot_info"]["tcp_pos"])
+        end = np.asarray(end_info["robot_info"]["tcp_pos"])
+        done = set()
+        for name in task_filter:
+            axis, sign = task_rule(name)
+            if (end[axis] - start[axis]) * sign > SUCCESS_M:
+                done.add(name)
+        return done
+
+
+class StandInHarness:
+    def __init__(self):
+        self.task_oracle = StandInTasks()
+
+    def sequences(self, num):
+        rs = np.random.RandomState(0)
+        out = []
+        for i in range(num):
+            state = {"led": i % 2, "lightbulb": (i // 2) % 2, "slider": ["right", "left"][(i // 4) % 2],
+                     "drawer": "closed", "red_block": "table", "blue_block": "table",
+                     "pink_block": "slider_left", "grasped": 0}  # fmt: skip
+            out.append((state, tuple(rs.choice(STANDIN_TASKS, size=5, replace=False).tolist())))
+        return out
+
+    def initial_env_state(self, initial_state):
+        rs = np.random.RandomState(zlib.crc32(str(initial_state.values()).encode()))
+        robot_obs = CALVIN_ROBOT_OBS.copy()
+        robot_obs[:3] += rs.uniform(-0.02, 0.02, 3)
+        scene_obs = np.zeros(24)
+        fault = initial_state.get("fault")
+        if fault == "raise":
+            scene_obs[0] = FAULT_RAISE
+        elif fault == "kill":
+            scene_obs[0] = FAULT_KILL
+        return robot_obs, scene_obs
+
+    def annotation(self, subtask):
+        return subtask.replace("_", " ") + "\n(a second line, which the evaluator drops)"
+
+
+class StandInCalvinEnv:
+    def __init__(self, step_cost_s=0.0, kill_marker=None):
+        self.step_cost_s = step_cost_s
+        self.kill_marker = kill_marker
+        self.physics = StandInPhysics()
+        vm = StandInPhysics.computeViewMatrix(*STATIC_LOOK)
+        self.cameras = [StandInStaticCamera(vm, 10.0, 200, 200), StandInGripperCamera(75.0, 84, 84)]
+        import robouniview
+
+        self._link_pos0, self._link_orn = link_pose_from_extrinsic(robouniview.Camera.example_gripper().extrinsic)
+        self.robot_obs = CALVIN_ROBOT_OBS.copy()
+        self.scene_obs = np.zeros(24)
+        self.steps = 0
+
+    def reset(self, robot_obs=None, scene_obs=None):
+        self.robot_obs = np.array(robot_obs if robot_obs is not None else CALVIN_ROBOT_OBS, np.float64)
+        self.scene_obs = np.array(scene_obs if scene_obs is not None else np.zeros(24), np.float64)
+        self.steps = 0
+        return self.get_obs()
+
+    def _move_camera(self):
+        g = self.cameras[1]
+        pos = np.asarray(self._link_pos0) + (self.robot_obs[:3] - CALVIN_ROBOT_OBS[:3])
+        self.physics.set_link_pose(g.robot_uid, g.gripper_cam_link, tuple(pos), self._link_orn)
+
+    def get_obs(self):
+        self._move_camera()
+        static, gripper = _base_images()
+        d = np.round((self.robot_obs[:3] - CALVIN_ROBOT_OBS[:3]) * 400).astype(int)
+        rgba = np.empty((200, 200, 4), np.uint8)
+        rgba[:, :, :3] = np.roll(static, (d[0], d[1]), axis=(0, 1))
+        rgba[:, :, 3] = 255
+        return {
+            "rgb_obs": {"rgb_static": rgba[:, :, :3], "rgb_gripper": np.roll(gripper, d[2], axis=0)},
+            "depth_obs": {},
+            "robot_obs": self.robot_obs.copy(),
+            "scene_obs": self.scene_obs.copy(),
+        }
+
+    def get_info(self):
+        return {"robot_info": {"tcp_pos": tuple(self.robot_obs[:3]), "uid": 2}, "scene_info": {}}
+
+    def step(self, action):
+        a = np.asarray(action, np.float32).astype(np.float64)
+        if a.shape != (7,):
+            raise ValueError(f"stand-in env: expected a 7-value action, got shape {a.shape}")
+        self.steps += 1
+        if self.steps == 3 and self.scene_obs[0] == FAULT_RAISE:
+            raise RuntimeError("stand-in env: simulated simulator failure")
+        if self.steps == 3 and self.scene_obs[0] == FAULT_KILL and self.kill_marker and not os.path.exists(self.kill_marker):
+            with open(self.kill_marker, "w") as f:
+                f.write(str(os.getpid()))
+            os._exit(17)
+        if self.step_cost_s:
+            time.sleep(self.step_cost_s)
+        self.robot_obs[:3] += MOVE_PER_STEP * np.clip(a[:3], -1.0, 1.0)
+        self.robot_obs[3:6] += 0.01 * np.clip(a[3:6], -1.0, 1.0)
+        self.robot_obs[14] = 1.0 if a[6] > 0 else -1.0
+        return self.get_obs(), 0, False, self.get_info()
+
+    def close(self):
+        pass
+
+
+def make_standin_env(step_cost_s=0.0, kill_marker=None):
+    return StandInCalvinEnv(step_cost_s=step_cost_s, kill_marker=kill_marker)
