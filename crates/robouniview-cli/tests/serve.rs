@@ -451,7 +451,7 @@ fn bad_messages_and_dropped_connections_leave_the_others_served() {
     assert_eq!(metric(&m, "robouniview_errors_total{kind=\"message_too_big\"}"), Some(1.0), "{m}");
     assert_eq!(metric(&m, "robouniview_connected_robots"), Some(3.0), "{m}");
     let batches = metric(&m, "robouniview_batch_size_count").unwrap();
-    assert!(batches >= 1.0 && batches <= 13.0 && metric(&m, "robouniview_batch_size_sum") == Some(13.0), "{m}");
+    assert!((1.0..=13.0).contains(&batches) && metric(&m, "robouniview_batch_size_sum") == Some(13.0), "{m}");
     assert_eq!(metric(&m, "robouniview_queue_seconds_count"), Some(13.0), "{m}");
     assert_eq!(metric(&m, "robouniview_step_seconds_count"), Some(batches), "{m}");
     assert_eq!(metric(&m, "robouniview_step_seconds_bucket{le=\"+Inf\"}"), Some(batches), "{m}");
