@@ -166,8 +166,10 @@ class PolicyClient:
         self.last_reply = unpack(reply)
         return self.last_reply
 
-    def step(self, rgb_static, rgb_gripper, calib_static, calib_gripper, robot_obs, instruction: str) -> RemoteAction:
-        """One control step of this connection's robot (the arguments of `Policy.step`)."""
+    def step(self, rgb_static, rgb_gripper, calib_static, calib_gripper, robot_obs, instruction: str, *, reset: bool = False) -> RemoteAction:
+        """One control step of this connection's robot (the arguments of `Policy.step`).
+        `reset=True` clears the robot's history first, in the same request (`reset()` without
+        its own round trip)."""
         obs = np.asarray(robot_obs)
         if obs.dtype not in (np.float32, np.float64):
             obs = obs.astype(np.float64)
@@ -179,6 +181,8 @@ class PolicyClient:
             "robot_obs": obs,
             "instruction": str(instruction),
         }
+        if reset:
+            message["reset"] = True
         return RemoteAction(self._request(message))
 
     def reset(self) -> None:

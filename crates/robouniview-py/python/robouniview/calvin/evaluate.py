@@ -189,26 +189,45 @@ def _seed_everything(seed: int) -> None:
 
 
 class _TimedPolicy:
-    """Wraps a policy-like object (`step`, `reset`) and accumulates the time spent in it."""
+    """Wraps a policy-like object (`step`, `reset`) and accumulates the time spent in it (wall
+    and this process's CPU). With `defer_reset` (a `PolicyClient`), `reset()` rides on the next
+    step request (`reset=True`) instead of costing a round trip of its own, which would wait
+    behind the server's current batch."""
 
-    def __init__(self, policy: Any):
+    def __init__(self, policy: Any, defer_reset: bool = False):
         self.policy = policy
+        self.defer_reset = defer_reset
+        self.pending_reset = False
         self.seconds = 0.0
+        self.cpu_seconds = 0.0
         self.server_seconds = 0.0
 
     def step(self, *args: Any) -> Any:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         try:
-            action = self.policy.step(*args)
+            if self.pending_reset:
+                action = self.policy.step(*args, reset=True)
+                self.pending_reset = False
+            else:
+                action = self.policy.step(*args)
         finally:
             self.seconds += time.perf_counter() - t
+            self.cpu_seconds += time.process_time() - c
         timing = getattr(action, "server_timing", None)
         if timing:
             self.server_seconds += (float(timing.get("queue_ms", 0.0)) + float(timing.get("batch_ms", 0.0))) / 1e3
         return action
 
     def reset(self) -> None:
-        self.policy.reset()
+        if self.defer_reset:
+            self.pending_reset = True
+            return
+        t, c = time.perf_counter(), time.process_time()
+        try:
+            self.policy.reset()
+        finally:
+            self.seconds += time.perf_counter() - t
+            self.cpu_seconds += time.process_time() - c
 
 
 def run_chain(env: Any, model: Any, harness: Any, chain: Dict[str, Any], *, ep_len: int = EP_LEN, seed: int = 0) -> Dict[str, Any]:
@@ -219,34 +238,36 @@ def run_chain(env: Any, model: Any, harness: Any, chain: Dict[str, Any], *, ep_l
     policy = getattr(model, "policy", None)
     timed = isinstance(policy, _TimedPolicy)
     t_policy0 = policy.seconds if timed else 0.0
+    c_policy0 = policy.cpu_seconds if timed else 0.0
     t_server0 = policy.server_seconds if timed else 0.0
     subtasks: List[Dict[str, Any]] = []
     error = None
     t_env = 0.0
+    c_env = 0.0
     steps_total = 0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     oracle = harness.task_oracle
     try:
         robot_obs, scene_obs = harness.initial_env_state(chain["initial_state"])
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         env.reset(robot_obs=robot_obs, scene_obs=scene_obs)
-        t_env += time.perf_counter() - t
+        t_env, c_env = t_env + time.perf_counter() - t, c_env + time.process_time() - c
         for subtask in chain["sequence"]:
             entry: Dict[str, Any] = {"subtask": subtask, "success": False, "steps": 0}
             subtasks.append(entry)
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             obs = env.get_obs()
-            t_env += time.perf_counter() - t
+            t_env, c_env = t_env + time.perf_counter() - t, c_env + time.process_time() - c
             instruction = harness.annotation(subtask).split("\n")[0]
             model.reset()
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             start_info = env.get_info()
-            t_env += time.perf_counter() - t
+            t_env, c_env = t_env + time.perf_counter() - t, c_env + time.process_time() - c
             for step in range(ep_len):
                 action = model.step(obs, instruction)
-                t = time.perf_counter()
+                t, c = time.perf_counter(), time.process_time()
                 obs, _, _, current_info = env.step(action)
-                t_env += time.perf_counter() - t
+                t_env, c_env = t_env + time.perf_counter() - t, c_env + time.process_time() - c
                 entry["steps"] = step + 1
                 steps_total += 1
                 if len(oracle.get_task_info_for_set(start_info, current_info, {subtask})) > 0:
@@ -259,7 +280,7 @@ def run_chain(env: Any, model: Any, harness: Any, chain: Dict[str, Any], *, ep_l
         if subtasks:
             subtasks[-1]["error"] = error
         tb = traceback.format_exc(limit=8)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     result: Dict[str, Any] = {
         "chain": chain["chain"],
         "initial_state": chain["initial_state"],
@@ -273,9 +294,12 @@ def run_chain(env: Any, model: Any, harness: Any, chain: Dict[str, Any], *, ep_l
         result["traceback"] = tb
     result["timing"] = {
         "wall_s": wall,
+        "cpu_s": cpu,
         "steps": steps_total,
         "env_s": t_env,
+        "env_cpu_s": c_env,
         "policy_s": (policy.seconds - t_policy0) if timed else None,
+        "policy_cpu_s": (policy.cpu_seconds - c_policy0) if timed else None,
         "server_s": (policy.server_seconds - t_server0) if timed else None,
     }
     return result
@@ -489,7 +513,7 @@ class _Worker:
             from ..client import PolicyClient
 
             policy = PolicyClient(spec.server[0], spec.server[1], api_key=spec.api_key, timeout=spec.client_timeout)
-        self.policy = _TimedPolicy(policy)
+        self.policy = _TimedPolicy(policy, defer_reset=spec.server is not None)
         self.env = None
         self.model = None
 
