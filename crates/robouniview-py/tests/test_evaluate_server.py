@@ -2,7 +2,8 @@
 (one connection per worker, the server's robot slots), and across a 2-worker Ray local cluster:
 per-chain results identical to the sequential run through the same server. Also
 `PolicyClient`'s API key (missing, wrong, right). Needs the binary (ROBOUNIVIEW_BIN, as
-test_server.py); the Ray test needs `ray` (skipped without it)."""
+test_server.py); the Ray test needs `ray` (skipped without it, or with ROBOUNIVIEW_TEST_RAY=0;
+about 20 s: the local cluster's start)."""
 
 import os
 import subprocess
@@ -93,6 +94,7 @@ def test_workers_through_the_server(server, sequential):
     assert t["policy_s"] > 0 and t["server_s"] > 0 and t["policy_s"] >= t["server_s"]
 
 
+@pytest.mark.skipif(os.environ.get("ROBOUNIVIEW_TEST_RAY", "1") == "0", reason="ROBOUNIVIEW_TEST_RAY=0")
 def test_ray_local_cluster(server, sequential, tmp_path):
     ray = pytest.importorskip("ray")
     seqs, ref = sequential
