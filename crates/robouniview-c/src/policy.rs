@@ -4,8 +4,8 @@ use std::cell::RefCell;
 use std::ffi::{c_char, CString};
 use std::sync::{Mutex, MutexGuard};
 
-use robouniview::gpu::{BackendChoice, GpuOptions};
-use robouniview::ops::WeightStorage;
+use robouniview::{BackendChoice, GpuOptions};
+use robouniview::WeightStorage;
 use robouniview::policy::{Action, Policy, PolicyOptions};
 
 use crate::convert::{non_null, optional_str, Prepared};
