@@ -15,7 +15,7 @@ if [ ! -x "$VENV/bin/python" ]; then
     }
 fi
 # The venv's commands first: pip's build step runs the venv's maturin.
-export VIRTUAL_ENV="$PWD/$VENV"
+export VIRTUAL_ENV="$(cd "$VENV" && pwd)"
 export PATH="$VIRTUAL_ENV/bin:$PATH"
 pip() { python -m pip --disable-pip-version-check "$@"; }
 

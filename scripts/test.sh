@@ -5,8 +5,10 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 have_vulkan() {
-    ldconfig -p 2>/dev/null | grep -q 'libvulkan\.so\.1' &&
-        ls /usr/share/vulkan/icd.d/*.json /etc/vulkan/icd.d/*.json >/dev/null 2>&1
+    # grep reads all of ldconfig's output (no -q): an early exit would fail the pipe (pipefail).
+    # Either ICD folder may be empty.
+    ldconfig -p 2>/dev/null | grep 'libvulkan\.so\.1' >/dev/null &&
+        { compgen -G '/usr/share/vulkan/icd.d/*.json' >/dev/null || compgen -G '/etc/vulkan/icd.d/*.json' >/dev/null; }
 }
 
 if ! have_vulkan; then
@@ -49,5 +51,6 @@ RUSTDOCFLAGS="-D warnings" step "rustdoc" cargo doc --workspace --no-deps --rele
 step "info" ./target/release/robouniview info
 step "verify" ./target/release/robouniview verify --weights tests/fixtures/policy_tiny.safetensors tests/fixtures/*.safetensors
 step "cargo test" cargo test --workspace --release --locked
+step "C and C++" bash scripts/test-c.sh
 ROBOUNIVIEW_BIN="$PWD/target/release/robouniview" step "python" bash scripts/test-python.sh
 echo "test suite: $(($(date +%s) - suite_start)) s" >&2

@@ -134,7 +134,9 @@ fn matmul_family_in(variant: MatmulVariant, storage: WeightStorage) {
         let act = acts()[i % 6];
         check_matmul(&ctx, variant, storage, m, k, n, act, i % 2 == 0, i % 3 == 0, &mut rng);
     }
-    for _ in 0..6 {
+    // Two random shapes on top (each new row count is a pipeline of its own, compiled for about a
+    // second on lavapipe: the fixed shapes above already reach every row-block path).
+    for _ in 0..2 {
         let (m, k, n) = (rng.range(1, 140), rng.range(1, 300), rng.range(1, 140));
         let act = acts()[rng.range(0, 5)];
         check_matmul(&ctx, variant, storage, m, k, n, act, rng.range(0, 1) == 1, rng.range(0, 1) == 1, &mut rng);
