@@ -4,9 +4,9 @@ use std::cell::RefCell;
 use std::ffi::{c_char, CString};
 use std::sync::{Mutex, MutexGuard};
 
-use robouniview::{BackendChoice, GpuOptions};
-use robouniview::WeightStorage;
 use robouniview::policy::{Action, Policy, PolicyOptions};
+use robouniview::WeightStorage;
+use robouniview::{BackendChoice, GpuOptions};
 
 use crate::convert::{non_null, optional_str, Prepared};
 use crate::status::{c_string, guard, rv_status, Failure};
