@@ -7,4 +7,4 @@ cd "$(dirname "$0")/.."
 source scripts/vulkan-driver.sh
 echo "bench.sh: building the release binary (about 9 minutes on 2 cores the first time)" >&2
 cargo build --release --locked -p robouniview-cli --bin robouniview
-exec ./target/release/robouniview bench "$@"
+exec "${CARGO_TARGET_DIR:-target}/release/robouniview" bench "$@"

@@ -42,7 +42,7 @@ pip install --quiet --no-build-isolation --force-reinstall --no-deps ./crates/ro
 # scripts/test.sh.
 if [ -z "${ROBOUNIVIEW_BIN:-}" ]; then
     cargo build --release --locked -p robouniview-cli --bin robouniview
-    export ROBOUNIVIEW_BIN="$PWD/target/release/robouniview"
+    export ROBOUNIVIEW_BIN="${CARGO_TARGET_DIR:-$PWD/target}/release/robouniview"
 fi
 
 # Vulkan loaders warn when this is unset; a private mode-700 folder silences it.

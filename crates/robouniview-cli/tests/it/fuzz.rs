@@ -22,8 +22,11 @@ const CASES_WEIGHTS: usize = 1600;
 const CASES_EPISODE: usize = 900;
 /// Mutants of each kind that also run on the GPU.
 const GPU_SAMPLE: usize = 10;
-/// The longest any one host-side case may take (they take milliseconds).
-const CASE_LIMIT: Duration = Duration::from_secs(10);
+/// The longest any one case may take: a hang detector, not a benchmark (host-side cases take
+/// milliseconds). A mutant whose configuration changes a shape compiles kernels of its own
+/// (seconds each on lavapipe), and every test of the binary shares one device, whose queue runs
+/// their submissions in order: a step can wait behind another test's long one (53 s seen).
+const CASE_LIMIT: Duration = Duration::from_secs(120);
 
 struct Rng(u64);
 impl Rng {
