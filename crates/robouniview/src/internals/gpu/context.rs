@@ -820,3 +820,62 @@ impl GpuContext {
         polled.map(|_| ()).map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn file_of(data: &[u8]) -> Vec<u8> {
+        let mut b = CACHE_MAGIC.to_vec();
+        b.extend_from_slice(&(data.len() as u64).to_le_bytes());
+        b.extend_from_slice(&fnv64(data).to_le_bytes());
+        b.extend_from_slice(data);
+        b
+    }
+
+    #[test]
+    fn a_whole_cache_file_is_read_and_a_damaged_one_refused() {
+        let data = b"driver data of some length";
+        assert_eq!(parse_cache_file(&file_of(data)).unwrap(), data);
+        let whole = file_of(data);
+        // Truncated anywhere: in the header, or in the data.
+        for cut in [0, 7, 20, whole.len() - 1] {
+            assert!(parse_cache_file(&whole[..cut]).is_err(), "cut at {cut}");
+        }
+        // One flipped bit in the data: the checksum.
+        let mut flipped = whole.clone();
+        *flipped.last_mut().unwrap() ^= 1;
+        assert!(parse_cache_file(&flipped).unwrap_err().contains("checksum"));
+        // Another program's file, or a longer one (two writers' bytes run together).
+        assert!(parse_cache_file(b"\x89PNG\r\n\x1a\n and more bytes than a header").unwrap_err().contains("not a robouniview"));
+        let mut longer = whole.clone();
+        longer.extend_from_slice(b"more");
+        assert!(parse_cache_file(&longer).unwrap_err().contains("truncated"));
+    }
+
+    #[test]
+    fn the_cache_file_name_keys_driver_and_kernels() {
+        let info = wgpu::AdapterInfo {
+            name: "llvmpipe".into(),
+            vendor: 0x10005,
+            device: 0,
+            device_type: wgpu::DeviceType::Cpu,
+            driver: "llvmpipe".into(),
+            driver_info: "Mesa 22.3.6".into(),
+            backend: wgpu::Backend::Vulkan,
+            ..wgpu::AdapterInfo::new(wgpu::DeviceType::Cpu, wgpu::Backend::Vulkan)
+        };
+        let a = cache_file_name(&info, KernelTier::Cpu);
+        assert_eq!(a, cache_file_name(&info, KernelTier::Cpu));
+        let newer = wgpu::AdapterInfo { driver_info: "Mesa 25.0.7".into(), ..info.clone() };
+        assert_ne!(a, cache_file_name(&newer, KernelTier::Cpu));
+        assert_ne!(a, cache_file_name(&info, KernelTier::Gpu));
+        assert!(a.starts_with("pipelines-") && a.ends_with(".bin"), "{a}");
+    }
+
+    #[test]
+    fn the_cache_folder_follows_the_environment_and_options() {
+        assert_eq!(PipelineCacheDir::Off.resolve(), None);
+        assert_eq!(PipelineCacheDir::At("/x/y".into()).resolve(), Some(std::path::PathBuf::from("/x/y")));
+    }
+}
