@@ -13,12 +13,8 @@ root="$(pwd)"
 start=$SECONDS
 step() { printf '\n== %s (%ds)\n' "$1" "$((SECONDS - start))"; }
 
-have_vulkan() {
-    # grep reads all of ldconfig's output (no -q): an early exit would fail the pipe (pipefail).
-    # Either ICD folder may be empty.
-    ldconfig -p 2>/dev/null | grep 'libvulkan\.so\.1' >/dev/null &&
-        { compgen -G '/usr/share/vulkan/icd.d/*.json' >/dev/null || compgen -G '/etc/vulkan/icd.d/*.json' >/dev/null; }
-}
+# The Vulkan driver (when missing) and XDG_RUNTIME_DIR, as for every script that runs the runtime.
+source scripts/vulkan-driver.sh
 apt_install() {
     if [ "$(id -u)" -eq 0 ] && command -v apt-get >/dev/null; then
         export DEBIAN_FRONTEND=noninteractive
@@ -30,7 +26,6 @@ apt_install() {
     fi
 }
 missing=()
-have_vulkan || missing+=(mesa-vulkan-drivers libvulkan1)
 command -v cmake >/dev/null || missing+=(cmake)
 command -v pkg-config >/dev/null || missing+=(pkg-config)
 command -v cc >/dev/null || missing+=(gcc)
@@ -38,12 +33,6 @@ command -v c++ >/dev/null || missing+=(g++)
 if [ ${#missing[@]} -gt 0 ]; then
     echo "installing ${missing[*]}"
     apt_install "${missing[@]}"
-fi
-
-# Vulkan loaders warn when this is unset; a private mode-700 folder silences it.
-if [ -z "${XDG_RUNTIME_DIR:-}" ] || [ ! -d "${XDG_RUNTIME_DIR}" ]; then
-    export XDG_RUNTIME_DIR="${TMPDIR:-/tmp}/robouniview-xdg-$(id -u)"
-    mkdir -p -m 700 "$XDG_RUNTIME_DIR"
 fi
 
 target_dir="${CARGO_TARGET_DIR:-$root/target}"

@@ -193,7 +193,6 @@ pub struct Policy {
     after_vit_plans: Vec<Plan>,
     tokenizer: PromptTokenizer,
     pre: CameraPreprocessor,
-    load_ms: f64,
     load_stats: LoadStats,
     load_warnings: Vec<String>,
     timings: StepTimings,
@@ -430,7 +429,6 @@ impl Policy {
             after_vit_plans,
             tokenizer,
             pre,
-            load_ms,
             load_stats,
             load_warnings,
             timings: StepTimings::default(),
@@ -465,7 +463,7 @@ impl Policy {
 
     /// Milliseconds the load took.
     pub fn load_ms(&self) -> f64 {
-        self.load_ms
+        self.load_stats.total_ms
     }
 
     /// Where the load's time went (see [`LoadStats`]).

@@ -21,7 +21,6 @@ pub(crate) fn in_parallel<T: Send>(n: usize, f: impl Fn(usize) -> crate::Result<
         return (0..n).map(f).collect();
     }
     let next = std::sync::atomic::AtomicUsize::new(0);
-    let mut slots: Vec<Option<crate::Result<T>>> = (0..n).map(|_| None).collect();
     let done = std::sync::Mutex::new(Vec::with_capacity(n));
     std::thread::scope(|s| {
         for _ in 0..threads {
@@ -37,10 +36,12 @@ pub(crate) fn in_parallel<T: Send>(n: usize, f: impl Fn(usize) -> crate::Result<
             });
         }
     });
-    for (i, r) in done.into_inner().unwrap_or_default() {
-        slots[i] = Some(r);
+    let mut done = done.into_inner().unwrap_or_default();
+    if done.len() != n {
+        return Err(crate::Error::Gpu(format!("{} of {n} plans were recorded", done.len())));
     }
-    slots.into_iter().enumerate().map(|(i, r)| r.unwrap_or_else(|| Err(crate::Error::Gpu(format!("plan {i} was not recorded"))))).collect()
+    done.sort_by_key(|(i, _)| *i);
+    done.into_iter().map(|(_, r)| r).collect()
 }
 
 /// Threads that record plans and compile pipelines at load: the machine's cores, at most 8
