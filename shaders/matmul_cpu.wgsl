@@ -32,8 +32,12 @@
 // ROWS is any count from 1 to 32; rows past it are compiled out and, in a partial block of 8
 // rows, only the lanes whose rows exist load x. The host uses 32 for whole blocks and, for the
 // rest and the row-vector shape, the exact count up to 16, a multiple of 4 above: every ROWS is
-// a pipeline of its own, compiled for about a second on lavapipe, while a padded row costs as
-// much arithmetic as a real one.
+// a pipeline of its own, while a padded row costs as much arithmetic as a real one.
+// MAX_ROWS (8, 16 or 32; the `_r8`, `_r16`, `_r32` variants, `RowClass` in `ops::matmul`) is how
+// many rows the text is unrolled for: the host takes the smallest that holds ROWS. The compile
+// time follows the text, not ROWS: on lavapipe the 32-row text took 1.1 s to compile for ROWS 1
+// and 1.4-1.7 s for ROWS 9-16, the 8-row text 0.14 s for ROWS 1 (`RUST_LOG=robouniview=debug
+// robouniview bench --model tiny` prints each pipeline's compile time).
 // The K loop has no masks: a last partial block of k (K % 8 != 0) is a second copy of the body
 // after the loop (K_TAIL), which zeroes the missing x and w values.
 //
@@ -68,23 +72,23 @@
 // are stored as always, for the non-finite guard, and each lane then steps the 4 units whose
 // gates its 16 columns hold (the host interleaves the gates at load: column 4 u + q is gate q of
 // unit u): c[u] in place, h[h_offset + u]. One dispatch per position instead of two.
-#variant matmul_cpu CPL=8 W=0 XT=0 LSTM=0
-#variant matmul_cpu_panels CPL=8 W=1 XT=0 LSTM=0
-#variant matmul_cpu_f16 CPL=8 W=2 XT=0 LSTM=0
-#variant matmul_cpu_texture CPL=8 W=3 XT=0 LSTM=0
-#variant matmul_cpu_gemv CPL=16 W=0 XT=0 LSTM=0
-#variant matmul_cpu_gemv_panels CPL=16 W=1 XT=0 LSTM=0
-#variant matmul_cpu_gemv_f16 CPL=16 W=2 XT=0 LSTM=0
-#variant matmul_cpu_f16_texture CPL=8 W=4 XT=0 LSTM=0
-#variant matmul_cpu_gemv_texture CPL=16 W=3 XT=0 LSTM=0
-#variant matmul_cpu_gemv_f16_texture CPL=16 W=4 XT=0 LSTM=0
-#variant matmul_cpu_f16_xtex CPL=8 W=2 XT=1 LSTM=0
-#variant matmul_cpu_texture_xtex CPL=8 W=3 XT=1 LSTM=0
-#variant matmul_cpu_f16_texture_xtex CPL=8 W=4 XT=1 LSTM=0
-#variant matmul_cpu_gemv_lstm_panels CPL=16 W=1 XT=0 LSTM=1
-#variant matmul_cpu_gemv_lstm_f16 CPL=16 W=2 XT=0 LSTM=1
-#variant matmul_cpu_gemv_lstm_texture CPL=16 W=3 XT=0 LSTM=1
-#variant matmul_cpu_gemv_lstm_f16_texture CPL=16 W=4 XT=0 LSTM=1
+#variant matmul_cpu_r{MAX_ROWS} FAMILY=cpu_tiles CPL=8 W=0 XT=0 LSTM=0 MAX_ROWS=8|16|32
+#variant matmul_cpu_panels_r{MAX_ROWS} FAMILY=cpu_tiles CPL=8 W=1 XT=0 LSTM=0 MAX_ROWS=8|16|32
+#variant matmul_cpu_f16_r{MAX_ROWS} FAMILY=cpu_tiles CPL=8 W=2 XT=0 LSTM=0 MAX_ROWS=8|16|32
+#variant matmul_cpu_texture_r{MAX_ROWS} FAMILY=cpu_tiles CPL=8 W=3 XT=0 LSTM=0 MAX_ROWS=8|16|32
+#variant matmul_cpu_gemv_r{MAX_ROWS} FAMILY=cpu_gemv CPL=16 W=0 XT=0 LSTM=0 MAX_ROWS=8|16|32
+#variant matmul_cpu_gemv_panels_r{MAX_ROWS} FAMILY=cpu_gemv CPL=16 W=1 XT=0 LSTM=0 MAX_ROWS=8|16|32
+#variant matmul_cpu_gemv_f16_r{MAX_ROWS} FAMILY=cpu_gemv CPL=16 W=2 XT=0 LSTM=0 MAX_ROWS=8|16|32
+#variant matmul_cpu_f16_texture_r{MAX_ROWS} FAMILY=cpu_tiles CPL=8 W=4 XT=0 LSTM=0 MAX_ROWS=8|16|32
+#variant matmul_cpu_gemv_texture_r{MAX_ROWS} FAMILY=cpu_gemv CPL=16 W=3 XT=0 LSTM=0 MAX_ROWS=8|16|32
+#variant matmul_cpu_gemv_f16_texture_r{MAX_ROWS} FAMILY=cpu_gemv CPL=16 W=4 XT=0 LSTM=0 MAX_ROWS=8|16|32
+#variant matmul_cpu_f16_xtex_r{MAX_ROWS} FAMILY=cpu_tiles CPL=8 W=2 XT=1 LSTM=0 MAX_ROWS=8|16|32
+#variant matmul_cpu_texture_xtex_r{MAX_ROWS} FAMILY=cpu_tiles CPL=8 W=3 XT=1 LSTM=0 MAX_ROWS=8|16|32
+#variant matmul_cpu_f16_texture_xtex_r{MAX_ROWS} FAMILY=cpu_tiles CPL=8 W=4 XT=1 LSTM=0 MAX_ROWS=8|16|32
+#variant matmul_cpu_gemv_lstm_panels_r{MAX_ROWS} FAMILY=cpu_gemv CPL=16 W=1 XT=0 LSTM=1 MAX_ROWS=8|16|32
+#variant matmul_cpu_gemv_lstm_f16_r{MAX_ROWS} FAMILY=cpu_gemv CPL=16 W=2 XT=0 LSTM=1 MAX_ROWS=8|16|32
+#variant matmul_cpu_gemv_lstm_texture_r{MAX_ROWS} FAMILY=cpu_gemv CPL=16 W=3 XT=0 LSTM=1 MAX_ROWS=8|16|32
+#variant matmul_cpu_gemv_lstm_f16_texture_r{MAX_ROWS} FAMILY=cpu_gemv CPL=16 W=4 XT=0 LSTM=1 MAX_ROWS=8|16|32
 #define NV CPL / 4
 // f16 panels, from a buffer (W 2) or a texture (W 4): the same element indexing.
 #define HALVES W == 2 || W == 4
@@ -120,8 +124,8 @@
 #include "common/lstm.wgsl"
 #endif
 
-// Rows per workgroup: 1 to 32.
-override ROWS: u32 = 32u;
+// Rows per workgroup: 1 to MAX_ROWS.
+override ROWS: u32 = {{MAX_ROWS}}u;
 // Every x row starts on an 8-float boundary (x_offset % 8 == 0 and ldx % 8 == 0). When false,
 // each row's 8 values are shifted out of two loaded elements (one more load per 8 rows and 29
 // selects: a few percent).
@@ -290,11 +294,11 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     // Lane j loads x row j of each block of 8 rows (rows past M read the last row and are never
     // stored; every lane must stay active for the broadcasts).
     let last = p.m - 1u;
-#for b in 0..4
+#for b in 0..MAX_ROWS / 8
     let xi{{b}} = p.x_offset + min(row0 + {{8 * b}}u + lane, last) * p.ldx;
 #endfor
 
-#for r in 0..32
+#for r in 0..MAX_ROWS
     var a{{r}}: array<vec4<f32>, {{NV}}>;
 #endfor
 
@@ -326,7 +330,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         w{{j}} = live_w(w{{j}}, {{j}}u < valid);
 #endif
 #endfor
-#for b in 0..4
+#for b in 0..MAX_ROWS / 8
         if (ROWS > {{8 * b}}u) {
             // Lane j holds row 8b + j's 8 x values; only lanes whose row exists load them.
             var xv = mat2x4<f32>();
@@ -361,7 +365,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         bv[{{v}}] = vec4(bias_at(col0 + {{4 * v}}u), bias_at(col0 + {{4 * v + 1}}u), bias_at(col0 + {{4 * v + 2}}u), bias_at(col0 + {{4 * v + 3}}u));
 #endfor
     }
-#for r in 0..32
+#for r in 0..MAX_ROWS
     if (ROWS > {{r}}u) {
         store(row0 + {{r}}u, col0, a{{r}}, bv);
     }

@@ -19,9 +19,9 @@
 // multiple of 64, the tile width, so a tile's 64 columns of a k row are 64 consecutive floats
 // or 32 consecutive u32 (two halves each, low 16 bits = the lower column; unpack2x16float is
 // core WGSL: no shader-f16 feature needed).
-#variant matmul_gpu W=0
-#variant matmul_gpu_panels W=1
-#variant matmul_gpu_f16 W=2
+#variant matmul_gpu FAMILY=gpu_tiles64 W=0
+#variant matmul_gpu_panels FAMILY=gpu_tiles64 W=1
+#variant matmul_gpu_f16 FAMILY=gpu_tiles64 W=2
 #include "common/activation.wgsl"
 #params MatmulParams
 @group(0) @binding(0) var<uniform> p: Params;

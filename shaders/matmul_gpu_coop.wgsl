@@ -20,8 +20,8 @@ enable wgpu_cooperative_matrix;
 //
 // Weight layouts (W): 1 f32 panels; 2 f16 panels, widened to f32 when staged (the matrices are
 // f32 either way).
-#variant matmul_gpu_coop W=1
-#variant matmul_gpu_coop_f16 W=2
+#variant matmul_gpu_coop FAMILY=gpu_coop W=1
+#variant matmul_gpu_coop_f16 FAMILY=gpu_coop W=2
 #include "common/activation.wgsl"
 #params MatmulParams
 @group(0) @binding(0) var<uniform> p: Params;

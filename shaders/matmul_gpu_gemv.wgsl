@@ -18,11 +18,11 @@
 // its epilogue (`ops::matmul::matmul_lstm`): a subgroup's 4 columns are one unit's gates (the
 // host interleaves them at load), so after storing them lane 0 steps that unit: c[u] in place,
 // h[h_offset + u].
-#variant matmul_gpu_gemv W=0 LSTM=0
-#variant matmul_gpu_gemv_panels W=1 LSTM=0
-#variant matmul_gpu_gemv_f16 W=2 LSTM=0
-#variant matmul_gpu_gemv_lstm_panels W=1 LSTM=1
-#variant matmul_gpu_gemv_lstm_f16 W=2 LSTM=1
+#variant matmul_gpu_gemv FAMILY=gpu_gemv W=0 LSTM=0
+#variant matmul_gpu_gemv_panels FAMILY=gpu_gemv W=1 LSTM=0
+#variant matmul_gpu_gemv_f16 FAMILY=gpu_gemv W=2 LSTM=0
+#variant matmul_gpu_gemv_lstm_panels FAMILY=gpu_gemv W=1 LSTM=1
+#variant matmul_gpu_gemv_lstm_f16 FAMILY=gpu_gemv W=2 LSTM=1
 #include "common/activation.wgsl"
 #params MatmulParams
 @group(0) @binding(0) var<uniform> p: Params;

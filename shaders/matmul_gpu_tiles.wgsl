@@ -25,9 +25,9 @@ enable f16;
 //     formed in f32 (exact: f16 x f16 fits in f32's 24 bits) and summed in f32. Needs SHADER_F16.
 //     x's rounding to f16 adds a relative error of at most 2^-11 per value, the same order as the
 //     weights' own rounding, which the f16 weight tolerance (5e-2) already covers.
-#variant matmul_gpu_tiles W=1 H=0
-#variant matmul_gpu_tiles_f16 W=2 H=0
-#variant matmul_gpu_tiles_shader_f16 W=2 H=1
+#variant matmul_gpu_tiles FAMILY=gpu_tiles W=1 H=0
+#variant matmul_gpu_tiles_f16 FAMILY=gpu_tiles W=2 H=0
+#variant matmul_gpu_tiles_shader_f16 FAMILY=gpu_tiles_f16 W=2 H=1
 #include "common/activation.wgsl"
 #params MatmulParams
 @group(0) @binding(0) var<uniform> p: Params;

@@ -9,9 +9,9 @@
 // element (k, n) is value ((n / 64) * K + k) * 64 + n % 64, N padded with zero columns to a
 // multiple of 64; f16 holds two halves per u32 (low 16 bits = the lower column), widened with
 // unpack2x16float (core WGSL: no shader-f16 feature).
-#variant matmul_naive W=0
-#variant matmul_naive_panels W=1
-#variant matmul_naive_f16 W=2
+#variant matmul_naive FAMILY=naive W=0
+#variant matmul_naive_panels FAMILY=naive W=1
+#variant matmul_naive_f16 FAMILY=naive W=2
 #include "common/activation.wgsl"
 #params MatmulParams
 @group(0) @binding(0) var<uniform> p: Params;

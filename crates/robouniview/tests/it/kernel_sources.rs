@@ -85,7 +85,7 @@ fn generated_kernels_match_the_golden_list() {
     );
 }
 
-fn parse(k: &kernels::KernelSource) -> naga::Module {
+fn parse(k: &kernels::KernelText) -> naga::Module {
     naga::front::wgsl::parse_str(k.source).unwrap_or_else(|e| panic!("{}: {}", k.name, e.emit_to_string(k.source)))
 }
 
@@ -115,11 +115,13 @@ fn every_variant_is_valid_wgsl() {
     }
 }
 
-/// The Rust struct a kernel's Params were written from, named in the line `#params` writes.
-fn rust_params(k: &kernels::KernelSource) -> &'static robouniview::internals::ops::ParamsLayout {
+/// The Rust struct a kernel's Params were written from, named in the line `#params` writes; it is
+/// also the type parameter of the kernel's `KernelSource<P>` (`k.params`).
+fn rust_params(k: &kernels::KernelText) -> &'static robouniview::internals::ops::ParamsLayout {
     let marker = "// Params: robouniview::ops::params::";
     let line = k.source.lines().find_map(|l| l.strip_prefix(marker)).unwrap_or_else(|| panic!("{}: no `#params`", k.name));
     let name = line.split_whitespace().next().unwrap();
+    assert_eq!(name, k.params, "{}: typed as KernelSource<{}> but its WGSL Params are {name}'s", k.name, k.params);
     params::ALL.iter().find(|p| p.name == name).unwrap_or_else(|| panic!("{}: no Params struct {name}", k.name))
 }
 
@@ -232,6 +234,11 @@ fn preprocessor_includes_params_and_variants() {
         variants("plain.wgsl", "body\n").unwrap(),
         vec![Variant { name: "plain".into(), template: "plain.wgsl".into(), defines: vec![] }]
     );
+    // A define listing values declares a variant per combination, named through `{NAME}`.
+    let names: Vec<String> = variants("mm.wgsl", "#variant mm_{W}_r{R} W=a|b R=8|16 X\n").unwrap().into_iter().map(|v| v.name).collect();
+    assert_eq!(names, ["mm_a_r8", "mm_a_r16", "mm_b_r8", "mm_b_r16"]);
+    let v = &variants("mm.wgsl", "#variant mm_r{R} R=8|16 X\n").unwrap()[1];
+    assert_eq!(v.defines, vec![("R".to_string(), "16".to_string()), ("X".to_string(), "1".to_string())]);
     // `#variant` lines produce no text.
     assert_eq!(run("#variant t\nbody\n", &[]).unwrap(), "body\n");
 }
@@ -262,5 +269,54 @@ fn preprocessor_errors_name_file_line_and_problem() {
     }
     assert!(variants("mm.wgsl", "#variant other\n").unwrap_err().contains("must be lower_snake_case and start with `mm`"));
     assert!(variants("mm.wgsl", "#variant mm\n#variant mm\n").unwrap_err().contains("declared twice"));
+    // A listed define without `{NAME}` in the variant name would declare one name twice.
+    assert!(variants("mm.wgsl", "#variant mm R=8|16\n").unwrap_err().contains("declared twice"));
+    assert!(variants("mm.wgsl", "#variant mm R=8|\n").unwrap_err().contains("bad or repeated define"));
     assert!(expand(&variant(&[("MATMUL_HAS_BIAS", "1")]), "x\n", &include).unwrap_err().contains("redefines `MATMUL_HAS_BIAS`"));
+}
+
+/// Every matmul variant is what `matmul_kernel` returns for the key its defines declare, and the
+/// build rejects two variants with one key: selection by key reaches every kernel.
+#[test]
+fn every_matmul_variant_is_found_by_its_key() {
+    use robouniview::internals::ops::matmul::{Family, MatmulKey, RowClass, WeightLayout};
+    let families = [
+        ("naive", Family::Naive),
+        ("cpu_tiles", Family::CpuTiles),
+        ("cpu_gemv", Family::CpuGemv),
+        ("gpu_tiles64", Family::GpuTiles64),
+        ("gpu_tiles", Family::GpuTiles),
+        ("gpu_tiles_f16", Family::GpuTilesF16),
+        ("gpu_gemv", Family::GpuGemv),
+        ("gpu_coop", Family::GpuCoop),
+    ];
+    let layouts =
+        [WeightLayout::F32Rows, WeightLayout::F32Panels, WeightLayout::F16Panels, WeightLayout::F32Texture, WeightLayout::F16Texture];
+    let mut found = 0;
+    for g in generate_all(&shaders()).unwrap().iter().filter(|g| g.variant.template.starts_with("matmul_")) {
+        let get = |n: &str| g.variant.defines.iter().find(|(d, _)| d == n).map(|(_, v)| v.as_str());
+        let family = families.iter().find(|(n, _)| Some(*n) == get("FAMILY")).unwrap_or_else(|| panic!("{}: FAMILY", g.variant.name)).1;
+        let rows = match get("MAX_ROWS") {
+            Some("8") => vec![RowClass::Rows8],
+            Some("16") => vec![RowClass::Rows16],
+            Some("32") => vec![RowClass::Rows32],
+            None => vec![RowClass::Rows8, RowClass::Rows16, RowClass::Rows32],
+            Some(r) => panic!("{}: MAX_ROWS={r}", g.variant.name),
+        };
+        for rows in rows {
+            let key = MatmulKey {
+                family,
+                weights: layouts[get("W").unwrap().parse::<usize>().unwrap()],
+                x_texture: get("XT") == Some("1"),
+                lstm: get("LSTM") == Some("1"),
+                rows,
+            };
+            let k = kernels::matmul_kernel(key).unwrap_or_else(|| panic!("{}: no kernel for its key {key:?}", g.variant.name));
+            assert_eq!(k.name, g.variant.name, "{key:?}");
+            found += 1;
+        }
+    }
+    assert!(found > 50, "{found} matmul keys");
+    let none = MatmulKey { family: Family::GpuCoop, weights: WeightLayout::F32Rows, x_texture: false, lstm: false, rows: RowClass::Rows8 };
+    assert!(kernels::matmul_kernel(none).is_none());
 }

@@ -523,18 +523,21 @@ fn matmul_cpu_family_picks_gemv_for_few_rows() {
         return;
     }
     // Above 32 rows, f16 weights and weights in textures read x from a texture too, copied in
-    // first (a stage of its own when profiling).
-    let cases = [
-        (WeightStorage::F32Panels, 1, "matmul_cpu_gemv_panels"),
-        (WeightStorage::F32Panels, 32, "matmul_cpu_gemv_panels"),
-        (WeightStorage::F32Panels, 33, "matmul_cpu_panels"),
-        (WeightStorage::F16, 12, "matmul_cpu_gemv_f16"),
-        (WeightStorage::F16, 33, "matmul_cpu_f16_xtex"),
-        (WeightStorage::F32Texture, 33, "matmul_cpu_texture_xtex"),
-        (WeightStorage::F16Texture, 40, "matmul_cpu_f16_texture_xtex"),
+    // first (a stage of its own when profiling). Blocks of 32 rows and then the rest, each with
+    // the text of its row class (`_r8`, `_r16`, `_r32`).
+    let cases: [(WeightStorage, usize, &[&str]); 8] = [
+        (WeightStorage::F32Panels, 1, &["matmul_cpu_gemv_panels_r8"]),
+        (WeightStorage::F32Panels, 32, &["matmul_cpu_gemv_panels_r32"]),
+        (WeightStorage::F32Panels, 33, &["matmul_cpu_panels_r32", "matmul_cpu_panels_r8"]),
+        (WeightStorage::F16, 12, &["matmul_cpu_gemv_f16_r16"]),
+        (WeightStorage::F16, 9, &["matmul_cpu_gemv_f16_r16"]),
+        (WeightStorage::F16, 33, &["matmul_cpu_f16_xtex_r32", "matmul_cpu_f16_xtex_r8"]),
+        (WeightStorage::F32Texture, 50, &["matmul_cpu_texture_xtex_r32", "matmul_cpu_texture_xtex_r32"]),
+        (WeightStorage::F16Texture, 40, &["matmul_cpu_f16_texture_xtex_r32", "matmul_cpu_f16_texture_xtex_r8"]),
     ];
     for (storage, m, want) in cases {
-        if want.ends_with("_xtex") && !ops::texture_only_supported(&ctx) {
+        let xtex = want[0].contains("_xtex");
+        if xtex && !ops::texture_only_supported(&ctx) {
             continue;
         }
         let lin = linear(&ctx, 64, 64, &vec![0.1; 64 * 64], None, storage);
@@ -542,12 +545,10 @@ fn matmul_cpu_family_picks_gemv_for_few_rows() {
         let mut plan = PlanBuilder::profiling(&ctx);
         ops::matmul(&mut plan, x.mat(), m, &lin, y.mat(), Activation::None, false).unwrap();
         let names = plan.finish().unwrap().stage_names().iter().map(|s| s.to_string()).collect::<Vec<_>>();
-        let copies = if want.ends_with("_xtex") { 1 } else { 0 };
+        let copies = if xtex { 1 } else { 0 };
         assert_eq!(names.iter().filter(|s| s.ends_with("/copy_to_texture")).count(), copies, "{storage:?} M = {m}: {names:?}");
-        assert!(
-            names.iter().filter(|s| !s.ends_with("/copy_to_texture")).all(|s| s.ends_with(&format!("/{want}"))),
-            "{storage:?} M = {m}: {names:?}, want {want}"
-        );
+        let kernels: Vec<&str> = names.iter().filter(|s| !s.ends_with("/copy_to_texture")).map(|s| s.rsplit('/').next().unwrap()).collect();
+        assert_eq!(kernels, want, "{storage:?} M = {m}: {names:?}");
     }
 }
 

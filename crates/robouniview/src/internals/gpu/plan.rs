@@ -232,12 +232,12 @@ impl<'a> PlanBuilder<'a> {
     }
 
     /// Add one dispatch: binding 0 is `params` (a uniform), bindings 1.. are `buffers` in order.
-    pub fn dispatch<P: bytemuck::Pod>(&mut self, kernel: &Kernel, params: &P, buffers: &[&wgpu::Buffer], groups: [u32; 3]) {
+    pub fn dispatch<P: bytemuck::Pod>(&mut self, kernel: &Kernel<P>, params: &P, buffers: &[&wgpu::Buffer], groups: [u32; 3]) {
         self.dispatch_bound(kernel, params, buffers.iter().map(|b| Binding::Buffer((*b).clone())).collect(), groups);
     }
 
     /// [`Self::dispatch`] with any resources as bindings 1.. .
-    pub fn dispatch_bound<P: bytemuck::Pod>(&mut self, kernel: &Kernel, params: &P, bindings: Vec<Binding>, groups: [u32; 3]) {
+    pub fn dispatch_bound<P: bytemuck::Pod>(&mut self, kernel: &Kernel<P>, params: &P, bindings: Vec<Binding>, groups: [u32; 3]) {
         if self.profile {
             let name = format!("{}/{}", self.current, kernel.name);
             self.push_stage(&name);

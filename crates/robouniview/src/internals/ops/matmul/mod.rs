@@ -15,7 +15,19 @@
 pub use super::params::Activation;
 use super::params::{MatmulParams, MATMUL_ACCUMULATE, MATMUL_HAS_BIAS, TEXTURE_WIDTH};
 use crate::error::{Error, Result};
-use crate::gpu::{groups_1d, kernels, AdapterKind, Binding, GpuContext, GpuTensor, KernelTier, PlanBuilder};
+use crate::gpu::kernels::{self, Kernel};
+use crate::gpu::{AdapterKind, Binding, GpuContext, GpuTensor, KernelTier, PlanBuilder};
+
+// One module per kernel: what it supports and how it dispatches. A new kernel is a template
+// whose variants declare `FAMILY=<name>` (build.rs then finds it by key), a [`Family`] arm, and
+// a module here.
+mod cpu_gemv;
+mod cpu_tiles;
+mod gpu_coop;
+mod gpu_gemv;
+mod gpu_tiles;
+mod gpu_tiles64;
+mod naive;
 
 /// Which matmul kernel: chosen by the context's [`KernelTier`] unless forced. A forced kernel
 /// that cannot run a product (its feature missing, a layout it does not read) falls back to the
@@ -65,6 +77,79 @@ pub enum MatmulVariant {
 
 /// Products of at most this many rows run the row-vector kernel on the CPU family.
 pub const GEMV_MAX_ROWS: usize = 32;
+
+/// A matmul kernel's key: build.rs generates [`kernels::matmul_kernel`], which maps a key to the
+/// variant of the `shaders/matmul_*.wgsl` templates declared with the same `FAMILY`, `W`, `XT`,
+/// `LSTM` and `MAX_ROWS` defines, so code selects kernels by what they do, not by constant name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MatmulKey {
+    pub family: Family,
+    /// How the kernel reads the weight.
+    pub weights: WeightLayout,
+    /// x read through a texture (the CPU tiles' `_xtex` variants).
+    pub x_texture: bool,
+    /// The LSTM cell step in the epilogue (`matmul_lstm`).
+    pub lstm: bool,
+    /// How many rows the text is unrolled for (the CPU kernels; the others ignore it).
+    pub rows: RowClass,
+}
+
+/// The kernels (a template's `FAMILY` define, in snake case).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Family {
+    /// `matmul_naive.wgsl`: one output per invocation.
+    Naive,
+    /// `matmul_cpu.wgsl`, 8 columns per lane, up to 32 rows a workgroup (`cpu_tiles`).
+    CpuTiles,
+    /// `matmul_cpu.wgsl`, 16 columns per lane: the row-vector shape (`cpu_gemv`).
+    CpuGemv,
+    /// `matmul_gpu.wgsl`: 64x64 workgroup-memory tiles, any layout (`gpu_tiles64`).
+    GpuTiles64,
+    /// `matmul_gpu_tiles.wgsl`, f32 operands (`gpu_tiles`).
+    GpuTiles,
+    /// `matmul_gpu_tiles.wgsl`, f16 operands (`gpu_tiles`).
+    GpuTilesF16,
+    /// `matmul_gpu_gemv.wgsl`: subgroup row vectors (`gpu_gemv`).
+    GpuGemv,
+    /// `matmul_gpu_coop.wgsl`: 8x8 f32 cooperative matrices (`gpu_coop`).
+    GpuCoop,
+}
+
+/// How a kernel reads a weight: the `W` define of the matmul templates (0-4 in this order).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WeightLayout {
+    /// f32 `[K, N]` rows in a buffer (weights other kernels write).
+    F32Rows,
+    /// f32 in 64-column panels in a buffer ([`f32_panels`]).
+    F32Panels,
+    /// f16 in 64-column panels in a buffer ([`f16_panels`]).
+    F16Panels,
+    /// The f32 panels' bytes in an rgba32float texture (CPU kernels).
+    F32Texture,
+    /// The f16 panels' bytes in an rgba32uint texture (CPU kernels).
+    F16Texture,
+}
+
+/// How many rows a CPU kernel's text is unrolled for (its `MAX_ROWS`): the smallest that holds
+/// a dispatch's ROWS. Compile time follows the text's size, so short blocks get short texts
+/// (`shaders/matmul_cpu.wgsl`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RowClass {
+    Rows8,
+    Rows16,
+    Rows32,
+}
+
+impl RowClass {
+    /// The class of a workgroup of `rows` rows (at most 32).
+    pub fn holding(rows: usize) -> Self {
+        match rows {
+            0..=8 => Self::Rows8,
+            9..=16 => Self::Rows16,
+            _ => Self::Rows32,
+        }
+    }
+}
 
 impl MatmulVariant {
     pub fn for_kind(kind: AdapterKind) -> Self {
@@ -259,10 +344,10 @@ fn texture_upload<T: bytemuck::Pod + Default>(
 
 /// Whether `ctx` can hold weights as textures alone ([`WeightStorage::F32TextureOnly`],
 /// [`WeightStorage::F16TextureOnly`]): the `cpu` tier, whose kernels are the ones that read them,
-/// on an adapter where they run (64-bit integers, subgroups of 8 or more, as `cpu_kernels_fit`
+/// on an adapter where they run (64-bit integers, subgroups of 8 or more, as `cpu_tiles::supports`
 /// asks) and that offers read-only storage textures of rgba32float and rgba32uint. On that tier
 /// every product resolves to a CPU kernel: the family's choice, and storage buffers end on 32-byte
-/// boundaries (`GpuContext::check_buffer_size`), so `cpu_kernels_fit` holds for every x view.
+/// boundaries (`GpuContext::check_buffer_size`), so `cpu_tiles::supports` holds for every x view.
 pub fn texture_only_supported(ctx: &GpuContext) -> bool {
     ctx.tier == KernelTier::Cpu
         && storage_texture_readable(ctx, wgpu::TextureFormat::Rgba32Float)
@@ -422,8 +507,8 @@ pub fn matmul_lstm_with(
 }
 
 /// [`matmul_with`], and with `lstm` ([`matmul_lstm_with`]: one accumulated row) the cell step
-/// after the product: in the row-vector kernels' `LSTM` variants where the product resolves to
-/// one on panels or textures, else the product and `lstm_cell`.
+/// after the product: in the kernel's `LSTM` variant where its key has one
+/// ([`kernels::matmul_kernel`]), else the product and `lstm_cell`.
 #[allow(clippy::too_many_arguments)]
 fn record(
     plan: &mut PlanBuilder,
@@ -463,11 +548,10 @@ fn record(
     if m == 0 || n == 0 {
         return Ok(());
     }
-    let w = lin.storage.layout();
     let variant = resolve(ctx, variant, &x, m, lin);
     if let Some(cell) = lstm {
-        if !matches!(variant, MatmulVariant::CpuGemv | MatmulVariant::GpuGemv) || w == 0 {
-            // No LSTM variant for this kernel or for `[K, N]` rows.
+        if kernels::matmul_kernel(key(variant, lin, true, RowClass::Rows8)).is_none() {
+            // No LSTM variant for this kernel and weight layout.
             record(plan, variant, x, m, lin, y, act, accumulate, None)?;
             return super::lstm_cell(plan, y.t, y.offset, cell.c, cell.h, cell.h_offset, false);
         }
@@ -480,8 +564,8 @@ fn record(
         ));
     }
     let bias = lin.bias.as_ref().map(|b| &b.buffer).unwrap_or(ctx.dummy());
-    let buffers = [&x.t.buffer, &lin.w_t.buffer, bias, &y.t.buffer];
-    let mut bindings: Vec<Binding> = buffers.iter().map(|b| Binding::Buffer((*b).clone())).collect();
+    let mut bindings: Vec<Binding> =
+        [&x.t.buffer, &lin.w_t.buffer, bias, &y.t.buffer].iter().map(|b| Binding::Buffer((*b).clone())).collect();
     if let Some(c) = &lstm {
         bindings.extend([Binding::Buffer(c.c.buffer.clone()), Binding::Buffer(c.h.buffer.clone())]);
     }
@@ -495,118 +579,67 @@ fn record(
             ),
         ));
     }
-    let x_aligned = x.offset.is_multiple_of(8) && x.ld.is_multiple_of(8);
-    let k_tail = if k % 8 != 0 { 1.0 } else { 0.0 };
-    match variant {
-        MatmulVariant::Naive => {
-            let pipeline =
-                ctx.kernel(pick(&[&kernels::MATMUL_NAIVE, &kernels::MATMUL_NAIVE_PANELS, &kernels::MATMUL_NAIVE_F16], w), &[])?;
-            plan.dispatch(&pipeline, &params, &buffers, groups_1d(ctx, (m * n).div_ceil(64) as u32));
-        }
-        MatmulVariant::CpuTiles | MatmulVariant::CpuTilesXTexture | MatmulVariant::CpuGemv => {
-            // Blocks of 32 rows, then the remainder with its own ROWS (`cpu_rows`; 257 rows:
-            // 8 x 32 + 1). Each ROWS is a pipeline of its own, compiled on first use (a
-            // few seconds on lavapipe).
-            let mut params = params;
-            let tiles = variant != MatmulVariant::CpuGemv;
-            let (source, cols) = if variant == MatmulVariant::CpuTilesXTexture {
-                // x's floats from its first element on, copied into the context's x texture.
-                let texels = x_texels(&x, m, k);
-                let (texture, view) = ctx.matmul_x_texture(TEXTURE_WIDTH, texels.div_ceil(TEXTURE_WIDTH as usize) as u32)?;
-                plan.copy_to_texture(&x.t.buffer, x.offset as u64 * 4, texels as u32, &texture);
-                params.x_offset = 0;
-                bindings[0] = Binding::Texture(view);
-                match &lin.texture {
-                    Some(t) => {
-                        bindings[1] = Binding::Texture(t.clone());
-                        let f16 = lin.storage.is_f16();
-                        (if f16 { &kernels::MATMUL_CPU_F16_TEXTURE_XTEX } else { &kernels::MATMUL_CPU_TEXTURE_XTEX }, CPU_COLS)
-                    }
-                    // f16 panels in a buffer (`x_texture_fits` lets nothing else through).
-                    None => (&kernels::MATMUL_CPU_F16_XTEX, CPU_COLS),
-                }
-            } else if let Some(t) = &lin.texture {
-                bindings[1] = Binding::Texture(t.clone());
-                match (tiles, lin.storage.is_f16(), lstm.is_some()) {
-                    (true, false, _) => (&kernels::MATMUL_CPU_TEXTURE, CPU_COLS),
-                    (true, true, _) => (&kernels::MATMUL_CPU_F16_TEXTURE, CPU_COLS),
-                    (false, false, false) => (&kernels::MATMUL_CPU_GEMV_TEXTURE, GEMV_COLS),
-                    (false, true, false) => (&kernels::MATMUL_CPU_GEMV_F16_TEXTURE, GEMV_COLS),
-                    (false, false, true) => (&kernels::MATMUL_CPU_GEMV_LSTM_TEXTURE, GEMV_COLS),
-                    (false, true, true) => (&kernels::MATMUL_CPU_GEMV_LSTM_F16_TEXTURE, GEMV_COLS),
-                }
-            } else if lstm.is_some() {
-                // Panels: rows ran the unfused path above.
-                (if lin.storage.is_f16() { &kernels::MATMUL_CPU_GEMV_LSTM_F16 } else { &kernels::MATMUL_CPU_GEMV_LSTM_PANELS }, GEMV_COLS)
-            } else if tiles {
-                (pick(&[&kernels::MATMUL_CPU, &kernels::MATMUL_CPU_PANELS, &kernels::MATMUL_CPU_F16], w), CPU_COLS)
-            } else {
-                (pick(&[&kernels::MATMUL_CPU_GEMV, &kernels::MATMUL_CPU_GEMV_PANELS, &kernels::MATMUL_CPU_GEMV_F16], w), GEMV_COLS)
-            };
-            let bulk = m / CPU_ROWS * CPU_ROWS;
-            for (start, rows, tile) in [(0, bulk, CPU_ROWS), (bulk, m - bulk, cpu_rows(m - bulk))] {
-                if rows == 0 {
-                    continue;
-                }
-                let consts = [("ROWS", tile as f64), ("X_ALIGNED", if x_aligned { 1.0 } else { 0.0 }), ("K_TAIL", k_tail)];
-                let pipeline = ctx.kernel(source, &consts)?;
-                dispatch_rows(plan, &pipeline, &params, &bindings, start, rows, tile, n.div_ceil(cols))?;
-            }
-        }
-        MatmulVariant::GpuGemv => {
-            let source = if lstm.is_some() {
-                // Panels: rows ran the unfused path above.
-                if lin.storage.is_f16() {
-                    &kernels::MATMUL_GPU_GEMV_LSTM_F16
-                } else {
-                    &kernels::MATMUL_GPU_GEMV_LSTM_PANELS
-                }
-            } else {
-                pick(&[&kernels::MATMUL_GPU_GEMV, &kernels::MATMUL_GPU_GEMV_PANELS, &kernels::MATMUL_GPU_GEMV_F16], w)
-            };
-            // 4 columns per subgroup, 64 / S subgroups per workgroup: enough workgroups for the
-            // largest subgroup size S the adapter may use.
-            let per_group = (64 / ctx.info.subgroup_max_size.max(1) as usize).max(1);
-            let groups = n.div_ceil(4).div_ceil(per_group);
-            let bulk = m / GEMV_MAX_ROWS * GEMV_MAX_ROWS;
-            for (start, rows, tile) in [(0, bulk, GEMV_MAX_ROWS), (bulk, m - bulk, cpu_rows(m - bulk))] {
-                if rows == 0 {
-                    continue;
-                }
-                let pipeline = ctx.kernel(source, &[("ROWS", tile as f64)])?;
-                dispatch_rows(plan, &pipeline, &params, &bindings, start, rows, tile, groups)?;
-            }
-        }
-        MatmulVariant::GpuTiles | MatmulVariant::GpuTilesF16 => {
-            let source = match (variant, lin.storage) {
-                (MatmulVariant::GpuTilesF16, _) => &kernels::MATMUL_GPU_TILES_SHADER_F16,
-                (_, s) if s.is_f16() => &kernels::MATMUL_GPU_TILES_F16,
-                _ => &kernels::MATMUL_GPU_TILES,
-            };
-            let pipeline = ctx.kernel(source, &[])?;
-            dispatch_rows(plan, &pipeline, &params, &bindings, 0, m, GPU_BIG_TILE, n.div_ceil(GPU_BIG_TILE))?;
-        }
-        MatmulVariant::GpuCoop => {
-            let source = if lin.storage.is_f16() { &kernels::MATMUL_GPU_COOP_F16 } else { &kernels::MATMUL_GPU_COOP };
-            let pipeline = ctx.kernel(source, &[("WG", ctx.info.subgroup_max_size.max(1) as f64)])?;
-            dispatch_rows(plan, &pipeline, &params, &bindings, 0, m, COOP_TILE, n.div_ceil(COOP_TILE))?;
-        }
-        MatmulVariant::Cpu | MatmulVariant::Gpu | MatmulVariant::GpuTiles64 => {
-            let pipeline = ctx.kernel(pick(&[&kernels::MATMUL_GPU, &kernels::MATMUL_GPU_PANELS, &kernels::MATMUL_GPU_F16], w), &[])?;
-            dispatch_rows(plan, &pipeline, &params, &bindings, 0, m, GPU_TILE, n.div_ceil(GPU_TILE))?;
-        }
+    let product = Product { x, m, lin, params, bindings };
+    let key = key(variant, lin, lstm.is_some(), RowClass::Rows32);
+    match key.family {
+        Family::Naive => naive::record(plan, product, key),
+        Family::CpuTiles => cpu_tiles::record(plan, product, key),
+        Family::CpuGemv => cpu_gemv::record(plan, product, key),
+        Family::GpuTiles64 => gpu_tiles64::record(plan, product, key),
+        Family::GpuTiles | Family::GpuTilesF16 => gpu_tiles::record(plan, product, key),
+        Family::GpuGemv => gpu_gemv::record(plan, product, key),
+        Family::GpuCoop => gpu_coop::record(plan, product, key),
     }
-    Ok(())
+}
+
+/// A product after its checks: what a kernel module records.
+struct Product<'a> {
+    x: MatView<'a>,
+    m: usize,
+    lin: &'a Linear,
+    params: MatmulParams,
+    /// x, w, bias, y (and the LSTM's c and h): buffers, which a kernel may swap for textures.
+    bindings: Vec<Binding>,
+}
+
+/// The kernel of a resolved variant for `lin` (`rows`: the CPU kernels' row class; the others
+/// have one text for every row count).
+fn key(variant: MatmulVariant, lin: &Linear, lstm: bool, rows: RowClass) -> MatmulKey {
+    use MatmulVariant as V;
+    let family = match variant {
+        V::Naive => Family::Naive,
+        V::CpuTiles | V::CpuTilesXTexture => Family::CpuTiles,
+        V::CpuGemv => Family::CpuGemv,
+        V::GpuTiles => Family::GpuTiles,
+        V::GpuTilesF16 => Family::GpuTilesF16,
+        V::GpuGemv => Family::GpuGemv,
+        V::GpuCoop => Family::GpuCoop,
+        V::Cpu | V::Gpu | V::GpuTiles64 => Family::GpuTiles64,
+    };
+    // The CPU kernels read the weight's texture where it has one; every other kernel its buffer.
+    let cpu = matches!(family, Family::CpuTiles | Family::CpuGemv);
+    let weights = match (lin.storage.layout(), lin.texture.is_some() && cpu) {
+        (2, true) => WeightLayout::F16Texture,
+        (_, true) => WeightLayout::F32Texture,
+        (0, false) => WeightLayout::F32Rows,
+        (1, false) => WeightLayout::F32Panels,
+        _ => WeightLayout::F16Panels,
+    };
+    MatmulKey { family, weights, x_texture: variant == V::CpuTilesXTexture, lstm, rows }
+}
+
+/// The compiled kernel of `key`, with override constants.
+fn kernel(ctx: &GpuContext, key: MatmulKey, constants: &[(&str, f64)]) -> Result<Kernel<MatmulParams>> {
+    let source = kernels::matmul_kernel(key).ok_or_else(|| Error::shape("matmul", format!("no matmul kernel for {key:?}")))?;
+    ctx.kernel(source, constants)
 }
 
 /// The kernel that runs a product: a family (`Cpu`, `Gpu`) resolved by rows and tier, and every
-/// kernel the product or adapter does not suit replaced by its fallback.
+/// kernel the product or adapter does not suit (each module's `supports`) replaced by its
+/// fallback.
 fn resolve(ctx: &GpuContext, variant: MatmulVariant, x: &MatView, m: usize, lin: &Linear) -> MatmulVariant {
     use MatmulVariant as V;
-    let (k, n, storage) = (lin.k(), lin.n(), lin.storage);
-    let panels = storage != WeightStorage::F32;
     let subgroups = ctx.features.contains(wgpu::Features::SUBGROUP);
-    let f16_ops = ctx.features.contains(wgpu::Features::SHADER_F16) && storage.is_f16();
     let v = match variant {
         V::Cpu if m <= GEMV_MAX_ROWS => V::CpuGemv,
         V::Cpu => V::CpuTilesXTexture,
@@ -619,34 +652,15 @@ fn resolve(ctx: &GpuContext, variant: MatmulVariant, x: &MatView, m: usize, lin:
         v => v,
     };
     match v {
-        V::CpuTiles | V::CpuTilesXTexture | V::CpuGemv if !cpu_kernels_fit(ctx, x, m, k, n, storage) => V::GpuTiles64,
-        V::CpuTilesXTexture if !x_texture_fits(ctx, x, m, lin) => V::CpuTiles,
-        V::GpuGemv if !subgroups => resolve(ctx, V::GpuTiles, x, m, lin),
-        V::GpuCoop if !(panels && ctx.has_cooperative_f32_8x8()) => resolve(ctx, V::GpuTilesF16, x, m, lin),
-        V::GpuTilesF16 if !f16_ops => resolve(ctx, V::GpuTiles, x, m, lin),
-        V::GpuTiles | V::GpuTilesF16 if !panels => V::GpuTiles64,
+        V::CpuTiles | V::CpuTilesXTexture | V::CpuGemv if !cpu_tiles::supports(ctx, x, m, lin) => V::GpuTiles64,
+        V::CpuTilesXTexture if !cpu_tiles::x_texture_supports(ctx, x, m, lin) => V::CpuTiles,
+        V::GpuGemv if !gpu_gemv::supports(ctx) => resolve(ctx, V::GpuTiles, x, m, lin),
+        V::GpuCoop if !gpu_coop::supports(ctx, lin) => resolve(ctx, V::GpuTilesF16, x, m, lin),
+        V::GpuTilesF16 if !gpu_tiles::f16_supports(ctx, lin) => resolve(ctx, V::GpuTiles, x, m, lin),
+        V::GpuTiles | V::GpuTilesF16 if !gpu_tiles::supports(lin) => V::GpuTiles64,
         v => v,
     }
 }
-
-/// The variant of a family for weight layout `w` (rows, f32 panels, f16 panels).
-fn pick(family: &[&'static kernels::KernelSource; 3], w: usize) -> &'static kernels::KernelSource {
-    family[w]
-}
-
-/// Rows of a `matmul_cpu.wgsl` workgroup: up to 32.
-const CPU_ROWS: usize = 32;
-/// Columns of a `matmul_cpu*` workgroup: 8 lanes x 8 (one panel); `matmul_cpu_gemv*`: 8 lanes x
-/// 16 (two panels).
-const CPU_COLS: usize = 64;
-const GEMV_COLS: usize = 128;
-/// Output tile of `matmul_gpu.wgsl`: 64 x 64; `matmul_gpu_tiles.wgsl`: 128 x 128;
-/// `matmul_gpu_coop.wgsl`: 32 x 32.
-const GPU_TILE: usize = 64;
-const GPU_BIG_TILE: usize = 128;
-const COOP_TILE: usize = 32;
-// The panel kernels find a tile's weights as one or two whole panels.
-const _: () = assert!(PANEL == CPU_COLS && PANEL == GPU_TILE && 2 * PANEL == GEMV_COLS && 2 * PANEL == GPU_BIG_TILE);
 
 /// The kernels' ROWS for a block of `rows` (at most 32): `rows` itself up to 16, above that
 /// rounded up to a multiple of 4. A padded row costs as much as a real one (the decoder's 10
@@ -661,45 +675,13 @@ pub fn cpu_rows(rows: usize) -> usize {
     }
 }
 
-/// Whether the CPU kernels (`matmul_cpu.wgsl`) can run this product. They read x and w as
-/// vec4<u64> (8 floats), so every x value must lie in a whole 32-byte element of its buffer, and
-/// `[K, N]` row weights need N % 8 == 0 (w rows then start on 8-float boundaries; panels are
-/// padded to 64 columns, and stores check each column). They hand x values between the 8 lanes
-/// of a workgroup with subgroup broadcasts, so the adapter must have subgroups of at least 8.
-fn cpu_kernels_fit(ctx: &GpuContext, x: &MatView, m: usize, k: usize, n: usize, storage: WeightStorage) -> bool {
-    let x_end = (x.offset + (m - 1) * x.ld + k) as u64 * 4;
-    let n_ok = n.is_multiple_of(8) || storage != WeightStorage::F32;
-    cpu_kernels_run_on(ctx) && n_ok && x_end <= x.t.buffer.size() / 32 * 32
-}
-
-/// Texels of x that [`MatmulVariant::CpuTilesXTexture`] copies: its floats from the product's
-/// first element to the end of its last row, 4 a texel.
-fn x_texels(x: &MatView, m: usize, k: usize) -> usize {
-    ((m - 1) * x.ld + k).div_ceil(4)
-}
-
-/// Whether [`MatmulVariant::CpuTilesXTexture`] can run this product (given [`cpu_kernels_fit`]):
-/// a variant exists for how the weight is held (a texture, or f16 panels in a buffer), x rows start on
-/// 8-float boundaries (so a row's 8 values are two whole texels, and the copy starts on a texel),
-/// x fits one texture of [`TEXTURE_WIDTH`] texels a row, and the adapter reads rgba32float
-/// storage textures. The copy reads at most to the next 16-byte boundary past x's last float,
-/// which `cpu_kernels_fit` keeps inside the buffer.
-fn x_texture_fits(ctx: &GpuContext, x: &MatView, m: usize, lin: &Linear) -> bool {
-    let layout = lin.texture.is_some() || lin.storage == WeightStorage::F16;
-    let k = lin.k();
-    let aligned = x.offset.is_multiple_of(8) && x.ld.is_multiple_of(8);
-    let max = ctx.limits.max_texture_dimension_2d as usize;
-    let rows = x_texels(x, m, k).div_ceil(TEXTURE_WIDTH as usize);
-    layout && aligned && TEXTURE_WIDTH as usize <= max && rows <= max && storage_texture_readable(ctx, wgpu::TextureFormat::Rgba32Float)
-}
-
 /// Whether the adapter binds `format` as a read-only storage texture.
 fn storage_texture_readable(ctx: &GpuContext, format: wgpu::TextureFormat) -> bool {
     let f = ctx.adapter.get_texture_format_features(format);
     f.allowed_usages.contains(wgpu::TextureUsages::STORAGE_BINDING) && f.flags.contains(wgpu::TextureFormatFeatureFlags::STORAGE_READ_ONLY)
 }
 
-/// The adapter half of [`cpu_kernels_fit`]: 64-bit integers (the vec4<u64> loads) and
+/// The adapter half of `cpu_tiles::supports`: 64-bit integers (the vec4<u64> loads) and
 /// subgroups of at least 8 (the broadcasts between a workgroup's 8 lanes).
 fn cpu_kernels_run_on(ctx: &GpuContext) -> bool {
     ctx.features.contains(wgpu::Features::SUBGROUP | wgpu::Features::SHADER_INT64) && ctx.info.subgroup_min_size >= 8
@@ -712,7 +694,7 @@ fn cpu_kernels_run_on(ctx: &GpuContext) -> bool {
 #[allow(clippy::too_many_arguments)]
 fn dispatch_rows(
     plan: &mut PlanBuilder,
-    pipeline: &crate::gpu::kernels::Kernel,
+    pipeline: &Kernel<MatmulParams>,
     params: &MatmulParams,
     bindings: &[Binding],
     start: usize,
