@@ -119,12 +119,8 @@ fn report_base(ctx: &GpuContext, model: &str) -> BenchReport {
 
 fn storage_name(s: WeightStorage) -> &'static str {
     match s {
-        WeightStorage::F32 | WeightStorage::F32Panels => "f32",
+        WeightStorage::F32 => "f32",
         WeightStorage::F16 => "f16",
-        WeightStorage::F32Texture => "f32-texture",
-        WeightStorage::F32TextureOnly => "f32-texture-only",
-        WeightStorage::F16Texture => "f16-texture",
-        WeightStorage::F16TextureOnly => "f16-texture-only",
     }
 }
 
@@ -146,8 +142,8 @@ pub fn bench_matmul(
     };
     let x = ctx.upload("bench.x", &[m, k], &fill(m * k, 1))?;
     // Stored as the model loader would store it, so the product runs the model's kernel.
-    let stored = ops::loaded_storage(storage, ops::texture_only_supported(ctx));
-    let lin = Linear::upload(ctx, "bench.w", k, n, &fill(k * n, 2), Some(ctx.upload("bench.b", &[n], &fill(n, 3))?), stored)?;
+    let bias = Some(ctx.upload("bench.b", &[n], &fill(n, 3))?);
+    let lin = Linear::upload(ctx, "bench.w", k, n, &fill(k * n, 2), bias, storage, ops::placement_for(ctx))?;
     let y = ctx.tensor("bench.y", &[m, n])?;
     let mut plan = PlanBuilder::new(ctx);
     plan.stage("matmul");

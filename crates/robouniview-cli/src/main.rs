@@ -64,24 +64,16 @@ impl DeviceArgs {
 #[derive(Args, Clone, Copy)]
 struct StorageArgs {
     /// Store the matmul weights on the GPU as f16 (half the weight memory and traffic; sums
-    /// stay f32). Any adapter: no shader-f16 feature needed.
+    /// stay f32). Any adapter: no shader-f16 feature needed. Where they are held (buffers, or
+    /// textures alone on CPU adapters) is the runtime's choice per adapter.
     #[arg(long)]
     weights_f16: bool,
-    /// Keep a texture beside each weight's buffer (f32, or f16 with --weights-f16), which the CPU
-    /// kernels read. On CPU adapters every weight is a texture alone by default, so this changes
-    /// nothing there.
-    #[arg(long)]
-    weights_texture: bool,
 }
 
 impl StorageArgs {
     fn storage(self) -> WeightStorage {
-        if self.weights_f16 && self.weights_texture {
-            WeightStorage::F16Texture
-        } else if self.weights_f16 {
+        if self.weights_f16 {
             WeightStorage::F16
-        } else if self.weights_texture {
-            WeightStorage::F32Texture
         } else {
             WeightStorage::F32
         }

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use robouniview::internals::gpu::{GpuContext, GpuOptions, PlanBuilder};
 use robouniview::internals::ops::matmul::{matmul_with, MatmulVariant};
-use robouniview::internals::ops::{Activation, Linear, WeightStorage};
+use robouniview::internals::ops::{Activation, Linear, Placement, WeightStorage};
 
 const DEFAULT_SHAPES: [(usize, usize, usize); 8] = [
     (257, 1024, 4096),
@@ -69,15 +69,19 @@ fn main() {
     let force_naive = args.iter().any(|a| a == "--naive");
     let only: Option<Vec<String>> =
         args.iter().find_map(|a| a.strip_prefix("--only=")).map(|o| o.split(',').map(str::to_lowercase).collect());
-    let storages: Vec<WeightStorage> = match args.iter().find_map(|a| a.strip_prefix("--storage=")) {
-        Some("f32") => vec![WeightStorage::F32Panels],
-        Some("f16") => vec![WeightStorage::F16],
-        Some("rows") => vec![WeightStorage::F32],
+    // (name suffix, precision and placement; `None`: f32 `[K, N]` rows).
+    type Form = (&'static str, Option<(WeightStorage, Placement)>);
+    const F32: Form = ("", Some((WeightStorage::F32, Placement::Buffer)));
+    const F16: Form = ("-f16", Some((WeightStorage::F16, Placement::Buffer)));
+    let storages: Vec<Form> = match args.iter().find_map(|a| a.strip_prefix("--storage=")) {
+        Some("f32") => vec![F32],
+        Some("f16") => vec![F16],
+        Some("rows") => vec![("-rows", None)],
         // Texels for the CPU kernels, with the buffer beside them for the others.
-        Some("texture") => vec![WeightStorage::F32Texture],
-        Some("f16-texture") => vec![WeightStorage::F16Texture],
+        Some("texture") => vec![("-texture", Some((WeightStorage::F32, Placement::BufferAndTexture)))],
+        Some("f16-texture") => vec![("-f16-texture", Some((WeightStorage::F16, Placement::BufferAndTexture)))],
         Some(other) => panic!("--storage={other}: use f32, f16, rows, texture or f16-texture"),
-        None => vec![WeightStorage::F32Panels, WeightStorage::F16],
+        None => vec![F32, F16],
     };
     let mut shapes: Vec<_> = args.iter().filter_map(|a| parse_shape(a)).collect();
     if shapes.is_empty() {
@@ -89,14 +93,15 @@ fn main() {
         let flop = 2.0 * (m * k * n) as f64;
         let x = ctx.upload("x", &[m, k], &fill(m * k, 1, 1.0)).unwrap();
         let w = fill(k * n, 2, 1.0 / (k as f32).sqrt());
-        let lins: Vec<Linear> = storages
+        let lins: Vec<(&str, Linear)> = storages
             .iter()
-            .map(|&s| {
+            .map(|&(suffix, form)| {
                 let b = Some(ctx.upload("b", &[n], &fill(n, 3, 0.1)).unwrap());
-                match s {
-                    WeightStorage::F32 => Linear { w_t: ctx.upload("w", &[k, n], &w).unwrap(), bias: b, storage: s, texture: None },
-                    _ => Linear::upload(&ctx, "w", k, n, &w, b, s).unwrap(),
-                }
+                let lin = match form {
+                    None => Linear::rows(ctx.upload("w", &[k, n], &w).unwrap(), b).unwrap(),
+                    Some((s, p)) => Linear::upload(&ctx, "w", k, n, &w, b, s, p).unwrap(),
+                };
+                (suffix, lin)
             })
             .collect();
         drop(w);
@@ -107,7 +112,7 @@ fn main() {
             variants.push(MatmulVariant::Naive);
         }
         variants.retain(|v| only.as_ref().is_none_or(|o| o.contains(&format!("{v:?}").to_lowercase())));
-        for (variant, lin) in variants.iter().flat_map(|&v| lins.iter().map(move |l| (v, l))) {
+        for (variant, (suffix, lin)) in variants.iter().flat_map(|&v| lins.iter().map(move |l| (v, l))) {
             let mut plan = PlanBuilder::new(&ctx);
             matmul_with(&mut plan, variant, x.mat(), m, lin, y.mat(), Activation::None, false).unwrap();
             let plan = plan.finish().unwrap();
@@ -135,15 +140,6 @@ fn main() {
             };
             times.sort_by(|a, b| a.total_cmp(b));
             let (med, p90) = (percentile(&times, 0.5), percentile(&times, 0.9));
-            let suffix = match lin.storage {
-                WeightStorage::F16 => "-f16",
-                WeightStorage::F32 => "-rows",
-                WeightStorage::F32Panels => "",
-                WeightStorage::F32Texture => "-texture",
-                WeightStorage::F32TextureOnly => "-texture-only",
-                WeightStorage::F16Texture => "-f16-texture",
-                WeightStorage::F16TextureOnly => "-f16-texture-only",
-            };
             let name = format!("{variant:?}{suffix}").to_lowercase();
             println!(
                 "{m}x{k}x{n} {name:>13}: median {:8.2} ms  p90 {:8.2} ms  {:6.1} GFLOP/s  ({} runs, first run {:.2} s){}",

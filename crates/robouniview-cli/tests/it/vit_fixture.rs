@@ -32,7 +32,7 @@ fn vit_tiny_weights_are_textures_only_on_the_cpu_tier() {
     use robouniview::internals::gpu::KernelTier;
     use robouniview::internals::model::config::ModelConfig;
     use robouniview::internals::model::vit::Vit;
-    use robouniview::internals::ops::WeightStorage;
+    use robouniview::internals::ops::{Placement, WeightStorage};
     use robouniview::internals::weights::SafetensorsFile;
     // Counts the bytes it allocates: a device no other test uses.
     let ctx = common::own_context();
@@ -46,7 +46,7 @@ fn vit_tiny_weights_are_textures_only_on_the_cpu_tier() {
     let vit = Vit::load(&ctx, &f, WeightStorage::F32, &cfg, 2).unwrap();
     let storages = vit.weight_storages();
     assert_eq!(storages.len(), 1 + 4 * cfg.layers);
-    assert!(storages.iter().all(|s| *s == WeightStorage::F32TextureOnly), "{storages:?}");
+    assert!(storages.iter().all(|s| *s == (WeightStorage::F32, Placement::TextureOnly)), "{storages:?}");
     // conv1 588 x 64, then per block 64 x 192, 64 x 64, 64 x 256, 256 x 64 (K x N): each texture
     // is whole rows of 2048 texels x 16 bytes, here one row each; `bytes` a value (4 or 2).
     let row: usize = 2048 * 16;
@@ -66,7 +66,7 @@ fn vit_tiny_weights_are_textures_only_on_the_cpu_tier() {
     let f16 = Vit::load(&ctx, &f, WeightStorage::F16, &cfg, 2).unwrap();
     let f16_buffers = ctx.bytes_allocated() - buffers - texture_only_buffers;
     assert_eq!(f16_buffers, texture_only_buffers);
-    assert!(f16.weight_storages().iter().all(|s| *s == WeightStorage::F16TextureOnly), "{:?}", f16.weight_storages());
+    assert!(f16.weight_storages().iter().all(|s| *s == (WeightStorage::F16, Placement::TextureOnly)), "{:?}", f16.weight_storages());
     assert_eq!((ctx.texture_bytes() - f16_textures) as usize, expect(2));
 }
 

@@ -7,7 +7,7 @@
 //! near 1e-6 of the output's scale, so 1e-5 passes a correct kernel and fails any indexing bug
 //! (which gives errors of order 1).
 //!
-//! f16 weight storage (`WeightStorage::F16`, the `matmul_*_f16` kernels) is held to the same 1e-5:
+//! f16 weight storage (`Stored::F16`, the `matmul_*_f16` kernels) is held to the same 1e-5:
 //! the reference then uses the same f16-rounded weights (`w16` below), so the only difference
 //! left is f32 summation order; rounding the weights is tested on its own, exactly.
 use crate::common;
@@ -16,7 +16,8 @@ use common::*;
 use robouniview::internals::gpu::{AdapterKind, GpuContext, KernelTier, PlanBuilder};
 use robouniview::internals::ops::layernorm::{layernorm_groups_with, layernorm_with, LayerNormVariant, LayerNormW};
 use robouniview::internals::ops::{
-    self, matmul::matmul_with, matmul::MatView, Activation, AttentionShape, Linear, MatmulVariant, WeightStorage,
+    self, matmul::matmul_with, matmul::MatView, matmul::WeightLayout, Activation, AttentionShape, Linear, MatmulVariant, Placement,
+    WeightStorage,
 };
 
 const TOL: f64 = 1e-5;
@@ -52,27 +53,60 @@ fn w16(w: &[f32]) -> Vec<f32> {
 }
 
 /// The weights the reference multiplies by for a Linear in `storage`.
-fn stored(w: &[f32], storage: WeightStorage) -> Vec<f32> {
-    match storage {
-        WeightStorage::F32 | WeightStorage::F32Panels | WeightStorage::F32Texture | WeightStorage::F32TextureOnly => w.to_vec(),
-        WeightStorage::F16 | WeightStorage::F16Texture | WeightStorage::F16TextureOnly => w16(w),
+fn stored(w: &[f32], storage: Stored) -> Vec<f32> {
+    if storage.is_f16() {
+        w16(w)
+    } else {
+        w.to_vec()
+    }
+}
+
+/// The weight forms the tests cover: f32 `[K, N]` rows (weights other kernels write), and uploads
+/// (64-column panels) in each precision and placement.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Stored {
+    F32,
+    F32Panels,
+    F16,
+    F32Texture,
+    F32TextureOnly,
+    F16Texture,
+    F16TextureOnly,
+}
+
+impl Stored {
+    /// The upload's precision and placement; `None` for rows.
+    fn upload(self) -> Option<(WeightStorage, Placement)> {
+        Some(match self {
+            Self::F32 => return None,
+            Self::F32Panels => (WeightStorage::F32, Placement::Buffer),
+            Self::F16 => (WeightStorage::F16, Placement::Buffer),
+            Self::F32Texture => (WeightStorage::F32, Placement::BufferAndTexture),
+            Self::F32TextureOnly => (WeightStorage::F32, Placement::TextureOnly),
+            Self::F16Texture => (WeightStorage::F16, Placement::BufferAndTexture),
+            Self::F16TextureOnly => (WeightStorage::F16, Placement::TextureOnly),
+        })
+    }
+
+    fn is_f16(self) -> bool {
+        self.upload().is_some_and(|(s, _)| s == WeightStorage::F16)
     }
 }
 
 /// Every weight layout: `[K, N]` f32 rows (weights other kernels write), f32 panels and f16
 /// panels (uploaded weights).
-fn storages() -> [WeightStorage; 3] {
-    [WeightStorage::F32, WeightStorage::F32Panels, WeightStorage::F16]
+fn storages() -> [Stored; 3] {
+    [Stored::F32, Stored::F32Panels, Stored::F16]
 }
 
 /// A Linear in `storage`: uploaded (panels), or for `F32` the `[K, N]` rows as they are.
-fn linear(ctx: &GpuContext, k: usize, n: usize, w: &[f32], bias: Option<&[f32]>, storage: WeightStorage) -> Linear {
+fn linear(ctx: &GpuContext, k: usize, n: usize, w: &[f32], bias: Option<&[f32]>, storage: Stored) -> Linear {
     let b = bias.map(|b| ctx.upload("b", &[n], b).unwrap());
-    if storage == WeightStorage::F32 {
-        return Linear { w_t: ctx.upload("w", &[k, n], w).unwrap(), bias: b, storage, texture: None };
-    }
-    let lin = Linear::upload(ctx, "w", k, n, w, b, storage).unwrap();
-    assert_eq!(lin.storage, storage);
+    let Some((precision, placement)) = storage.upload() else {
+        return Linear::rows(ctx.upload("w", &[k, n], w).unwrap(), b).unwrap();
+    };
+    let lin = Linear::upload(ctx, "w", k, n, w, b, precision, placement).unwrap();
+    assert_eq!((lin.storage(), lin.placement()), (precision, placement));
     lin
 }
 
@@ -80,7 +114,7 @@ fn linear(ctx: &GpuContext, k: usize, n: usize, w: &[f32], bias: Option<&[f32]>,
 fn check_matmul(
     ctx: &GpuContext,
     variant: MatmulVariant,
-    storage: WeightStorage,
+    storage: Stored,
     m: usize,
     k: usize,
     n: usize,
@@ -110,7 +144,7 @@ fn check_matmul(
 /// weights with f16 operands, on an adapter with SHADER_F16, when forced or as the `gpu-f16`
 /// tier's choice for more than 32 rows): the reference then uses the same rounded x, and the
 /// products are exact in f32, so the tolerance stays 1e-5.
-fn rounds_x_to_f16(ctx: &GpuContext, variant: MatmulVariant, storage: WeightStorage, m: usize) -> bool {
+fn rounds_x_to_f16(ctx: &GpuContext, variant: MatmulVariant, storage: Stored, m: usize) -> bool {
     let tier_f16 = matches!(ctx.tier, KernelTier::GpuF16 | KernelTier::GpuCoop);
     let tiles = match variant {
         MatmulVariant::GpuTilesF16 | MatmulVariant::GpuCoop => true,
@@ -121,11 +155,11 @@ fn rounds_x_to_f16(ctx: &GpuContext, variant: MatmulVariant, storage: WeightStor
 }
 
 fn matmul_family(variant: MatmulVariant) {
-    matmul_family_in(variant, WeightStorage::F32);
-    matmul_family_in(variant, WeightStorage::F32Panels);
+    matmul_family_in(variant, Stored::F32);
+    matmul_family_in(variant, Stored::F32Panels);
 }
 
-fn matmul_family_in(variant: MatmulVariant, storage: WeightStorage) {
+fn matmul_family_in(variant: MatmulVariant, storage: Stored) {
     let ctx = context();
     let mut rng = Rng::new(1);
     // Ragged and tile-multiple shapes, tiny to moderately large.
@@ -164,7 +198,7 @@ fn matmul_cpu_tiles_match_reference() {
 /// as for every other storage.
 #[test]
 fn matmul_cpu_texture_weights_match_reference() {
-    for storage in [WeightStorage::F32Texture, WeightStorage::F16Texture] {
+    for storage in [Stored::F32Texture, Stored::F16Texture] {
         for variant in [MatmulVariant::CpuTiles, MatmulVariant::CpuGemv] {
             matmul_family_in(variant, storage);
         }
@@ -186,14 +220,14 @@ fn matmul_texture_only_weights_run_the_cpu_kernels() {
     let mut rng = Rng::new(7);
     let shapes =
         [(514, 64, 96), (257, 1024, 100), (17, 64, 65), (2, 8, 7), (40, 24, 200), (33, 16, 64), (3, 5, 7), (31, 100, 129), (1, 1, 1)];
-    for storage in [WeightStorage::F32TextureOnly, WeightStorage::F16TextureOnly] {
+    for storage in [Stored::F32TextureOnly, Stored::F16TextureOnly] {
         for (i, &(m, k, n)) in shapes.iter().enumerate() {
             for variant in [MatmulVariant::Cpu, MatmulVariant::CpuTiles, MatmulVariant::CpuTilesXTexture, MatmulVariant::CpuGemv] {
                 check_matmul(&ctx, variant, storage, m, k, n, acts()[i % 6], i % 2 == 0, i % 3 == 0, &mut rng);
             }
         }
         let lin = linear(&ctx, 64, 96, &rng.vec(64 * 96, 0.1), None, storage);
-        assert_eq!(lin.w_t.buffer.size(), 16, "the context's placeholder, no weight buffer");
+        assert!(lin.buffer.is_none() && lin.texture.is_some(), "a texture alone, no weight buffer");
         let (x, y) = (ctx.tensor("x", &[40, 64]).unwrap(), ctx.tensor("y", &[40, 96]).unwrap());
         for variant in [MatmulVariant::Naive, MatmulVariant::Gpu, MatmulVariant::GpuTiles64] {
             let mut plan = PlanBuilder::new(&ctx);
@@ -211,12 +245,12 @@ fn matmul_texture_only_weights_run_the_cpu_kernels() {
 /// and x views start at row offsets of a wider buffer.
 #[test]
 fn matmul_cpu_tiles_x_texture_match_reference() {
-    for storage in [WeightStorage::F16, WeightStorage::F32Texture, WeightStorage::F16Texture] {
+    for storage in [Stored::F16, Stored::F32Texture, Stored::F16Texture] {
         matmul_family_in(MatmulVariant::CpuTilesXTexture, storage);
     }
     let ctx = context();
     let mut rng = Rng::new(21);
-    let storage = if ops::texture_only_supported(&ctx) { WeightStorage::F32TextureOnly } else { WeightStorage::F16 };
+    let storage = if ops::texture_only_supported(&ctx) { Stored::F32TextureOnly } else { Stored::F16 };
     // y1 = x1 w1 (40 x 64 -> 40 x 72); y2 = y1 w2 (72 -> 48); y3 = x3[rows 3..] w3, x3 rows of
     // 4096 floats of which the first 2056 are used (K = 2056, a K tail of 0, 4 x 1024 texels).
     let (w1, w2, w3) = (rng.vec(64 * 72, 0.2), rng.vec(72 * 48, 0.2), rng.vec(2056 * 40, 0.03));
@@ -293,13 +327,13 @@ fn matmul_gpu_tiers_pick_their_kernels() {
         let f16_ops = tier != KernelTier::Gpu && ctx.features.contains(wgpu::Features::SHADER_F16);
         let tiles_f16 = if f16_ops { "matmul_gpu_tiles_shader_f16" } else { "matmul_gpu_tiles_f16" };
         let cases = [
-            (WeightStorage::F32Panels, 1, "matmul_gpu_gemv_panels"),
-            (WeightStorage::F32Panels, 32, "matmul_gpu_gemv_panels"),
-            (WeightStorage::F32Panels, 33, "matmul_gpu_tiles"),
-            (WeightStorage::F16, 12, "matmul_gpu_gemv_f16"),
-            (WeightStorage::F16, 33, tiles_f16),
-            (WeightStorage::F32, 12, "matmul_gpu_gemv"),
-            (WeightStorage::F32, 33, "matmul_gpu"),
+            (Stored::F32Panels, 1, "matmul_gpu_gemv_panels"),
+            (Stored::F32Panels, 32, "matmul_gpu_gemv_panels"),
+            (Stored::F32Panels, 33, "matmul_gpu_tiles"),
+            (Stored::F16, 12, "matmul_gpu_gemv_f16"),
+            (Stored::F16, 33, tiles_f16),
+            (Stored::F32, 12, "matmul_gpu_gemv"),
+            (Stored::F32, 33, "matmul_gpu"),
         ];
         for (storage, m, want) in cases {
             let lin = linear(&ctx, 64, 64, &vec![0.1; 64 * 64], None, storage);
@@ -315,22 +349,22 @@ fn matmul_gpu_tiers_pick_their_kernels() {
 // f16 weights: the same shapes (odd and even N, the CPU variant's N % 8 != 0 fallback included).
 #[test]
 fn matmul_naive_f16_matches_reference() {
-    matmul_family_in(MatmulVariant::Naive, WeightStorage::F16);
+    matmul_family_in(MatmulVariant::Naive, Stored::F16);
 }
 
 #[test]
 fn matmul_cpu_tiles_f16_match_reference() {
-    matmul_family_in(MatmulVariant::CpuTiles, WeightStorage::F16);
+    matmul_family_in(MatmulVariant::CpuTiles, Stored::F16);
 }
 
 #[test]
 fn matmul_cpu_gemv_f16_matches_reference() {
-    matmul_family_in(MatmulVariant::CpuGemv, WeightStorage::F16);
+    matmul_family_in(MatmulVariant::CpuGemv, Stored::F16);
 }
 
 #[test]
 fn matmul_gpu_tiles_f16_match_reference() {
-    matmul_family_in(MatmulVariant::Gpu, WeightStorage::F16);
+    matmul_family_in(MatmulVariant::Gpu, Stored::F16);
 }
 
 /// The uploaded halves are f16 round-to-nearest-even of the weights, checked on values whose
@@ -354,8 +388,8 @@ fn f16_storage_rounds_to_nearest_even() {
     let w: Vec<f32> = cases.iter().map(|c| c.0).collect();
     let want: Vec<f32> = cases.iter().map(|c| c.1).collect();
     let n = w.len();
-    let lin = linear(&ctx, 1, n, &w, None, WeightStorage::F16);
-    assert_eq!(lin.w_t.buffer.size(), 128, "8 halves padded to one 64-column panel: 128 bytes");
+    let lin = linear(&ctx, 1, n, &w, None, Stored::F16);
+    assert_eq!(lin.buffer.as_ref().unwrap().0.size(), 128, "8 halves padded to one 64-column panel: 128 bytes");
     let x = ctx.upload("x", &[1, 1], &[1.0]).unwrap();
     for variant in ALL_VARIANTS {
         let y = ctx.tensor("y", &[1, n]).unwrap();
@@ -395,26 +429,21 @@ fn f16_storage_halves_weight_memory() {
     let ctx = context();
     for (k, n) in [(1024, 4096), (3, 5), (7, 1)] {
         let w = vec![0.5f32; k * n];
-        let l32 = Linear::upload(&ctx, "w", k, n, &w, None, WeightStorage::F32).unwrap();
-        let l16 = linear(&ctx, k, n, &w, None, WeightStorage::F16);
-        assert_eq!(l32.storage, WeightStorage::F32Panels);
-        assert_eq!(l32.w_t.buffer.size(), (k * n.next_multiple_of(64) * 4) as u64);
-        assert_eq!(l16.w_t.buffer.size(), (k * n.next_multiple_of(64) * 2) as u64);
+        let l32 = Linear::upload(&ctx, "w", k, n, &w, None, WeightStorage::F32, Placement::Buffer).unwrap();
+        let l16 = linear(&ctx, k, n, &w, None, Stored::F16);
+        assert_eq!(l32.buffer_layout(), Some(WeightLayout::F32Panels));
+        assert_eq!(l32.buffer.unwrap().0.size(), (k * n.next_multiple_of(64) * 4) as u64);
+        assert_eq!(l16.buffer.unwrap().0.size(), (k * n.next_multiple_of(64) * 2) as u64);
     }
     // A 64 x 64 f16 weight (8192 bytes) passed off as 64 x 128 in f16 (needs 16384) and as 64 x 64
     // in f32 (needs 16384).
-    let buffer = linear(&ctx, 64, 64, &vec![0.0; 64 * 64], None, WeightStorage::F16).w_t.buffer;
+    let buffer = linear(&ctx, 64, 64, &vec![0.0; 64 * 64], None, Stored::F16).buffer.unwrap().0;
     let (x, y) = (ctx.tensor("x", &[1, 64]).unwrap(), ctx.tensor("y", &[1, 128]).unwrap());
     let mut plan = PlanBuilder::new(&ctx);
     for (shape, storage, ok) in
-        [([64, 64], WeightStorage::F16, true), ([64, 128], WeightStorage::F16, false), ([64, 64], WeightStorage::F32, false)]
+        [([64, 64], WeightLayout::F16Panels, true), ([64, 128], WeightLayout::F16Panels, false), ([64, 64], WeightLayout::F32Rows, false)]
     {
-        let lin = Linear {
-            w_t: robouniview::internals::gpu::GpuTensor { buffer: buffer.clone(), shape: shape.to_vec() },
-            bias: None,
-            storage,
-            texture: None,
-        };
+        let lin = Linear { k: shape[0], n: shape[1], buffer: Some((buffer.clone(), storage)), texture: None, bias: None };
         let y = MatView { t: &y, offset: 0, ld: shape[1] };
         let r = matmul_with(&mut plan, MatmulVariant::Naive, x.mat(), 1, &lin, y, Activation::None, false);
         assert_eq!(r.is_ok(), ok, "{shape:?} {storage:?}: {r:?}");
@@ -504,12 +533,10 @@ fn matmul_gemv_ragged_shapes() {
     let ctx = context();
     let mut rng = Rng::new(11);
     let all = [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 21, 24, 27, 29, 31, 32, 33, 45, 70];
-    for (storage, ms) in
-        [(WeightStorage::F16, &all[..]), (WeightStorage::F32Panels, &[1, 3, 10, 13, 32, 45]), (WeightStorage::F32, &[2, 9, 27, 70])]
-    {
+    for (storage, ms) in [(Stored::F16, &all[..]), (Stored::F32Panels, &[1, 3, 10, 13, 32, 45]), (Stored::F32, &[2, 9, 27, 70])] {
         for (i, &m) in ms.iter().enumerate() {
             let k = [8, 17, 64, 100, 3, 128, 40][i % 7];
-            let n = if storage == WeightStorage::F32 { [8, 136, 72, 200, 64][i % 5] } else { [5, 136, 72, 200, 70, 1, 129][i % 7] };
+            let n = if storage == Stored::F32 { [8, 136, 72, 200, 64][i % 5] } else { [5, 136, 72, 200, 70, 1, 129][i % 7] };
             check_matmul(&ctx, MatmulVariant::CpuGemv, storage, m, k, n, acts()[i % 6], i % 2 == 0, i % 3 == 0, &mut rng);
         }
     }
@@ -525,15 +552,15 @@ fn matmul_cpu_family_picks_gemv_for_few_rows() {
     // Above 32 rows, f16 weights and weights in textures read x from a texture too, copied in
     // first (a stage of its own when profiling). Blocks of 32 rows and then the rest, each with
     // the text of its row class (`_r8`, `_r16`, `_r32`).
-    let cases: [(WeightStorage, usize, &[&str]); 8] = [
-        (WeightStorage::F32Panels, 1, &["matmul_cpu_gemv_panels_r8"]),
-        (WeightStorage::F32Panels, 32, &["matmul_cpu_gemv_panels_r32"]),
-        (WeightStorage::F32Panels, 33, &["matmul_cpu_panels_r32", "matmul_cpu_panels_r8"]),
-        (WeightStorage::F16, 12, &["matmul_cpu_gemv_f16_r16"]),
-        (WeightStorage::F16, 9, &["matmul_cpu_gemv_f16_r16"]),
-        (WeightStorage::F16, 33, &["matmul_cpu_f16_xtex_r32", "matmul_cpu_f16_xtex_r8"]),
-        (WeightStorage::F32Texture, 50, &["matmul_cpu_texture_xtex_r32", "matmul_cpu_texture_xtex_r32"]),
-        (WeightStorage::F16Texture, 40, &["matmul_cpu_f16_texture_xtex_r32", "matmul_cpu_f16_texture_xtex_r8"]),
+    let cases: [(Stored, usize, &[&str]); 8] = [
+        (Stored::F32Panels, 1, &["matmul_cpu_gemv_panels_r8"]),
+        (Stored::F32Panels, 32, &["matmul_cpu_gemv_panels_r32"]),
+        (Stored::F32Panels, 33, &["matmul_cpu_panels_r32", "matmul_cpu_panels_r8"]),
+        (Stored::F16, 12, &["matmul_cpu_gemv_f16_r16"]),
+        (Stored::F16, 9, &["matmul_cpu_gemv_f16_r16"]),
+        (Stored::F16, 33, &["matmul_cpu_f16_xtex_r32", "matmul_cpu_f16_xtex_r8"]),
+        (Stored::F32Texture, 50, &["matmul_cpu_texture_xtex_r32", "matmul_cpu_texture_xtex_r32"]),
+        (Stored::F16Texture, 40, &["matmul_cpu_f16_texture_xtex_r32", "matmul_cpu_f16_texture_xtex_r8"]),
     ];
     for (storage, m, want) in cases {
         let xtex = want[0].contains("_xtex");
@@ -897,7 +924,7 @@ fn bad_shapes_are_errors_not_panics() {
     let ctx = context();
     let x = ctx.tensor("x", &[4, 8]).unwrap();
     let y = ctx.tensor("y", &[4, 3]).unwrap();
-    let lin = Linear { w_t: ctx.tensor("w", &[8, 5]).unwrap(), bias: None, storage: WeightStorage::F32, texture: None };
+    let lin = Linear::rows(ctx.tensor("w", &[8, 5]).unwrap(), None).unwrap();
     let mut plan = PlanBuilder::new(&ctx);
     assert!(ops::matmul(&mut plan, x.mat(), 4, &lin, y.mat(), Activation::None, false).is_err());
     let shape = AttentionShape::fused_qkv(2, 10, 4, 6); // head_dim 6 is not vec4-aligned
@@ -957,17 +984,15 @@ fn matmul_lstm_matches_reference() {
     let cpu = ops::texture_only_supported(&ctx);
     let mut cases = vec![];
     for variant in [MatmulVariant::CpuGemv, MatmulVariant::Gpu, MatmulVariant::Naive] {
-        for storage in
-            [WeightStorage::F32, WeightStorage::F32Panels, WeightStorage::F16, WeightStorage::F32Texture, WeightStorage::F16Texture]
-        {
+        for storage in [Stored::F32, Stored::F32Panels, Stored::F16, Stored::F32Texture, Stored::F16Texture] {
             cases.push((variant, storage, [8, 36][cases.len() % 2]));
         }
     }
     if cpu {
-        cases.push((MatmulVariant::CpuGemv, WeightStorage::F32TextureOnly, 36));
-        cases.push((MatmulVariant::CpuGemv, WeightStorage::F16TextureOnly, 1024));
+        cases.push((MatmulVariant::CpuGemv, Stored::F32TextureOnly, 36));
+        cases.push((MatmulVariant::CpuGemv, Stored::F16TextureOnly, 1024));
     }
-    cases.push((MatmulVariant::Gpu, WeightStorage::F16, 1024));
+    cases.push((MatmulVariant::Gpu, Stored::F16, 1024));
     for (variant, storage, h) in cases {
         let n = 4 * h;
         let w = rng.vec(h * n, 1.0 / (h as f32).sqrt());
@@ -1014,15 +1039,15 @@ fn matmul_lstm_matches_reference() {
         // Which path ran: one fused dispatch, or the product and the cell.
         let fused = names.iter().any(|s| s.contains("_lstm"));
         let want_fused = match variant {
-            MatmulVariant::CpuGemv => storage != WeightStorage::F32 && cpu,
-            MatmulVariant::Gpu => storage != WeightStorage::F32 && ctx.features.contains(wgpu::Features::SUBGROUP),
+            MatmulVariant::CpuGemv => storage != Stored::F32 && cpu,
+            MatmulVariant::Gpu => storage != Stored::F32 && ctx.features.contains(wgpu::Features::SUBGROUP),
             _ => false,
         };
         assert_eq!(fused, want_fused, "{what}");
         assert_eq!(names.iter().filter(|s| s.ends_with("/lstm_cell")).count(), usize::from(!fused), "{what}");
     }
     // A W_hh whose shape is not [hidden, 4 hidden] of the cell, and an h row past the buffer.
-    let lin = linear(&ctx, 8, 32, &vec![0.1; 8 * 32], None, WeightStorage::F32Panels);
+    let lin = linear(&ctx, 8, 32, &vec![0.1; 8 * 32], None, Stored::F32Panels);
     let (x, g, c, hout) =
         (ctx.tensor("x", &[8]).unwrap(), ctx.tensor("g", &[32]).unwrap(), ctx.tensor("c", &[4]).unwrap(), ctx.tensor("h", &[8]).unwrap());
     let mut plan = PlanBuilder::new(&ctx);

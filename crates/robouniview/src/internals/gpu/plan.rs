@@ -10,7 +10,7 @@ use super::GpuContext;
 use crate::error::{Error, Result};
 
 /// A resource bound to a dispatch (bindings 1..): a storage buffer, or a texture (the matmul
-/// weights of [`crate::ops::WeightStorage::F32Texture`]).
+/// weights held as textures, [`crate::ops::Placement`]).
 #[derive(Clone, Debug)]
 pub enum Binding {
     Buffer(wgpu::Buffer),

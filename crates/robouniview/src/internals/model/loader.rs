@@ -278,8 +278,8 @@ pub struct Loader<'a> {
     src: &'a dyn WeightSource,
     /// How Linear weights (not biases, norms, embeddings or other tensors) are stored on the GPU.
     storage: WeightStorage,
-    /// Whether the context can hold weights as textures alone ([`crate::ops::texture_only_supported`]).
-    texture_only: bool,
+    /// Where the context holds weights ([`crate::ops::placement_for`]).
+    placement: crate::ops::Placement,
     expected: HashMap<String, Vec<usize>>,
     read: RefCell<HashSet<String>>,
     progress: Progress,
@@ -327,8 +327,8 @@ impl<'a> Loader<'a> {
     pub fn new(ctx: &'a GpuContext, src: &'a dyn WeightSource, storage: WeightStorage, specs: &[TensorSpec]) -> Self {
         let expected = specs.iter().map(|s| (s.name.clone(), s.shape.clone())).collect();
         let progress = Progress { total: src.bytes(specs), done: Cell::new(0), show: false, shown: Cell::new(u64::MAX) };
-        let texture_only = crate::ops::texture_only_supported(ctx);
-        Self { ctx, src, storage, texture_only, expected, read: RefCell::new(HashSet::new()), progress }
+        let placement = crate::ops::placement_for(ctx);
+        Self { ctx, src, storage, placement, expected, read: RefCell::new(HashSet::new()), progress }
     }
 
     /// Report progress on stderr when the model is large (over 256 MB): a redrawn line on a
@@ -426,8 +426,7 @@ impl Store<Gpu> for Loader<'_> {
             return Err(Error::shape("loader", format!("`{}`: {n} outputs do not split into {groups} gate blocks", w.name)));
         }
         let v = interleave(v, n, k, groups);
-        let storage = crate::ops::loaded_storage(self.storage, self.texture_only);
-        let mut lin = Linear::upload(self.ctx, &w.name, k, n, &transpose(&v, n, k), None, storage)?;
+        let mut lin = Linear::upload(self.ctx, &w.name, k, n, &transpose(&v, n, k), None, self.storage, self.placement)?;
         drop(v);
         self.uploaded(w);
         lin.bias = match parts.biases.split_first() {

@@ -8,8 +8,8 @@ use super::loader::{Gpu, HasWeights, Kind, LinearParts, Loader, Scope};
 use super::probe::{Part, Probe, Stepwise};
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuTensor, PlanBuilder};
-use crate::ops::WeightStorage;
 use crate::ops::{self, AttentionShape};
+use crate::ops::{Placement, WeightStorage};
 use crate::weights::{Init, WeightSource};
 
 struct Block<K: Kind> {
@@ -121,10 +121,10 @@ impl Vit {
     }
 
     /// How each matmul weight ended up stored: conv1, then each block's in_proj, out_proj, c_fc,
-    /// c_proj (texture-only on the `cpu` tier with f32 weights, see [`crate::ops::texture_only_supported`]).
-    pub fn weight_storages(&self) -> Vec<WeightStorage> {
+    /// c_proj (texture-only on the `cpu` tier, see [`crate::ops::texture_only_supported`]).
+    pub fn weight_storages(&self) -> Vec<(WeightStorage, Placement)> {
         let blocks = self.w.blocks.iter().flat_map(|b| [&b.in_proj, &b.out_proj, &b.c_fc, &b.c_proj]);
-        std::iter::once(&self.w.conv1).chain(blocks).map(|l| l.storage).collect()
+        std::iter::once(&self.w.conv1).chain(blocks).map(|l| (l.storage(), l.placement())).collect()
     }
 
     /// This step's images, normalized `[B, 3, S, S]` (what

@@ -4,7 +4,7 @@
 //! kv = k~^T [v | 1] (the 1-column gives sum_j k~_j) and num = q~ kv, then a division by the
 //! clamped denominator. The re-weighted features come from `cosformer_feats.wgsl`.
 
-use super::matmul::{matmul, Activation, Linear, MatView, WeightStorage};
+use super::matmul::{matmul, Activation, Linear, MatView};
 use super::params::{CosformerFeatsParams, CosformerNormParams};
 use super::{groups_for, product, u32_of};
 use crate::error::{Error, Result};
@@ -30,9 +30,10 @@ pub struct Cosformer {
     trig: GpuTensor,
     qf: GpuTensor,
     kt: GpuTensor,
-    /// Per head: [v_h | 1 | 0...] `[seq, pad]` and kv_h `[2hd, pad]`, as matmul weights.
-    vaug: Vec<Linear>,
-    kv: Vec<Linear>,
+    /// Per head: [v_h | 1 | 0...] `[seq, pad]` and kv_h `[2hd, pad]`, which the products also
+    /// read as `[K, N]` row weights (`Linear::rows`).
+    vaug: Vec<GpuTensor>,
+    kv: Vec<GpuTensor>,
     num: GpuTensor,
 }
 
@@ -46,18 +47,8 @@ impl Cosformer {
         let mut vaug = Vec::new();
         let mut kv = Vec::new();
         for h in 0..heads {
-            vaug.push(Linear {
-                w_t: ctx.tensor(&format!("cosformer.vaug.{h}"), &[seq, pad])?,
-                bias: None,
-                storage: WeightStorage::F32,
-                texture: None,
-            });
-            kv.push(Linear {
-                w_t: ctx.tensor(&format!("cosformer.kv.{h}"), &[f, pad])?,
-                bias: None,
-                storage: WeightStorage::F32,
-                texture: None,
-            });
+            vaug.push(ctx.tensor(&format!("cosformer.vaug.{h}"), &[seq, pad])?);
+            kv.push(ctx.tensor(&format!("cosformer.kv.{h}"), &[f, pad])?);
         }
         Ok(Self {
             seq,
@@ -99,16 +90,16 @@ impl Cosformer {
         plan.dispatch(&feats, &fp(0, 0)?, &[&q.buffer, &self.trig.buffer, &self.qf.buffer], n(seq * heads * f)?);
         plan.dispatch(&feats, &fp(1, 0)?, &[&k.buffer, &self.trig.buffer, &self.kt.buffer], n(heads * f * seq)?);
         for h in 0..heads {
-            plan.dispatch(&feats, &fp(2, h)?, &[&v.buffer, &self.trig.buffer, &self.vaug[h].w_t.buffer], n(seq * pad)?);
+            plan.dispatch(&feats, &fp(2, h)?, &[&v.buffer, &self.trig.buffer, &self.vaug[h].buffer], n(seq * pad)?);
         }
         for h in 0..heads {
             // kv_h [2hd, pad] = kt_h [2hd, seq] x vaug_h [seq, pad]
             let kt_h = MatView { t: &self.kt, offset: h * f * seq, ld: seq };
-            matmul(plan, kt_h, f, &self.vaug[h], self.kv[h].w_t.mat(), Activation::None, false)?;
+            matmul(plan, kt_h, f, &Linear::rows(self.vaug[h].clone(), None)?, self.kv[h].mat(), Activation::None, false)?;
             // num_h [seq, pad] = qf_h [seq, 2hd] x kv_h [2hd, pad]
             let qf_h = MatView { t: &self.qf, offset: h * f, ld: heads * f };
             let num_h = MatView { t: &self.num, offset: h * seq * pad, ld: pad };
-            matmul(plan, qf_h, seq, &self.kv[h], num_h, Activation::None, false)?;
+            matmul(plan, qf_h, seq, &Linear::rows(self.kv[h].clone(), None)?, num_h, Activation::None, false)?;
         }
         let norm = ctx.kernel(&kernels::COSFORMER_NORM, &[])?;
         let np = CosformerNormParams { seq: base.seq, heads: base.heads, head_dim: base.head_dim, pad: base.pad };

@@ -95,5 +95,5 @@ pub use attention::{attention, attention_kv, attention_with, AttentionShape, Att
 pub use elementwise::{add, add_slices, copy, lstm_cell, max_rows, patchify, scale_rows, vit_embed};
 pub use finite::check_finite;
 pub use layernorm::{layernorm, layernorm_groups};
-pub use matmul::{loaded_storage, matmul, matmul_lstm, texture_only_supported, Linear, MatmulVariant, WeightStorage};
+pub use matmul::{matmul, matmul_lstm, placement_for, texture_only_supported, Linear, MatmulVariant, Placement, WeightStorage};
 pub use params::Activation;

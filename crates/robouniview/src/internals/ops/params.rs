@@ -31,7 +31,7 @@ kernel_constants! {
     pub const MATMUL_HAS_BIAS: u32 = 0x100;
     /// Matmul flags bit 9: add into y (a fused residual).
     pub const MATMUL_ACCUMULATE: u32 = 0x200;
-    /// Texels per row of a weight stored as a texture ([`crate::ops::WeightStorage::F32Texture`]).
+    /// Texels per row of a weight stored as a texture ([`crate::ops::Placement`]).
     pub const TEXTURE_WIDTH: u32 = 2048;
 }
 

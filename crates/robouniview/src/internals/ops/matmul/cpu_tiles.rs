@@ -4,7 +4,7 @@
 //! (`cpu_gemv`) is the same template with 16 columns per lane and shares [`record_blocks`].
 
 use super::{cpu_kernels_run_on, cpu_rows, dispatch_rows, kernel, storage_texture_readable, MatView, MatmulKey, Product, RowClass};
-use super::{Linear, WeightStorage};
+use super::{Linear, WeightLayout};
 use crate::error::Result;
 use crate::gpu::{Binding, GpuContext, PlanBuilder};
 use crate::ops::params::TEXTURE_WIDTH;
@@ -21,7 +21,7 @@ pub(super) const COLS: usize = 64;
 /// subgroup broadcasts, so the adapter must have subgroups of at least 8.
 pub(super) fn supports(ctx: &GpuContext, x: &MatView, m: usize, lin: &Linear) -> bool {
     let x_end = (x.offset + (m - 1) * x.ld + lin.k()) as u64 * 4;
-    let n_ok = lin.n().is_multiple_of(8) || lin.storage != WeightStorage::F32;
+    let n_ok = lin.n().is_multiple_of(8) || lin.texture.is_some() || lin.has_panels();
     cpu_kernels_run_on(ctx) && n_ok && x_end <= x.t.buffer.size() / 32 * 32
 }
 
@@ -38,7 +38,7 @@ fn x_texels(x: &MatView, m: usize, k: usize) -> usize {
 /// textures. The copy reads at most to the next 16-byte boundary past x's last float, which
 /// `supports` keeps inside the buffer.
 pub(super) fn x_texture_supports(ctx: &GpuContext, x: &MatView, m: usize, lin: &Linear) -> bool {
-    let layout = lin.texture.is_some() || lin.storage == WeightStorage::F16;
+    let layout = lin.texture.is_some() || lin.buffer_layout() == Some(WeightLayout::F16Panels);
     let aligned = x.offset.is_multiple_of(8) && x.ld.is_multiple_of(8);
     let max = ctx.limits.max_texture_dimension_2d as usize;
     let rows = x_texels(x, m, lin.k()).div_ceil(TEXTURE_WIDTH as usize);
@@ -64,7 +64,7 @@ pub(super) fn record(plan: &mut PlanBuilder, mut p: Product, key: MatmulKey) -> 
 /// reads one.
 pub(super) fn record_blocks(plan: &mut PlanBuilder, mut p: Product, key: MatmulKey, cols: usize) -> Result<()> {
     let ctx = plan.ctx();
-    if let (super::WeightLayout::F32Texture | super::WeightLayout::F16Texture, Some(t)) = (key.weights, &p.lin.texture) {
+    if let (WeightLayout::F32Texture | WeightLayout::F16Texture, Some((t, _))) = (key.weights, &p.lin.texture) {
         p.bindings[1] = Binding::Texture(t.clone());
     }
     let x_aligned = p.x.offset.is_multiple_of(8) && p.x.ld.is_multiple_of(8);

@@ -1,7 +1,7 @@
 //! Cooperative 8x8 f32 matrices (`shaders/matmul_gpu_coop.wgsl`, unproven: no adapter here has
 //! them): 32x32 output tiles, one subgroup per workgroup.
 
-use super::{dispatch_rows, kernel, Linear, MatmulKey, Product, WeightStorage};
+use super::{dispatch_rows, kernel, Linear, MatmulKey, Product};
 use crate::error::Result;
 use crate::gpu::{GpuContext, PlanBuilder};
 
@@ -10,7 +10,7 @@ const TILE: usize = 32;
 
 /// Panel weights on a device with 8x8x8 f32 cooperative matrices.
 pub(super) fn supports(ctx: &GpuContext, lin: &Linear) -> bool {
-    lin.storage != WeightStorage::F32 && ctx.has_cooperative_f32_8x8()
+    lin.has_panels() && ctx.has_cooperative_f32_8x8()
 }
 
 pub(super) fn record(plan: &mut PlanBuilder, p: Product, key: MatmulKey) -> Result<()> {

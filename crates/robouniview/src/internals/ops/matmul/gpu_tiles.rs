@@ -12,12 +12,12 @@ const _: () = assert!(TILE == 2 * PANEL);
 
 /// Panel weights (`[K, N]` rows run `gpu_tiles64`).
 pub(super) fn supports(lin: &Linear) -> bool {
-    lin.storage != WeightStorage::F32
+    lin.has_panels()
 }
 
 /// The f16-operand variant: f16 weights on a device with SHADER_F16.
 pub(super) fn f16_supports(ctx: &GpuContext, lin: &Linear) -> bool {
-    ctx.features.contains(wgpu::Features::SHADER_F16) && lin.storage.is_f16()
+    ctx.features.contains(wgpu::Features::SHADER_F16) && lin.storage() == WeightStorage::F16
 }
 
 pub(super) fn record(plan: &mut PlanBuilder, p: Product, key: MatmulKey) -> Result<()> {

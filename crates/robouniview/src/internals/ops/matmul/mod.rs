@@ -5,9 +5,9 @@
 //!
 //! Weights are stored as f32 or, optionally, f16 ([`WeightStorage`]): half the memory and half
 //! the weight traffic. Uploaded weights are laid out in 64-column panels (see [`f32_panels`],
-//! [`f16_panels`]): the columns a workgroup of the tiled kernels computes are then one
-//! contiguous stream. Weights that other kernels write (cosFormer's per-head kv) stay `[K, N]`
-//! rows ([`WeightStorage::F32`]). Every kernel has a variant per layout (`matmul_*`,
+//! [`f16_panels`]), in a buffer, a texture or both ([`Placement`]): the columns a workgroup of
+//! the tiled kernels computes are then one contiguous stream. Weights that other kernels write
+//! (cosFormer's per-head kv) stay `[K, N]` f32 rows ([`Linear::rows`]). Every kernel has a variant per layout (`matmul_*`,
 //! `matmul_*_panels`, `matmul_*_f16`, the `W` define of `shaders/matmul_*.wgsl`); the f16 ones
 //! widen the halves with `unpack2x16float` (core WGSL, so no adapter feature is needed): x,
 //! bias, y and the accumulation stay f32.
@@ -164,98 +164,112 @@ impl MatmulVariant {
     }
 }
 
-/// How a Linear layer's weight is stored on the GPU. As an upload option (`PolicyOptions`,
-/// [`Linear::upload`]) it is the precision, f32 or f16; a [`Linear`] records the layout too.
+/// The precision matmul weights are stored in on the device (`PolicyOptions::weight_storage`).
+/// How they are laid out (64-column panels, in a buffer, a texture or both) is the runtime's
+/// choice per adapter ([`Placement`]), not the user's.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum WeightStorage {
-    /// One f32 per weight. A `Linear` with this storage holds `[K, N]` rows, the layout other
-    /// kernels write; [`Linear::upload`] lays f32 weights out as [`Self::F32Panels`].
+    /// One f32 per weight.
     #[default]
     F32,
-    /// Rounded to f16 (round to nearest even), two per u32, in 64-column panels: half the
-    /// memory and traffic. The kernels widen each half to f32 and accumulate in f32.
+    /// Rounded to f16 (round to nearest even), two per u32: half the memory and traffic. The
+    /// kernels widen each half to f32 and accumulate in f32.
     F16,
-    /// One f32 per weight in 64-column panels (see [`f32_panels`]): what f32 weights are
-    /// uploaded as.
-    F32Panels,
-    /// [`Self::F32Panels`], plus the same bytes in a read-only storage texture that the CPU
-    /// kernels (`matmul_cpu_texture`, `matmul_cpu_gemv_texture`) read instead of the buffer: on
-    /// lavapipe a texel load costs about half a storage load with a computed offset
-    /// (docs/kernels.md, "Weights through textures"). Every other kernel reads the buffer, so the
-    /// weight takes twice the memory. Weights too large for one texture are uploaded as
-    /// [`Self::F32Panels`].
-    F32Texture,
-    /// The texture of [`Self::F32Texture`] alone, no buffer: what every f32 weight is loaded as
-    /// on the `cpu` tier (see [`texture_only_supported`]), where every product runs a CPU kernel.
-    /// Any other kernel has no weights to read, so a product that resolves to one (a forced
-    /// variant) is an error. Weights too large for one texture are uploaded as
-    /// [`Self::F32Panels`].
-    F32TextureOnly,
-    /// [`Self::F16`], plus the same bytes in a read-only rgba32uint storage texture (8 halves per
-    /// texel) that the CPU kernels read instead of the buffer (`matmul_cpu_f16_texture`,
-    /// `matmul_cpu_gemv_f16_texture`). Weights too large for one texture are uploaded as
-    /// [`Self::F16`].
-    F16Texture,
-    /// The texture of [`Self::F16Texture`] alone, no buffer: what f16 weights asked for as
-    /// [`Self::F16Texture`] are loaded as on the `cpu` tier (see [`texture_only_supported`]).
-    /// Weights too large for one texture are uploaded as [`Self::F16`].
-    F16TextureOnly,
 }
 
-impl WeightStorage {
-    /// Bytes of a `[K, N]` weight in this storage (panels: N padded to a multiple of 64).
+/// Where [`Linear::upload`] holds a weight's panels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Placement {
+    /// A storage buffer, which every kernel reads.
+    Buffer,
+    /// A buffer and the same bytes in a read-only storage texture, which the CPU kernels read
+    /// instead (on lavapipe a texel load costs about half a storage load with a computed offset:
+    /// docs/kernels.md, "Weights through textures"); twice the memory. Tests and benchmarks.
+    BufferAndTexture,
+    /// The texture alone, no buffer: what every weight is loaded as on the `cpu` tier (see
+    /// [`placement_for`]), where every product runs a CPU kernel. A product that resolves to
+    /// another kernel (a forced variant) is an error.
+    TextureOnly,
+}
+
+impl WeightLayout {
+    /// Bytes of a `[K, N]` weight in this layout (panels: N padded to a multiple of 64).
     pub fn bytes(self, k: usize, n: usize) -> usize {
         match self {
-            Self::F32 => k * n * 4,
-            Self::F16 | Self::F16Texture | Self::F16TextureOnly => k * n.next_multiple_of(PANEL) * 2,
-            Self::F32Panels | Self::F32Texture | Self::F32TextureOnly => k * n.next_multiple_of(PANEL) * 4,
+            Self::F32Rows => k * n * 4,
+            Self::F16Panels | Self::F16Texture => k * n.next_multiple_of(PANEL) * 2,
+            Self::F32Panels | Self::F32Texture => k * n.next_multiple_of(PANEL) * 4,
         }
     }
 
-    /// The `W` define of the matmul templates: 0 f32 rows, 1 f32 panels, 2 f16 panels.
-    fn layout(self) -> usize {
-        match self {
-            Self::F32 => 0,
-            Self::F32Panels | Self::F32Texture | Self::F32TextureOnly => 1,
-            Self::F16 | Self::F16Texture | Self::F16TextureOnly => 2,
-        }
-    }
-
-    /// Whether the weight is held as a texture alone, with no buffer.
-    pub fn texture_only(self) -> bool {
-        matches!(self, Self::F32TextureOnly | Self::F16TextureOnly)
-    }
-
-    /// Whether the weight is stored as halves.
     pub fn is_f16(self) -> bool {
-        matches!(self, Self::F16 | Self::F16Texture | Self::F16TextureOnly)
+        matches!(self, Self::F16Panels | Self::F16Texture)
     }
 }
 
-/// A linear layer on the GPU: `w_t` is `[K, N]`, `bias` `[N]` (always f32). With panel storage
-/// ([`WeightStorage::F16`], [`WeightStorage::F32Panels`]) `w_t.shape` is still `[K, N]` but its
-/// buffer holds panels (see the module docs): it is read by the matmul kernels only, not by
-/// [`GpuContext::read`].
+/// A linear layer on the GPU: a `[K, N]` weight, `bias` `[N]` (always f32). The weight is held in
+/// a buffer, a texture or both, each with its layout ([`WeightLayout`]: `[K, N]` f32 rows for
+/// weights other kernels write, else 64-column panels, read by the matmul kernels only).
 #[derive(Clone, Debug)]
 pub struct Linear {
-    pub w_t: GpuTensor,
+    pub k: usize,
+    pub n: usize,
+    /// The weight in a buffer: f32 rows, f32 panels or f16 panels.
+    pub buffer: Option<(wgpu::Buffer, WeightLayout)>,
+    /// The panels' bytes in a texture: f32 or f16 texture.
+    pub texture: Option<(wgpu::TextureView, WeightLayout)>,
     pub bias: Option<GpuTensor>,
-    pub storage: WeightStorage,
-    /// The weight's panels as a texture ([`WeightStorage::F32Texture`], [`WeightStorage::F32TextureOnly`];
-    /// with the latter `w_t.buffer` is the context's 16-byte placeholder).
-    pub texture: Option<wgpu::TextureView>,
 }
 
 impl Linear {
     pub fn k(&self) -> usize {
-        self.w_t.shape[0]
+        self.k
     }
     pub fn n(&self) -> usize {
-        self.w_t.shape[1]
+        self.n
     }
 
-    /// Upload a `[K, N]` (already transposed) f32 weight in `storage`, in 64-column panels
-    /// (f16: rounded to nearest even by `half`'s `f16::from_f32`; f32 becomes [`WeightStorage::F32Panels`]).
+    /// The precision it is held in.
+    pub fn storage(&self) -> WeightStorage {
+        let layout = self.buffer.as_ref().map(|b| b.1).or(self.texture.as_ref().map(|t| t.1));
+        if layout.is_some_and(WeightLayout::is_f16) {
+            WeightStorage::F16
+        } else {
+            WeightStorage::F32
+        }
+    }
+
+    /// Where it is held.
+    pub fn placement(&self) -> Placement {
+        match (&self.buffer, &self.texture) {
+            (Some(_), Some(_)) => Placement::BufferAndTexture,
+            (None, Some(_)) => Placement::TextureOnly,
+            _ => Placement::Buffer,
+        }
+    }
+
+    /// The layout of its buffer, if it has one.
+    pub fn buffer_layout(&self) -> Option<WeightLayout> {
+        self.buffer.as_ref().map(|b| b.1)
+    }
+
+    /// Whether its buffer holds panels (every kernel but the CPU ones and `matmul_gpu` needs them).
+    pub fn has_panels(&self) -> bool {
+        matches!(self.buffer_layout(), Some(WeightLayout::F32Panels | WeightLayout::F16Panels))
+    }
+
+    /// A `[K, N]` f32 tensor as it is (rows: weights that other kernels write).
+    pub fn rows(w_t: GpuTensor, bias: Option<GpuTensor>) -> Result<Self> {
+        let &[k, n] = w_t.shape.as_slice() else {
+            return Err(Error::shape("linear", format!("a weight is [K, N], not {:?}", w_t.shape)));
+        };
+        Ok(Self { k, n, buffer: Some((w_t.buffer, WeightLayout::F32Rows)), texture: None, bias })
+    }
+
+    /// Upload a `[K, N]` (already transposed) f32 weight in 64-column panels, in `storage`'s
+    /// precision (f16: rounded to nearest even by `half`'s `f16::from_f32`), held as `placement`
+    /// says; a weight too large for one texture is held in a buffer alone.
+    #[allow(clippy::too_many_arguments)]
     pub fn upload(
         ctx: &GpuContext,
         label: &str,
@@ -264,6 +278,7 @@ impl Linear {
         w_t: &[f32],
         bias: Option<GpuTensor>,
         storage: WeightStorage,
+        placement: Placement,
     ) -> Result<Self> {
         if w_t.len() != k * n {
             return Err(Error::BadInput {
@@ -271,45 +286,44 @@ impl Linear {
                 message: format!("{} values for [{k}, {n}]", w_t.len()),
             });
         }
-        let (buffer, storage, texture) = match storage {
-            WeightStorage::F32 | WeightStorage::F32Panels => {
-                (ctx.upload_bytes(label, bytemuck::cast_slice(&f32_panels(w_t, k, n)))?, WeightStorage::F32Panels, None)
+        let (buffer, texture) = match storage {
+            WeightStorage::F32 => {
+                let layouts = (WeightLayout::F32Panels, WeightLayout::F32Texture);
+                hold(ctx, label, f32_panels(w_t, k, n), wgpu::TextureFormat::Rgba32Float, placement, layouts)?
             }
-            WeightStorage::F32Texture | WeightStorage::F32TextureOnly => {
-                let only = storage == WeightStorage::F32TextureOnly;
-                let kinds = [WeightStorage::F32TextureOnly, WeightStorage::F32Texture, WeightStorage::F32Panels];
-                upload_textured(ctx, label, f32_panels(w_t, k, n), wgpu::TextureFormat::Rgba32Float, only, kinds)?
+            WeightStorage::F16 => {
+                let layouts = (WeightLayout::F16Panels, WeightLayout::F16Texture);
+                hold(ctx, label, f16_panels(w_t, k, n), wgpu::TextureFormat::Rgba32Uint, placement, layouts)?
             }
-            WeightStorage::F16Texture | WeightStorage::F16TextureOnly => {
-                let only = storage == WeightStorage::F16TextureOnly;
-                let kinds = [WeightStorage::F16TextureOnly, WeightStorage::F16Texture, WeightStorage::F16];
-                upload_textured(ctx, label, f16_panels(w_t, k, n), wgpu::TextureFormat::Rgba32Uint, only, kinds)?
-            }
-            WeightStorage::F16 => (ctx.upload_bytes(label, bytemuck::cast_slice(&f16_panels(w_t, k, n)))?, WeightStorage::F16, None),
         };
-        Ok(Self { w_t: GpuTensor { buffer, shape: vec![k, n] }, bias, storage, texture })
+        Ok(Self { k, n, buffer, texture, bias })
     }
 }
 
-/// `panels` as a texture of `format`, with a buffer beside it unless `only`; a weight too large
-/// for one texture gets the buffer alone. `kinds`: the storage of each outcome (texture only,
-/// texture and buffer, buffer only).
-fn upload_textured<T: bytemuck::Pod + Default>(
+type Held = (Option<(wgpu::Buffer, WeightLayout)>, Option<(wgpu::TextureView, WeightLayout)>);
+
+/// `panels` in a buffer, a texture of `format` or both, as `placement` asks; a weight too large for
+/// one texture gets the buffer alone. `layouts`: the buffer's and the texture's.
+fn hold<T: bytemuck::Pod + Default>(
     ctx: &GpuContext,
     label: &str,
     mut panels: Vec<T>,
     format: wgpu::TextureFormat,
-    only: bool,
-    kinds: [WeightStorage; 3],
-) -> Result<(wgpu::Buffer, WeightStorage, Option<wgpu::TextureView>)> {
+    placement: Placement,
+    layouts: (WeightLayout, WeightLayout),
+) -> Result<Held> {
     let len = panels.len();
-    let texture = texture_upload(ctx, label, &mut panels, format)?;
-    let values = bytemuck::cast_slice(&panels[..len]);
-    Ok(match texture {
-        Some(t) if only => (ctx.dummy().clone(), kinds[0], Some(t)),
-        Some(t) => (ctx.upload_bytes(label, values)?, kinds[1], Some(t)),
-        None => (ctx.upload_bytes(label, values)?, kinds[2], None),
-    })
+    let texture = match placement {
+        Placement::Buffer => None,
+        Placement::BufferAndTexture | Placement::TextureOnly => texture_upload(ctx, label, &mut panels, format)?,
+    };
+    let texture = texture.map(|t| (t, layouts.1));
+    let buffer = if texture.is_some() && placement == Placement::TextureOnly {
+        None
+    } else {
+        Some((ctx.upload_bytes(label, bytemuck::cast_slice(&panels[..len]))?, layouts.0))
+    };
+    Ok((buffer, texture))
 }
 
 /// `values` (f32 or f16 panels) as a texture of `format` (rgba32float, or rgba32uint for halves:
@@ -342,12 +356,12 @@ fn texture_upload<T: bytemuck::Pod + Default>(
     Ok(Some(texture.create_view(&wgpu::TextureViewDescriptor::default())))
 }
 
-/// Whether `ctx` can hold weights as textures alone ([`WeightStorage::F32TextureOnly`],
-/// [`WeightStorage::F16TextureOnly`]): the `cpu` tier, whose kernels are the ones that read them,
-/// on an adapter where they run (64-bit integers, subgroups of 8 or more, as `cpu_tiles::supports`
-/// asks) and that offers read-only storage textures of rgba32float and rgba32uint. On that tier
-/// every product resolves to a CPU kernel: the family's choice, and storage buffers end on 32-byte
-/// boundaries (`GpuContext::check_buffer_size`), so `cpu_tiles::supports` holds for every x view.
+/// Whether `ctx` can hold weights as textures alone ([`Placement::TextureOnly`]): the `cpu` tier,
+/// whose kernels are the ones that read them, on an adapter where they run (64-bit integers,
+/// subgroups of 8 or more, as `cpu_tiles::supports` asks) and that offers read-only storage
+/// textures of rgba32float and rgba32uint. On that tier every product resolves to a CPU kernel:
+/// the family's choice, and storage buffers end on 32-byte boundaries
+/// (`GpuContext::check_buffer_size`), so `cpu_tiles::supports` holds for every x view.
 pub fn texture_only_supported(ctx: &GpuContext) -> bool {
     ctx.tier == KernelTier::Cpu
         && storage_texture_readable(ctx, wgpu::TextureFormat::Rgba32Float)
@@ -355,18 +369,17 @@ pub fn texture_only_supported(ctx: &GpuContext) -> bool {
         && cpu_kernels_run_on(ctx)
 }
 
-/// What a weight asked for in `storage` is uploaded as, `texture_only` being
-/// [`texture_only_supported`] for the context: there, every product runs a CPU kernel, and those
-/// read weights from a texture faster than from a buffer, so f32 weights are held as the texture
-/// alone ([`WeightStorage::F32TextureOnly`]; docs/kernels.md, "Weights through textures"), and
-/// f16 weights too ([`WeightStorage::F16TextureOnly`]: one rgba32uint texel holds a lane's 8
-/// halves, one load where f32 takes two; docs/kernels.md, "f16 weights as textures by default").
-/// The model loader and `bench --matmul` both go through here.
-pub fn loaded_storage(storage: WeightStorage, texture_only: bool) -> WeightStorage {
-    match storage {
-        WeightStorage::F32 | WeightStorage::F32Panels | WeightStorage::F32Texture if texture_only => WeightStorage::F32TextureOnly,
-        WeightStorage::F16 | WeightStorage::F16Texture if texture_only => WeightStorage::F16TextureOnly,
-        s => s,
+/// Where a loaded weight is held on `ctx`: where [`texture_only_supported`], every product runs a
+/// CPU kernel, and those read weights from a texture faster than from a buffer, so weights are
+/// held as the texture alone (f32: docs/kernels.md, "Weights through textures"; f16: one
+/// rgba32uint texel holds a lane's 8 halves, one load where f32 takes two, "f16 weights as
+/// textures by default"); elsewhere in a buffer. The model loader and `bench --matmul` both go
+/// through here.
+pub fn placement_for(ctx: &GpuContext) -> Placement {
+    if texture_only_supported(ctx) {
+        Placement::TextureOnly
+    } else {
+        Placement::Buffer
     }
 }
 
@@ -556,26 +569,28 @@ fn record(
             return super::lstm_cell(plan, y.t, y.offset, cell.c, cell.h, cell.h_offset, false);
         }
     }
-    let need = lin.storage.bytes(k, n) as u64;
-    if !lin.storage.texture_only() && lin.w_t.buffer.size() < need {
-        return Err(Error::shape(
-            "matmul",
-            format!("weight {:?} in {:?} needs {need} bytes, its buffer has {}", lin.w_t.shape, lin.storage, lin.w_t.buffer.size()),
-        ));
+    if let Some((buffer, layout)) = &lin.buffer {
+        let need = layout.bytes(k, n) as u64;
+        if buffer.size() < need {
+            return Err(Error::shape(
+                "matmul",
+                format!("weight [{k}, {n}] in {layout:?} needs {need} bytes, its buffer has {}", buffer.size()),
+            ));
+        }
     }
     let bias = lin.bias.as_ref().map(|b| &b.buffer).unwrap_or(ctx.dummy());
-    let mut bindings: Vec<Binding> =
-        [&x.t.buffer, &lin.w_t.buffer, bias, &y.t.buffer].iter().map(|b| Binding::Buffer((*b).clone())).collect();
+    // A weight held as a texture alone binds it in place of the placeholder (the CPU kernels).
+    let w = lin.buffer.as_ref().map(|b| &b.0).unwrap_or(ctx.dummy());
+    let mut bindings: Vec<Binding> = [&x.t.buffer, w, bias, &y.t.buffer].iter().map(|b| Binding::Buffer((*b).clone())).collect();
     if let Some(c) = &lstm {
         bindings.extend([Binding::Buffer(c.c.buffer.clone()), Binding::Buffer(c.h.buffer.clone())]);
     }
     let cpu_variant = matches!(variant, MatmulVariant::CpuTiles | MatmulVariant::CpuTilesXTexture | MatmulVariant::CpuGemv);
-    if lin.storage.texture_only() && (!cpu_variant || lin.texture.is_none()) {
+    if lin.buffer.is_none() && !cpu_variant {
         return Err(Error::shape(
             "matmul",
             format!(
-                "weight {:?} is stored only as a texture, which only the CPU kernels read, but this {m}-row product resolves to {variant:?}",
-                lin.w_t.shape
+                "weight [{k}, {n}] is stored only as a texture, which only the CPU kernels read, but this {m}-row product resolves to {variant:?}"
             ),
         ));
     }
@@ -618,12 +633,12 @@ fn key(variant: MatmulVariant, lin: &Linear, lstm: bool, rows: RowClass) -> Matm
     };
     // The CPU kernels read the weight's texture where it has one; every other kernel its buffer.
     let cpu = matches!(family, Family::CpuTiles | Family::CpuGemv);
-    let weights = match (lin.storage.layout(), lin.texture.is_some() && cpu) {
-        (2, true) => WeightLayout::F16Texture,
-        (_, true) => WeightLayout::F32Texture,
-        (0, false) => WeightLayout::F32Rows,
-        (1, false) => WeightLayout::F32Panels,
-        _ => WeightLayout::F16Panels,
+    let weights = match (&lin.texture, &lin.buffer) {
+        (Some((_, layout)), _) if cpu => *layout,
+        (_, Some((_, layout))) => *layout,
+        // Only a texture, and not a CPU kernel: `record` reports it.
+        (Some((_, layout)), None) => *layout,
+        (None, None) => WeightLayout::F32Rows,
     };
     MatmulKey { family, weights, x_texture: variant == V::CpuTilesXTexture, lstm, rows }
 }
