@@ -289,6 +289,7 @@ fn every_matmul_variant_is_found_by_its_key() {
         ("gpu_tiles_f16", Family::GpuTilesF16),
         ("gpu_gemv", Family::GpuGemv),
         ("gpu_coop", Family::GpuCoop),
+        ("gpu_coop16", Family::GpuCoop16),
     ];
     let layouts =
         [WeightLayout::F32Rows, WeightLayout::F32Panels, WeightLayout::F16Panels, WeightLayout::F32Texture, WeightLayout::F16Texture];

@@ -66,9 +66,11 @@ pub enum KernelTier {
     /// As `Gpu`, with f16 operands (f32 sums) for f16-stored weights. Needs `SHADER_F16`; f32
     /// weights run the `Gpu` kernels, so f32 accuracy is unchanged.
     GpuF16,
-    /// As `GpuF16`, with cooperative (tensor-core) matrices for f32-panel weights where the
-    /// adapter offers 8x8 f32 ones (`Features::EXPERIMENTAL_COOPERATIVE_MATRIX`). Experimental and
-    /// unproven (no adapter here has it): only when forced.
+    /// As `GpuF16`, with cooperative (tensor-core) matrices for panel weights
+    /// (`Features::EXPERIMENTAL_COOPERATIVE_MATRIX`) in the shape the adapter lists: 16x16x16
+    /// with f16 operands and f32 sums (NVIDIA's Vulkan drivers; x and f32 weights are then
+    /// rounded to f16 too, so f32 weights get f16 accuracy: [`GpuContext::rounds_f32_weights_to_f16`]),
+    /// else 8x8x8 f32. Experimental and unproven (no adapter here has them): only when forced.
     GpuCoop,
 }
 
@@ -615,15 +617,19 @@ impl GpuContext {
 
     /// The kernel tier's name (`cpu`, `gpu`, `gpu-f16`, `gpu-coop`), for reports and the bench
     /// JSON; a forced tier whose feature the adapter lacks says so (`gpu-f16 (no SHADER_F16:
-    /// f16 weights run the gpu kernels)`).
+    /// f16 weights run the gpu kernels)`), and `gpu-coop` names its cooperative-matrix shape.
     pub fn describe_kernels(&self) -> String {
         let t = self.tier.name();
         match self.tier {
+            KernelTier::GpuCoop if self.has_cooperative_f16_16x16() => {
+                format!("{t} (16x16x16 f16 cooperative matrices, f32 sums: x and f32 weights rounded to f16)")
+            }
+            KernelTier::GpuCoop if self.has_cooperative_f32_8x8() => format!("{t} (8x8x8 f32 cooperative matrices)"),
             KernelTier::GpuF16 | KernelTier::GpuCoop if !self.features.contains(wgpu::Features::SHADER_F16) => {
                 format!("{t} (no SHADER_F16: f16 weights run the gpu kernels)")
             }
-            KernelTier::GpuCoop if !self.has_cooperative_f32_8x8() => {
-                format!("{t} (no 8x8 f32 cooperative matrices: f32 weights run the gpu kernels)")
+            KernelTier::GpuCoop => {
+                format!("{t} (no 16x16x16 f16 or 8x8x8 f32 cooperative matrices: the gpu-f16 kernels run)")
             }
             _ => t.to_string(),
         }
@@ -631,12 +637,31 @@ impl GpuContext {
 
     /// Whether the device has 8x8x8 f32 cooperative matrices (what `matmul_gpu_coop` uses).
     pub fn has_cooperative_f32_8x8(&self) -> bool {
+        self.has_cooperative(8, wgpu::CooperativeScalarType::F32, wgpu::CooperativeScalarType::F32)
+    }
+
+    /// Whether the device has 16x16x16 cooperative matrices with f16 operands and f32 sums, and
+    /// f16 shader arithmetic (what `matmul_gpu_coop16` uses).
+    pub fn has_cooperative_f16_16x16(&self) -> bool {
+        self.features.contains(wgpu::Features::SHADER_F16)
+            && self.has_cooperative(16, wgpu::CooperativeScalarType::F16, wgpu::CooperativeScalarType::F32)
+    }
+
+    /// Whether the matmuls of this context round x and f32 weights to f16 operands: the
+    /// `gpu-coop` tier where the adapter lists 16x16x16 f16 matrices. Its float outputs then
+    /// agree with the f32 reference to `policy::F16_REL_TOL`, as f16 weights do.
+    pub fn rounds_f32_weights_to_f16(&self) -> bool {
+        self.tier == KernelTier::GpuCoop && self.has_cooperative_f16_16x16()
+    }
+
+    /// Whether the device has `size`^3 cooperative matrices of these types (subgroup scope, the
+    /// only one wgpu lists).
+    fn has_cooperative(&self, size: u32, ab: wgpu::CooperativeScalarType, cr: wgpu::CooperativeScalarType) -> bool {
         self.features.contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX)
-            && self.cooperative_matrices.iter().any(|c| {
-                (c.m_size, c.n_size, c.k_size) == (8, 8, 8)
-                    && c.ab_type == wgpu::CooperativeScalarType::F32
-                    && c.cr_type == wgpu::CooperativeScalarType::F32
-            })
+            && self
+                .cooperative_matrices
+                .iter()
+                .any(|c| (c.m_size, c.n_size, c.k_size) == (size, size, size) && c.ab_type == ab && c.cr_type == cr)
     }
 
     pub fn has_timestamps(&self) -> bool {

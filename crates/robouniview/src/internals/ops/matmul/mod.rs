@@ -24,6 +24,7 @@ use crate::gpu::{AdapterKind, Binding, GpuContext, GpuTensor, KernelTier, PlanBu
 mod cpu_gemv;
 mod cpu_tiles;
 mod gpu_coop;
+mod gpu_coop16;
 mod gpu_gemv;
 mod gpu_tiles;
 mod gpu_tiles64;
@@ -55,8 +56,8 @@ pub enum MatmulVariant {
     CpuGemv,
     /// The GPU family, as the context's tier picks (on a CPU-tier context, as the `gpu` tier):
     /// [`Self::GpuGemv`] for at most [`GEMV_MAX_ROWS`] rows, then [`Self::GpuCoop`] (tier
-    /// `gpu-coop`), [`Self::GpuTilesF16`] (tiers `gpu-f16` and up, f16 weights) or
-    /// [`Self::GpuTiles`].
+    /// `gpu-coop`: [`Self::GpuCoop16`] where the adapter lists that shape),
+    /// [`Self::GpuTilesF16`] (tiers `gpu-f16` and up, f16 weights) or [`Self::GpuTiles`].
     Gpu,
     /// 64x64 workgroup-memory tiles (`matmul_gpu.wgsl`): any shape, offset, stride and layout; the
     /// fallback of every other kernel.
@@ -70,9 +71,14 @@ pub enum MatmulVariant {
     /// One subgroup per 4 columns, lanes splitting K, `subgroupAdd` (`matmul_gpu_gemv.wgsl`);
     /// taller products in blocks of 32 rows. Needs subgroups; otherwise `GpuTiles`.
     GpuGemv,
-    /// Cooperative 8x8 f32 matrices (`matmul_gpu_coop.wgsl`, unproven). Panel weights and an
-    /// adapter with 8x8x8 f32 cooperative matrices; otherwise `GpuTilesF16`.
+    /// Cooperative matrices in the adapter's shape: [`Self::GpuCoop16`] where it lists
+    /// 16x16x16 f16 ones, else 8x8 f32 matrices (`matmul_gpu_coop.wgsl`, unproven): panel
+    /// weights and an adapter with 8x8x8 f32 cooperative matrices; otherwise `GpuTilesF16`.
     GpuCoop,
+    /// Cooperative 16x16x16 matrices, f16 operands (f32 weights rounded too) and f32 sums
+    /// (`matmul_gpu_coop16.wgsl`, unproven). Panel weights, SHADER_F16 and an adapter listing
+    /// that shape; otherwise as `GpuCoop` without it.
+    GpuCoop16,
 }
 
 /// Products of at most this many rows run the row-vector kernel on the CPU family.
@@ -113,6 +119,9 @@ pub enum Family {
     GpuGemv,
     /// `matmul_gpu_coop.wgsl`: 8x8 f32 cooperative matrices (`gpu_coop`).
     GpuCoop,
+    /// `matmul_gpu_coop16.wgsl`: 16x16x16 cooperative matrices, f16 operands, f32 sums
+    /// (`gpu_coop16`).
+    GpuCoop16,
 }
 
 /// How a kernel reads a weight: the `W` define of the matmul templates (0-4 in this order).
@@ -589,6 +598,7 @@ fn record(
         Family::GpuTiles | Family::GpuTilesF16 => gpu_tiles::record(plan, product, key),
         Family::GpuGemv => gpu_gemv::record(plan, product, key),
         Family::GpuCoop => gpu_coop::record(plan, product, key),
+        Family::GpuCoop16 => gpu_coop16::record(plan, product, key),
     }
 }
 
@@ -614,6 +624,7 @@ fn key(variant: MatmulVariant, lin: &Linear, lstm: bool, rows: RowClass) -> Matm
         V::GpuTilesF16 => Family::GpuTilesF16,
         V::GpuGemv => Family::GpuGemv,
         V::GpuCoop => Family::GpuCoop,
+        V::GpuCoop16 => Family::GpuCoop16,
         V::Cpu | V::Gpu | V::GpuTiles64 => Family::GpuTiles64,
     };
     // The CPU kernels read the weight's texture where it has one; every other kernel its buffer.
@@ -655,7 +666,11 @@ fn resolve(ctx: &GpuContext, variant: MatmulVariant, x: &MatView, m: usize, lin:
         V::CpuTiles | V::CpuTilesXTexture | V::CpuGemv if !cpu_tiles::supports(ctx, x, m, lin) => V::GpuTiles64,
         V::CpuTilesXTexture if !cpu_tiles::x_texture_supports(ctx, x, m, lin) => V::CpuTiles,
         V::GpuGemv if !gpu_gemv::supports(ctx) => resolve(ctx, V::GpuTiles, x, m, lin),
+        // The adapter's shape: 16x16x16 f16 where listed, else 8x8 f32, else no cooperative
+        // matrices. A resolved `GpuCoop` is the 8x8 kernel.
+        V::GpuCoop if gpu_coop16::supports(ctx, lin) => V::GpuCoop16,
         V::GpuCoop if !gpu_coop::supports(ctx, lin) => resolve(ctx, V::GpuTilesF16, x, m, lin),
+        V::GpuCoop16 if !gpu_coop16::supports(ctx, lin) => resolve(ctx, V::GpuCoop, x, m, lin),
         V::GpuTilesF16 if !gpu_tiles::f16_supports(ctx, lin) => resolve(ctx, V::GpuTiles, x, m, lin),
         V::GpuTiles | V::GpuTilesF16 if !gpu_tiles::supports(lin) => V::GpuTiles64,
         v => v,
