@@ -9,7 +9,9 @@
 //!
 //! f16 weight storage (`WeightStorage::F16`, the `matmul_*_f16` kernels) is held to the same 1e-5:
 //! the reference then uses the same f16-rounded weights (`w16` below), so the only difference
-//! left is f32 summation order; rounding the weights is tested on its own, exactly.
+//! left is f32 summation order; rounding the weights is tested on its own, exactly. The 16x16x16
+//! f16 cooperative-matrix kernel rounds x and every weight to f16 (its reference too) and is
+//! held to [`COOP16_TOL`].
 use crate::common;
 
 use common::*;
@@ -20,6 +22,16 @@ use robouniview::internals::ops::{
 };
 
 const TOL: f64 = 1e-5;
+
+/// `matmul_gpu_coop16*` (16x16x16 cooperative matrices, f16 operands, f32 sums) against the f64
+/// product of the same f16-rounded x and w. The products of halves are exact, so only the sums
+/// differ, but tensor cores add a block of products to the f32 accumulator with truncation rather
+/// than rounding (measured on NVIDIA's, Fasi et al. 2021): one error of up to 2^-23 of the partial
+/// sum per block, a few blocks per 16-deep step, same-signed, about 2e-5 of the output's scale at
+/// K = 1100 at worst. 1e-4 passes that and still fails an indexing bug (errors of order 1), or a
+/// wrong operand rounding beyond a few values. Against the unrounded f32 operands the kernel is
+/// f16-accurate (about 2^-11 relative per operand), which `verify` judges with the f16 tolerance.
+const COOP16_TOL: f64 = 1e-4;
 
 /// Every matmul kernel that can be forced (`GpuTilesF16` and `GpuCoop` need a context of their
 /// tier with the adapter's feature: see `matmul_gpu_tier_kernels_match_reference`).
@@ -90,7 +102,8 @@ fn check_matmul(
     rng: &mut Rng,
 ) {
     let x = rng.vec(m * k, 1.0);
-    let x_ref = if rounds_x_to_f16(ctx, variant, storage, m) { w16(&x) } else { x.clone() };
+    let coop16 = runs_coop16(ctx, variant, storage, m);
+    let x_ref = if coop16 || rounds_x_to_f16(ctx, variant, storage, m) { w16(&x) } else { x.clone() };
     let w = rng.vec(k * n, 1.0 / (k as f32).sqrt());
     let b = rng.vec(n, 0.5);
     let y0 = rng.vec(m * n, 1.0);
@@ -101,20 +114,40 @@ fn check_matmul(
     matmul_with(&mut plan, variant, xt.mat(), m, &lin, yt.mat(), act.0, acc).unwrap();
     plan.finish().unwrap().run(ctx).unwrap();
     let got = ctx.read(&yt).unwrap();
-    let want = matmul_ref(&x_ref, &stored(&w, storage), bias.then_some(&b[..]), m, k, n, act.1, acc.then_some(&y0[..]));
+    let w_ref = if coop16 { w16(&w) } else { stored(&w, storage) };
+    let want = matmul_ref(&x_ref, &w_ref, bias.then_some(&b[..]), m, k, n, act.1, acc.then_some(&y0[..]));
     let (rel, abs) = rel_err(&got, &want);
-    assert!(rel <= TOL, "{variant:?} {storage:?} {m}x{k}x{n} act {:?} bias {bias} acc {acc}: rel {rel:e} abs {abs:e}", act.0);
+    let tol = if coop16 { COOP16_TOL } else { TOL };
+    assert!(rel <= tol, "{variant:?} {storage:?} {m}x{k}x{n} act {:?} bias {bias} acc {acc}: rel {rel:e} abs {abs:e}", act.0);
+}
+
+/// Whether this product runs `matmul_gpu_coop16*` (as `ops::matmul` resolves it): forced
+/// `GpuCoop16` or `GpuCoop`, or the `gpu-coop` tier's choice for more than 32 rows, for panel
+/// weights on an adapter listing 16x16x16 f16 cooperative matrices (only a `gpu-coop` context
+/// asks for them).
+fn runs_coop16(ctx: &GpuContext, variant: MatmulVariant, storage: WeightStorage, m: usize) -> bool {
+    let picked = match variant {
+        MatmulVariant::GpuCoop16 | MatmulVariant::GpuCoop => true,
+        MatmulVariant::Gpu => {
+            ctx.tier == KernelTier::GpuCoop && (m > ops::matmul::GEMV_MAX_ROWS || !ctx.features.contains(wgpu::Features::SUBGROUP))
+        }
+        _ => false,
+    };
+    picked && storage != WeightStorage::F32 && ctx.has_cooperative_f16_16x16()
 }
 
 /// Whether this product runs `matmul_gpu_tiles_shader_f16`, which rounds x to f16 as well (f16
-/// weights with f16 operands, on an adapter with SHADER_F16, when forced or as the `gpu-f16`
-/// tier's choice for more than 32 rows): the reference then uses the same rounded x, and the
-/// products are exact in f32, so the tolerance stays 1e-5.
+/// weights with f16 operands, on an adapter with SHADER_F16, when forced, as the cooperative
+/// kernels' fallback, or as the `gpu-f16` tier's choice for more than 32 rows): the reference
+/// then uses the same rounded x, and the products are exact in f32, so the tolerance stays 1e-5.
 fn rounds_x_to_f16(ctx: &GpuContext, variant: MatmulVariant, storage: WeightStorage, m: usize) -> bool {
     let tier_f16 = matches!(ctx.tier, KernelTier::GpuF16 | KernelTier::GpuCoop);
+    // Where the context has either shape, panel weights run a cooperative kernel instead.
+    let coop = ctx.has_cooperative_f16_16x16() || ctx.has_cooperative_f32_8x8();
     let tiles = match variant {
-        MatmulVariant::GpuTilesF16 | MatmulVariant::GpuCoop => true,
-        MatmulVariant::Gpu => tier_f16 && (m > ops::matmul::GEMV_MAX_ROWS || !ctx.features.contains(wgpu::Features::SUBGROUP)),
+        MatmulVariant::GpuTilesF16 => true,
+        MatmulVariant::GpuCoop | MatmulVariant::GpuCoop16 => !coop,
+        MatmulVariant::Gpu => tier_f16 && !coop && (m > ops::matmul::GEMV_MAX_ROWS || !ctx.features.contains(wgpu::Features::SUBGROUP)),
         _ => false,
     };
     tiles && storage.is_f16() && ctx.features.contains(wgpu::Features::SHADER_F16)
@@ -278,36 +311,101 @@ fn matmul_gpu_tier_kernels_match_reference() {
     }
 }
 
+/// The cooperative-matrix kernels on a `gpu-coop` context (the only one that asks for the
+/// feature) against the f64 reference, in every weight layout: `GpuCoop16` (16x16x16 f16
+/// operands, [`COOP16_TOL`]) and `GpuCoop` (the adapter's shape) forced, and the tier's own
+/// choice (`Gpu`). Skipped, saying so, on an adapter that lists neither shape (lavapipe: the
+/// fallbacks are tested above); on a GPU that lists one, the first run of that kernel.
+#[test]
+fn matmul_gpu_coop_kernels_match_reference() {
+    let ctx = context_tier(KernelTier::GpuCoop);
+    if !ctx.has_cooperative_f16_16x16() && !ctx.has_cooperative_f32_8x8() {
+        eprintln!(
+            "skipped: {} lists no 16x16x16 f16 or 8x8x8 f32 cooperative matrices ({}; listed: {:?})",
+            ctx.describe(),
+            ctx.describe_kernels(),
+            ctx.cooperative_matrices
+        );
+        return;
+    }
+    eprintln!("{}: {}", ctx.describe(), ctx.describe_kernels());
+    let mut rng = Rng::new(16);
+    let shapes = [
+        (1, 1, 1),
+        (3, 5, 7),
+        (17, 33, 65),
+        (64, 64, 64),
+        (33, 100, 200),
+        (31, 100, 129),
+        (130, 300, 20),
+        (257, 64, 136),
+        (5, 1100, 3),
+        (70, 1100, 130),
+    ];
+    let variants = [MatmulVariant::GpuCoop16, MatmulVariant::GpuCoop, MatmulVariant::Gpu];
+    for (storage, variant) in storages().into_iter().flat_map(|s| variants.map(|v| (s, v))) {
+        for (i, &(m, k, n)) in shapes.iter().enumerate() {
+            check_matmul(&ctx, variant, storage, m, k, n, acts()[i % 6], i % 2 == 0, i % 3 == 0, &mut rng);
+        }
+    }
+}
+
 /// Which kernel each GPU tier runs: the row-vector kernel for at most 32 rows, then 128x128 tiles
 /// (f16 operands for f16 weights on `gpu-f16` where SHADER_F16 is offered), `[K, N]` rows on the
-/// 64x64 tiles; `gpu-coop` without cooperative matrices runs what `gpu-f16` runs.
+/// 64x64 tiles; `gpu-coop` runs its cooperative-matrix kernel for panel weights, 16x16x16 f16
+/// where the adapter lists it, else 8x8 f32, and without either what `gpu-f16` runs. Forcing
+/// `GpuCoop16` or `GpuCoop` on an adapter without the shape falls back the same way.
 #[test]
 fn matmul_gpu_tiers_pick_their_kernels() {
     for tier in [KernelTier::Gpu, KernelTier::GpuF16, KernelTier::GpuCoop] {
         let ctx = context_tier(tier);
         assert_eq!(ctx.tier, tier);
         assert_eq!(ctx.kind, AdapterKind::Gpu);
-        if !ctx.features.contains(wgpu::Features::SUBGROUP) || ctx.has_cooperative_f32_8x8() {
+        // Only the gpu-coop tier asks for the cooperative-matrix feature.
+        if tier != KernelTier::GpuCoop {
+            assert!(!ctx.has_cooperative_f16_16x16() && !ctx.has_cooperative_f32_8x8(), "{tier:?}");
+        }
+        if !ctx.features.contains(wgpu::Features::SUBGROUP) {
             continue;
         }
-        let f16_ops = tier != KernelTier::Gpu && ctx.features.contains(wgpu::Features::SHADER_F16);
+        let shader_f16 = ctx.features.contains(wgpu::Features::SHADER_F16);
+        let f16_ops = tier != KernelTier::Gpu && shader_f16;
         let tiles_f16 = if f16_ops { "matmul_gpu_tiles_shader_f16" } else { "matmul_gpu_tiles_f16" };
+        // A forced f16 fallback takes the f16 operands wherever the device has SHADER_F16.
+        let forced_tiles_f16 = if shader_f16 { "matmul_gpu_tiles_shader_f16" } else { "matmul_gpu_tiles_f16" };
+        let coop = match (ctx.has_cooperative_f16_16x16(), ctx.has_cooperative_f32_8x8()) {
+            (true, _) => Some(("matmul_gpu_coop16", "matmul_gpu_coop16_f16")),
+            (false, true) => Some(("matmul_gpu_coop", "matmul_gpu_coop_f16")),
+            (false, false) => None,
+        };
+        let (panels_tall, f16_tall) = coop.unwrap_or(("matmul_gpu_tiles", tiles_f16));
+        assert_eq!(ctx.rounds_f32_weights_to_f16(), panels_tall == "matmul_gpu_coop16", "{tier:?}");
+        let (forced_panels, forced_f16) = coop.unwrap_or(("matmul_gpu_tiles", forced_tiles_f16));
+        let tiers_choice = MatmulVariant::Gpu;
         let cases = [
-            (WeightStorage::F32Panels, 1, "matmul_gpu_gemv_panels"),
-            (WeightStorage::F32Panels, 32, "matmul_gpu_gemv_panels"),
-            (WeightStorage::F32Panels, 33, "matmul_gpu_tiles"),
-            (WeightStorage::F16, 12, "matmul_gpu_gemv_f16"),
-            (WeightStorage::F16, 33, tiles_f16),
-            (WeightStorage::F32, 12, "matmul_gpu_gemv"),
-            (WeightStorage::F32, 33, "matmul_gpu"),
+            (tiers_choice, WeightStorage::F32Panels, 1, "matmul_gpu_gemv_panels"),
+            (tiers_choice, WeightStorage::F32Panels, 32, "matmul_gpu_gemv_panels"),
+            (tiers_choice, WeightStorage::F32Panels, 33, panels_tall),
+            (tiers_choice, WeightStorage::F16, 12, "matmul_gpu_gemv_f16"),
+            (tiers_choice, WeightStorage::F16, 33, f16_tall),
+            (tiers_choice, WeightStorage::F32, 12, "matmul_gpu_gemv"),
+            (tiers_choice, WeightStorage::F32, 33, "matmul_gpu"),
+            // Forced: any row count; `[K, N]` rows never run a cooperative kernel.
+            (MatmulVariant::GpuCoop16, WeightStorage::F32Panels, 12, forced_panels),
+            (MatmulVariant::GpuCoop16, WeightStorage::F16, 12, forced_f16),
+            (MatmulVariant::GpuCoop, WeightStorage::F16, 40, forced_f16),
+            (MatmulVariant::GpuCoop16, WeightStorage::F32, 40, "matmul_gpu"),
         ];
-        for (storage, m, want) in cases {
+        for (variant, storage, m, want) in cases {
             let lin = linear(&ctx, 64, 64, &vec![0.1; 64 * 64], None, storage);
             let (x, y) = (ctx.tensor("x", &[m, 64]).unwrap(), ctx.tensor("y", &[m, 64]).unwrap());
             let mut plan = PlanBuilder::profiling(&ctx);
-            ops::matmul(&mut plan, x.mat(), m, &lin, y.mat(), Activation::None, false).unwrap();
+            matmul_with(&mut plan, variant, x.mat(), m, &lin, y.mat(), Activation::None, false).unwrap();
             let names = plan.finish().unwrap().stage_names().iter().map(|s| s.to_string()).collect::<Vec<_>>();
-            assert!(names.iter().all(|s| s.ends_with(&format!("/{want}"))), "{tier:?} {storage:?} M = {m}: {names:?}, want {want}");
+            assert!(
+                names.iter().all(|s| s.ends_with(&format!("/{want}"))),
+                "{tier:?} {variant:?} {storage:?} M = {m}: {names:?}, want {want}"
+            );
         }
     }
 }
