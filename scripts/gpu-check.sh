@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # One prepared check for a GPU machine: adapter info, every fixture verified with each kernel
-# tier, the paper-size step benchmarked per tier with f32 and f16 weights, the ViT and decoder
-# matmul shapes, and the PyTorch CUDA baseline (fp32 and fp16 autocast) in the same run; one
-# JSON summary at the end. Budget: under 8 minutes; a step that would pass the budget is skipped
-# and says so in the summary.
+# tier, the cooperative-matrix matmul kernels against the f64 reference (the bundle's
+# kernel-tests), the paper-size step benchmarked per tier with f32 and f16 weights, the ViT and
+# decoder matmul shapes, and the PyTorch CUDA baseline (fp32 and fp16 autocast) in the same run;
+# one JSON summary at the end. Budget: under 8 minutes; a step that would pass the budget is
+# skipped and says so in the summary.
 #
 #   bash scripts/gpu-check.sh [OUT_DIR]        (default: gpu-check-out/)
 #
@@ -76,11 +77,26 @@ run() {
 tier_flag() { [ "$1" = auto ] && return; echo "--kernels $1"; }
 
 run info 60 "$bin" info
+# Which cooperative-matrix shape the gpu-coop tier uses here (`tier: gpu-coop (...)`).
+run info-gpu-coop 60 "$bin" info --kernels gpu-coop
 fixtures=(tests/fixtures/*.safetensors)
 for tier in $TIERS; do
     # shellcheck disable=SC2046
     run "verify-$tier" 90 "$bin" verify $(tier_flag "$tier") --weights tests/fixtures/policy_tiny.safetensors "${fixtures[@]}"
 done
+# The cooperative-matrix kernels (16x16x16 f16 or 8x8x8 f32, whichever the adapter lists) forced
+# and as the gpu-coop tier's choice, against the f64 reference on ragged shapes in every weight
+# layout, and which kernel each tier picks. Their stderr names the adapter and the shape (or says
+# `skipped`); the summary keeps it.
+tests_bin=/tmp/robouniview-kernel-tests
+if [ -f "$bundle/kernel-tests.gz" ] &&
+    { gzip -dc "$bundle/kernel-tests.gz" >"$tests_bin" 2>/dev/null ||
+        "$PYTHON" -c 'import gzip, shutil, sys; shutil.copyfileobj(gzip.open(sys.argv[1]), open(sys.argv[2], "wb"))' "$bundle/kernel-tests.gz" "$tests_bin"; } &&
+    chmod +x "$tests_bin"; then
+    run kernels-gpu-coop 120 "$tests_bin" matmul_gpu_coop_kernels matmul_gpu_tiers_pick --nocapture --test-threads=1
+else
+    say "no $bundle/kernel-tests.gz: the cooperative-matrix kernel tests are not run (rebuild the bundle)"
+fi
 # The baseline early, so a spent budget costs engine runs rather than the comparison.
 run torch-fp32 100 "$PYTHON" reference/bench_torch.py --device cuda --model "$MODEL" --stage all --steps "$STEPS" --warmup 3 --json
 run torch-fp16 100 "$PYTHON" reference/bench_torch.py --device cuda --autocast fp16 --model "$MODEL" --stage all --steps "$STEPS" --warmup 3 --json
@@ -114,7 +130,7 @@ for line in (out / "status.tsv").read_text().splitlines():
     except ValueError:
         entry["text"] = text[-4000:]
         err = (out / f"{name}.err")
-        if rc not in ("0", "skipped") and err.exists():
+        if (rc not in ("0", "skipped") or name.startswith("kernels")) and err.exists():
             entry["stderr"] = err.read_text()[-2000:]
     summary["steps"][name] = entry
 (out / "summary.json").write_text(json.dumps(summary, indent=1))

@@ -4,6 +4,8 @@
 #   gpu-bundle/robouniview       the stripped release binary (x86-64 Linux)
 #   gpu-bundle/debs/*.deb        the Vulkan loader and GL/EGL dispatch libraries (Debian amd64)
 #   gpu-bundle/wheels/*.whl      Python packages the PyTorch baseline needs beyond torch/numpy
+#   gpu-bundle/kernel-tests.gz   the library's integration tests (tests/it), stripped and gzipped
+#                                (20 MB -> 5 MB): the matmul kernel tests that need a GPU
 # Run it on a development machine (Debian/Ubuntu with apt and pip), then copy the repository with
 # `gpu-bundle/` to the GPU machine (under 64 MiB together) and run `bash scripts/gpu-check.sh`.
 # docs/gpu.md explains each part.
@@ -13,9 +15,20 @@ out=gpu-bundle
 rm -rf "$out"
 mkdir -p "$out/debs" "$out/wheels"
 
+target=${CARGO_TARGET_DIR:-target}
 cargo build --release --locked -p robouniview-cli
-strip -o "$out/robouniview" target/release/robouniview
+strip -o "$out/robouniview" "$target/release/robouniview"
 echo "binary: $(du -h "$out/robouniview" | cut -f1)"
+# The integration tests' binary, found by cargo's own report of what it built.
+tests=$(cargo test --release --locked -p robouniview --test it --no-run --message-format=json |
+    python3 -c 'import json, sys
+for line in sys.stdin:
+    m = json.loads(line)
+    if m.get("reason") == "compiler-artifact" and m.get("executable") and m["target"]["name"] == "it":
+        print(m["executable"])')
+strip -o "$out/kernel-tests" "$tests"
+gzip -9 "$out/kernel-tests"
+echo "kernel tests: $(du -h "$out/kernel-tests.gz" | cut -f1)"
 
 # The Vulkan loader: the GPU's driver ships its ICD, but container images often lack libvulkan.
 lists=$(mktemp -d)

@@ -350,9 +350,14 @@ fn verify(
     use robouniview_cli::verify::{verify_path, VerifyOptions};
     let ctx = GpuContext::shared(&device.options()?)?;
     outln!("adapter: {}", ctx.describe());
-    let rel_tol = rel_tol.or((storage == WeightStorage::F16).then_some(robouniview_cli::verify::F16_REL_TOL));
+    // f16 precision, f16 tolerance: f16 weights, or f16 operands for f32 weights (gpu-coop's
+    // 16x16x16 f16 cooperative matrices).
+    let f16 = storage == WeightStorage::F16 || ctx.rounds_f32_weights_to_f16();
+    let rel_tol = rel_tol.or(f16.then_some(robouniview_cli::verify::F16_REL_TOL));
     if storage == WeightStorage::F16 {
         outln!("matmul weights stored as f16");
+    } else if ctx.rounds_f32_weights_to_f16() {
+        outln!("kernels: {}; float stages judged with the f16 tolerance", ctx.describe_kernels());
     }
     let options =
         VerifyOptions { weights: weights.map(String::from), tokenizer: tokenizer.map(String::from), storage, gpu: device.options()? };
