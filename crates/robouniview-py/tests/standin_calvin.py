@@ -141,7 +141,9 @@ class StandInEnv:
 #   a task succeeds once the TCP has moved 3 cm along its own axis and sign since the subtask's
 #   start).
 # - Faults, set by the initial state's "fault" key: "raise" makes env.step raise at its 3rd step;
-#   "kill" makes the worker process exit there, once (a marker file says it happened).
+#   "kill" makes the worker process exit there, once (a marker file says it happened); "hang"
+#   makes it block there (a hung simulator) for `hang_s` (then raise: a bound should nothing
+#   time it out), writing its process id to `hang_marker` first.
 # --------------------------------------------------------------------------------------------
 
 import os
@@ -166,7 +168,7 @@ STANDIN_TASKS = [
 ]  # fmt: skip
 MOVE_PER_STEP = 0.02  # metres per unit of action
 SUCCESS_M = 0.03
-FAULT_RAISE, FAULT_KILL = 777.0, 666.0
+FAULT_RAISE, FAULT_KILL, FAULT_HANG = 777.0, 666.0, 555.0
 
 _IMAGES = {}
 
@@ -224,6 +226,8 @@ class StandInHarness:
             scene_obs[0] = FAULT_RAISE
         elif fault == "kill":
             scene_obs[0] = FAULT_KILL
+        elif fault == "hang":
+            scene_obs[0] = FAULT_HANG
         return robot_obs, scene_obs
 
     def annotation(self, subtask):
@@ -231,9 +235,10 @@ class StandInHarness:
 
 
 class StandInCalvinEnv:
-    def __init__(self, step_cost_s=0.0, kill_marker=None):
+    def __init__(self, step_cost_s=0.0, kill_marker=None, hang_s=60.0, hang_marker=None):
         self.step_cost_s = step_cost_s
         self.kill_marker = kill_marker
+        self.hang_s, self.hang_marker = hang_s, hang_marker
         self.physics = StandInPhysics()
         vm = StandInPhysics.computeViewMatrix(*STATIC_LOOK)
         self.cameras = [StandInStaticCamera(vm, 10.0, 200, 200), StandInGripperCamera(75.0, 84, 84)]
@@ -283,6 +288,12 @@ class StandInCalvinEnv:
             with open(self.kill_marker, "w") as f:
                 f.write(str(os.getpid()))
             os._exit(17)
+        if self.steps == 3 and self.scene_obs[0] == FAULT_HANG:
+            if self.hang_marker:
+                with open(self.hang_marker, "w") as f:
+                    f.write(str(os.getpid()))
+            time.sleep(self.hang_s)
+            raise RuntimeError(f"stand-in env: the simulated hang ended after {self.hang_s} s (nothing timed it out)")
         if self.step_cost_s:
             time.sleep(self.step_cost_s)
         self.robot_obs[:3] += MOVE_PER_STEP * np.clip(a[:3], -1.0, 1.0)
@@ -294,5 +305,5 @@ class StandInCalvinEnv:
         pass
 
 
-def make_standin_env(step_cost_s=0.0, kill_marker=None):
-    return StandInCalvinEnv(step_cost_s=step_cost_s, kill_marker=kill_marker)
+def make_standin_env(step_cost_s=0.0, kill_marker=None, hang_s=60.0, hang_marker=None):
+    return StandInCalvinEnv(step_cost_s=step_cost_s, kill_marker=kill_marker, hang_s=hang_s, hang_marker=hang_marker)

@@ -1,14 +1,19 @@
 """`robouniview.calvin.evaluate` with the stand-in environment and harness (standin_calvin.py):
 per-chain results identical to a sequential run of the same chains with the same policy, with 1,
 2 and 4 worker processes stepping one batched in-process policy; resuming from a results file cut
-after a crash; a worker process that dies (its chain runs again on a new worker) and an
-environment that raises (that chain fails with the error, the others go on). Also the harness
-details: tcp_rel against a hand-computed rotation, the first line of an instruction, the table.
+after a crash; a worker process that dies (its chain runs again on a new worker), an
+environment that raises (that chain fails with the error, the others go on) and one that hangs
+(its worker is killed after chain_timeout_s, that chain fails with a timeout error, the others go
+on). Also the harness details: tcp_rel against a hand-computed rotation, the first line of an
+instruction, the table.
 
 Short episodes (EP_LEN 5) and few chains: the point is the machinery, not the policy."""
 
 import functools
 import json
+import os
+import time
+import zlib
 
 import numpy as np
 import pytest
@@ -154,6 +159,73 @@ def test_a_killed_worker_and_a_raising_environment(policy4, tmp_path):
     assert "1 chain(s) ended in an error" in summary.table()
 
 
+class InstantAction:
+    def __init__(self, values):
+        self._values = values
+        self.gripper_prob, self.latency_ms, self.warnings = 0.9, 0.0, []
+
+    def as_array(self):
+        return self._values.copy()
+
+
+class InstantPolicy:
+    """A policy-like object for the evaluator's pipe mode (`step_batch`, `reset_robot`) and for
+    RoboUniViewModel (`step`, `reset`), answering at once with an action fixed by the
+    instruction: the machinery without the GPU's step time."""
+
+    max_robots = max_batch = 4
+
+    def _action(self, instruction):
+        h = zlib.crc32(instruction.encode())
+        return InstantAction(np.array([0.9 if (h >> k) & 1 else -0.9 for k in range(3)] + [0.0, 0.0, 0.0, 1.0], np.float32))
+
+    def step(self, rgb_static, rgb_gripper, calib_static, calib_gripper, robot_obs, instruction):
+        return self._action(instruction)
+
+    def reset(self):
+        pass
+
+    def step_batch(self, requests):
+        return [self._action(r[6]) for r in requests]
+
+    def reset_robot(self, robot):
+        pass
+
+
+def test_a_hung_environment_times_out(tmp_path):
+    """Chain 0's environment blocks at its third step (a hung simulator: its process alive, no
+    answer): after chain_timeout_s the evaluator kills that worker process, writes the chain as
+    failed with a timeout error (not run again), and the other chains run on the other worker and
+    the replacement with the sequential results. The instant policy keeps a chain to
+    milliseconds, so a 4 s limit is far above any chain's time and the test takes seconds; the
+    hang itself would end (and fail the test) after 60 s."""
+    policy = InstantPolicy()
+    clean = StandInHarness().sequences(CHAINS)
+    ref = sequential(policy, clean)
+    assert all("error" not in r for r in ref)
+    seqs = [(dict(clean[0][0], fault="hang"), clean[0][1])] + clean[1:]
+    marker = tmp_path / "hung"
+    t0 = time.monotonic()
+    summary = evaluate(
+        policy=policy, env_factory=functools.partial(make_standin_env, hang_s=60.0, hang_marker=str(marker)),
+        harness_factory=StandInHarness, sequences=seqs, ep_len=EP_LEN, workers=2, out=tmp_path / "results.jsonl",
+        progress=False, chain_timeout_s=4.0,
+    )  # fmt: skip
+    wall = time.monotonic() - t0
+    assert marker.exists(), "the environment never hung"
+    assert summary.ran == CHAINS
+    assert outcomes(summary.results)[1:] == outcomes(ref)[1:]
+    (err,) = summary.errors
+    assert err["chain"] == 0 and err["length"] == 0 and err["subtasks"] == []
+    assert "timed out" in err["error"] and "4 s (chain_timeout_s)" in err["error"], err["error"]
+    assert 4.0 <= wall < 60.0, wall
+    # The hung process was killed (and reaped), not left behind.
+    with pytest.raises(ProcessLookupError):
+        os.kill(int(marker.read_text()), 0)
+    lines = [json.loads(line) for line in (tmp_path / "results.jsonl").read_text().splitlines()]
+    assert sorted(r["chain"] for r in lines) == list(range(CHAINS))
+
+
 # --- the harness's details -------------------------------------------------------------------
 
 
@@ -251,3 +323,5 @@ def test_evaluate_refuses_bad_arguments(policy4):
     with pytest.raises(ValueError, match="robot slots"):
         evaluate(policy=policy4, env_factory=make_standin_env, harness_factory=StandInHarness,
                  sequences=StandInHarness().sequences(1), workers=5, progress=False)  # fmt: skip
+    with pytest.raises(ValueError, match="chain_timeout_s"):
+        evaluate(policy=policy4, env_factory=make_standin_env, sequences=[], chain_timeout_s=-1)

@@ -38,7 +38,9 @@ How it scales:
   steps, the chain's length, an `error` when the environment or the policy raised (that chain
   counts as failed at that subtask; the others go on), and timings. Run again with the same file
   to resume: chains already in it are skipped. A worker process that dies takes its chain back
-  into the queue (up to `max_retries` times) and is replaced.
+  into the queue (up to `max_retries` times) and is replaced. A worker still on one chain after
+  `chain_timeout_s` (CHAIN_TIMEOUT_S, an hour; a hung simulator) is killed and replaced, and that
+  chain is written as failed with a timeout error (not run again).
 """
 
 from __future__ import annotations
@@ -62,6 +64,7 @@ from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tupl
 import numpy as np
 
 __all__ = [
+    "CHAIN_TIMEOUT_S",
     "EP_LEN",
     "NUM_SEQUENCES",
     "CalvinEnvFactory",
@@ -79,6 +82,9 @@ __all__ = [
 #: The harness's episode length per subtask and number of chains (evaluate_policy.py).
 EP_LEN = 360
 NUM_SEQUENCES = 1000
+#: The default longest time a worker may spend on one chain before it counts as hung: a CALVIN
+#: chain is at most 5 x EP_LEN = 1800 steps, 2 s a step.
+CHAIN_TIMEOUT_S = 3600.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -303,6 +309,26 @@ def run_chain(env: Any, model: Any, harness: Any, chain: Dict[str, Any], *, ep_l
         "server_s": (policy.server_seconds - t_server0) if timed else None,
     }
     return result
+
+
+def _failed_result(chain: Dict[str, Any], seed: int, error: str) -> Dict[str, Any]:
+    """The result line of a chain that has no result of its own (its worker died or hung)."""
+    return {
+        "chain": chain["chain"],
+        "initial_state": chain["initial_state"],
+        "sequence": list(chain["sequence"]),
+        "subtasks": [],
+        "length": 0,
+        "seed": chain_seed(seed, chain["chain"]),
+        "error": error,
+    }
+
+
+def _timeout_error(chain_timeout_s: float, worker: str) -> str:
+    return (
+        f"timed out: {worker} was still on this chain after {chain_timeout_s:g} s (chain_timeout_s); "
+        "it was killed and replaced, and the chain counts as failed"
+    )
 
 
 def chain_outcome(result: Dict[str, Any]) -> Tuple:
@@ -611,8 +637,10 @@ def _run_processes(
     on_result: Callable[[Dict[str, Any]], None],
     max_retries: int,
     start_method: str,
+    chain_timeout_s: Optional[float] = None,
 ) -> None:
-    """N worker processes; in pipe mode the policy's steps are batched here."""
+    """N worker processes; in pipe mode the policy's steps are batched here. A worker still on
+    its chain after `chain_timeout_s` is killed, its chain written as failed."""
     import multiprocessing as mp
     from multiprocessing.connection import wait
 
@@ -626,6 +654,7 @@ def _run_processes(
     running: Dict[int, Dict[str, Any]] = {}
     retries: collections.Counter = collections.Counter()
     starting: set = set()
+    started: Dict[int, float] = {}  # when each running chain was sent (time.monotonic)
 
     def spawn(robot: int) -> None:
         parent, child = ctx.Pipe()
@@ -643,24 +672,42 @@ def _run_processes(
         proc.join(timeout=5)
         idle.discard(robot)
         starting.discard(robot)
+        started.pop(robot, None)
         chain = running.pop(robot, None)
         if chain is not None:
             retries[chain["chain"]] += 1
             if retries[chain["chain"]] > max_retries:
-                on_result({
-                    "chain": chain["chain"],
-                    "initial_state": chain["initial_state"],
-                    "sequence": list(chain["sequence"]),
-                    "subtasks": [],
-                    "length": 0,
-                    "seed": chain_seed(spec.seed, chain["chain"]),
-                    "error": f"worker {robot}: {why}, {retries[chain['chain']]} times on this chain",
-                })
+                on_result(_failed_result(chain, spec.seed, f"worker {robot}: {why}, {retries[chain['chain']]} times on this chain"))
             else:
                 print(f"robouniview.calvin.evaluate: worker {robot} {why}; chain {chain['chain']} runs again", file=sys.stderr)
                 todo.appendleft(chain)
         if todo or running:
             spawn(robot)
+
+    def hung(robot: int) -> None:
+        """A worker past chain_timeout_s on its chain: killed (it may not answer a stop), its
+        chain failed, a new worker in its place."""
+        nonlocal steps
+        chain = running.pop(robot)
+        started.pop(robot, None)
+        proc = procs.pop(robot)
+        proc.kill()
+        proc.join(timeout=5)
+        with contextlib.suppress(Exception):
+            conns.pop(robot).close()
+        idle.discard(robot)
+        starting.discard(robot)
+        steps = [(r, a) for r, a in steps if r != robot]
+        print(f"robouniview.calvin.evaluate: worker {robot} hung on chain {chain['chain']} (over {chain_timeout_s:g} s); killed", file=sys.stderr)
+        on_result(_failed_result(chain, spec.seed, _timeout_error(chain_timeout_s, f"worker {robot}")))
+        if todo or running:
+            spawn(robot)
+
+    def check_timeouts() -> None:
+        if chain_timeout_s:
+            now = time.monotonic()
+            for robot in [r for r, t in started.items() if now - t > chain_timeout_s]:
+                hung(robot)
 
     for r in range(workers):
         spawn(r)
@@ -685,6 +732,7 @@ def _run_processes(
                 raise RuntimeError(f"worker {robot} could not start: {msg[1]}\n{msg[2]}")
             elif kind == "result":
                 running.pop(robot, None)
+                started.pop(robot, None)
                 idle.add(robot)
                 on_result(msg[1])
             elif kind == "reset":
@@ -707,9 +755,11 @@ def _run_processes(
                     continue
                 idle.discard(robot)
                 running[robot] = chain
+                started[robot] = time.monotonic()
             if not todo and not running:
                 break
             handle(wait(list(conns.values()), timeout=1.0))
+            check_timeouts()
             if not steps or policy is None:
                 continue
             # Wait (up to batch_wait) for the steps of the other robots running a chain.
@@ -806,6 +856,7 @@ def _run_ray(
     worker_cpus: float,
     on_result: Callable[[Dict[str, Any]], None],
     max_retries: int,
+    chain_timeout_s: Optional[float] = None,
 ) -> None:
     import ray
 
@@ -835,6 +886,7 @@ def _run_ray(
     actors = {i: make(i) for i in range(workers)}
     todo = collections.deque(chains)
     inflight: Dict[Any, Tuple[int, Dict[str, Any]]] = {}
+    sent: Dict[Any, float] = {}  # when each chain in flight was sent (time.monotonic)
     retries: collections.Counter = collections.Counter()
     try:
         while todo or inflight:
@@ -842,22 +894,33 @@ def _run_ray(
             for i in actors:
                 if i not in busy and todo:
                     chain = todo.popleft()
-                    inflight[actors[i].run.remote(chain)] = (i, chain)
-            done, _ = ray.wait(list(inflight), num_returns=1)
+                    ref = actors[i].run.remote(chain)
+                    inflight[ref], sent[ref] = (i, chain), time.monotonic()
+            wait_s = None
+            if chain_timeout_s and sent:
+                wait_s = max(0.0, min(sent.values()) + chain_timeout_s - time.monotonic())
+            done, _ = ray.wait(list(inflight), num_returns=1, timeout=wait_s)
             for ref in done:
                 i, chain = inflight.pop(ref)
+                sent.pop(ref)
                 try:
                     on_result(ray.get(ref))
                 except ray.exceptions.RayActorError as e:
                     retries[chain["chain"]] += 1
                     if retries[chain["chain"]] > max_retries:
-                        on_result({
-                            "chain": chain["chain"], "initial_state": chain["initial_state"], "sequence": list(chain["sequence"]),
-                            "subtasks": [], "length": 0, "seed": chain_seed(spec.seed, chain["chain"]),
-                            "error": f"ray worker {i} died: {e}",
-                        })  # fmt: skip
+                        on_result(_failed_result(chain, spec.seed, f"ray worker {i} died: {e}"))
                     else:
                         todo.appendleft(chain)
+                    actors[i] = make(i)
+            if chain_timeout_s:
+                now = time.monotonic()
+                for ref in [r for r, t in sent.items() if now - t > chain_timeout_s]:
+                    i, chain = inflight.pop(ref)
+                    sent.pop(ref)
+                    with contextlib.suppress(Exception):
+                        ray.kill(actors[i])
+                    print(f"robouniview.calvin.evaluate: ray worker {i} hung on chain {chain['chain']} (over {chain_timeout_s:g} s); killed", file=sys.stderr)
+                    on_result(_failed_result(chain, spec.seed, _timeout_error(chain_timeout_s, f"ray worker {i}")))
                     actors[i] = make(i)
     finally:
         for a in actors.values():
@@ -904,6 +967,7 @@ def evaluate(
     binary: Optional[str] = None,
     worker_cpus: float = 1.0,
     policy_options: Optional[Dict[str, Any]] = None,
+    chain_timeout_s: Optional[float] = CHAIN_TIMEOUT_S,
 ) -> Summary:
     """Run the CALVIN long-horizon evaluation; returns the `Summary` (its `table()` is the
     paper's table) of every chain in `out`, resumed ones included.
@@ -920,7 +984,10 @@ def evaluate(
     harness's `sequences(num_sequences)`. `env_factory`: a picklable callable building the
     environment in a worker (`CalvinEnvFactory(dataset)` for CALVIN). `tcp_rel`: True/False, or
     "auto" (the authors' rule: `tcp` in the weight file's name; False for a policy or server).
-    `seed`: the per-chain seeds' base (`chain_seed`)."""
+    `seed`: the per-chain seeds' base (`chain_seed`). `chain_timeout_s`: a worker still on one
+    chain after this long (a hung simulator) is killed and replaced, and the chain is written as
+    failed with a timeout error and not run again (default CHAIN_TIMEOUT_S, an hour; None or 0:
+    no limit)."""
     t_start = time.perf_counter()
     if env_factory is None:
         raise ValueError("evaluate: env_factory= is required (CalvinEnvFactory(dataset) for CALVIN's environment)")
@@ -928,6 +995,8 @@ def evaluate(
         raise ValueError(f"evaluate: workers must be at least 1, got {workers}")
     if ep_len < 1:
         raise ValueError(f"evaluate: ep_len must be at least 1, got {ep_len}")
+    if chain_timeout_s is not None and not chain_timeout_s >= 0:
+        raise ValueError(f"evaluate: chain_timeout_s must be None or at least 0, got {chain_timeout_s}")
     chosen = [n for n, v in (("weights", weights), ("policy", policy), ("server", server)) if v is not None]
     if ray and server is not None:
         ray_servers = ray_servers or [server]
@@ -981,7 +1050,7 @@ def evaluate(
             servers = ray_servers
             _run_ray(
                 todo, spec, workers, weights, servers, num_servers, gpus_per_server, list(serve_args), server_host, binary,
-                worker_cpus, on_result, max_retries,
+                worker_cpus, on_result, max_retries, chain_timeout_s,
             )  # fmt: skip
         elif todo:
             loaded = None
@@ -997,7 +1066,10 @@ def evaluate(
                     raise ValueError(f"evaluate: the policy has {policy.max_robots} robot slots (max_robots) for {workers} workers")
             mb = max_batch or (policy.max_batch if policy is not None else 1)
             try:
-                _run_processes(todo, spec, workers, policy if server is None else None, mb, batch_wait_ms / 1e3, on_result, max_retries, start_method)
+                _run_processes(
+                    todo, spec, workers, policy if server is None else None, mb, batch_wait_ms / 1e3, on_result, max_retries,
+                    start_method, chain_timeout_s,
+                )  # fmt: skip
             finally:
                 del loaded
     finally:
@@ -1042,6 +1114,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--max-batch", type=int, help="steps run as one batch (default: workers)")
     ap.add_argument("--batch-wait-ms", type=float, default=2.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--chain-timeout-s", type=float, default=CHAIN_TIMEOUT_S,
+                    help=f"a worker still on one chain after this long is killed and the chain written as failed (default {CHAIN_TIMEOUT_S:g}; 0: no limit)")  # fmt: skip
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--backend", help="the in-process policy's backend (auto, vulkan, gl, metal, dx12)")
     ap.add_argument("--adapter", help="the in-process policy's adapter (substring of its name)")
@@ -1095,6 +1169,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         binary=args.binary,
         serve_args=args.serve_arg,
         policy_options=options or None,
+        chain_timeout_s=args.chain_timeout_s,
     )
     print(summary.table())
     print(f"{summary.ran} chains run now, {summary.chains - summary.ran} from {args.out}; results: {args.out}")
