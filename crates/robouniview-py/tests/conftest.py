@@ -1,8 +1,15 @@
-"""Shared fixtures of the Python tests: the committed tiny policy, its recorded episode, and the
-episode replay (what `robouniview verify` does with an episode fixture, through the Python API)."""
+"""Shared fixtures of the Python tests: the committed tiny policy, its recorded episode, the
+episode replay (what `robouniview verify` does with an episode fixture, through the Python API),
+and one `robouniview serve` for the session. Every new process compiles the tiny model's
+pipelines again (20-50 s of CPU on the software adapter), so the session shares one in-process
+policy device (policies loaded with default GPU options share it) and one server process."""
 
 import os
 import pathlib
+import queue
+import subprocess
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -21,6 +28,10 @@ FIXTURES = REPO / "tests" / "fixtures"
 WEIGHTS = FIXTURES / "policy_tiny.safetensors"
 EPISODE = FIXTURES / "episode_tiny.safetensors"
 TOKENIZER = REPO / "weights" / "tokenizer_tiny.json"
+# The `robouniview` binary of the server tests (scripts/test-python.sh sets ROBOUNIVIEW_BIN).
+BIN = pathlib.Path(os.environ.get("ROBOUNIVIEW_BIN") or REPO / "target" / "release" / "robouniview")
+API_KEY = "test-key-7f3a"
+SERVER_START_S = 180
 
 # The float tolerance of `robouniview verify` with f32 weights: max|got - want| / max|want| per
 # step (the worst step counts), see docs/fixtures.md.
@@ -37,6 +48,37 @@ def policy() -> robouniview.Policy:
     """One loaded tiny policy for the whole session (a load compiles every pipeline); every
     test that steps it starts with reset()."""
     return robouniview.Policy(WEIGHTS)
+
+
+@pytest.fixture(scope="session")
+def server():
+    """One `robouniview serve` for the session (test_server.py, test_evaluate_server.py): on
+    127.0.0.1 and a free port, with an API key (ROBOUNIVIEW_API_KEY), max-batch 1 (each robot's
+    steps bit-identical to stepping alone, whatever the other connections do) and 8 robot
+    slots. Yields (host, port). Bounded: it must listen within SERVER_START_S, and exit 0 within
+    30 s of SIGTERM."""
+    if not BIN.exists():
+        pytest.skip(f"no robouniview binary at {BIN} (cargo build --release, or set ROBOUNIVIEW_BIN)")
+    env = dict(os.environ, ROBOUNIVIEW_API_KEY=API_KEY)
+    cmd = [str(BIN), "serve", "--weights", str(WEIGHTS), "--host", "127.0.0.1", "--port", "0", "--max-batch", "1", "--max-robots", "8"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env)
+    lines: "queue.Queue[str]" = queue.Queue()
+    # Read its output to the end, so that it never blocks on a full pipe.
+    threading.Thread(target=lambda: [lines.put(line) for line in proc.stdout], daemon=True).start()
+    seen, port = [], None
+    deadline = time.monotonic() + SERVER_START_S
+    while port is None:
+        try:
+            line = lines.get(timeout=max(0.0, deadline - time.monotonic()))
+        except queue.Empty:
+            proc.kill()
+            pytest.fail(f"the server did not print its address within {SERVER_START_S} s: {''.join(seen)}")
+        seen.append(line)
+        if line.startswith("listening on ws://"):
+            port = int(line.split()[2].rsplit(":", 1)[1])
+    yield ("127.0.0.1", port)
+    proc.terminate()
+    assert proc.wait(timeout=30) == 0, "the server did not stop cleanly on SIGTERM"
 
 
 @pytest.fixture(scope="session")

@@ -1,19 +1,13 @@
-"""`robouniview serve` (the binary, on 127.0.0.1 and a free port) through
-`robouniview.client.PolicyClient`, `RoboUniViewModel` over a client, and openpi's
-`WebsocketClientPolicy`: the episode fixture's actions as the in-process `Policy` gives them
-(relative error <= 1e-5; bit-identical is expected, the same kernels run on the same inputs).
-Every wait is bounded (server start 180 s, each reply 60 s)."""
-
-import os
-import pathlib
-import queue
-import subprocess
-import threading
+"""`robouniview serve` (the binary, on 127.0.0.1 and a free port: conftest's session server,
+with an API key) through `robouniview.client.PolicyClient`, `RoboUniViewModel` over a client, and
+openpi's `WebsocketClientPolicy` (with its api_key): the episode fixture's actions as the
+in-process `Policy` gives them (relative error <= 1e-5; bit-identical is expected, the same
+kernels run on the same inputs). Every wait is bounded (server start 180 s, each reply 60 s)."""
 
 import numpy as np
 import pytest
 
-from conftest import REL_TOL, REPO, WEIGHTS, recorded_steps, rel_err
+from conftest import API_KEY, REL_TOL, recorded_steps, rel_err
 
 pytest.importorskip("websockets", reason="robouniview.client needs websockets (the `client` extra)")
 pytest.importorskip("msgpack", reason="robouniview.client needs msgpack (the `client` extra)")
@@ -24,36 +18,6 @@ from test_calvin import calvin_obs, env_for  # noqa: E402
 from standin_calvin import link_pose_from_extrinsic  # noqa: E402
 
 SERVER_TOL = 1e-5
-
-
-def _binary() -> pathlib.Path:
-    return pathlib.Path(os.environ.get("ROBOUNIVIEW_BIN", REPO / "target" / "release" / "robouniview"))
-
-
-@pytest.fixture(scope="module")
-def server():
-    binary = _binary()
-    if not binary.exists():
-        pytest.skip(f"no robouniview binary at {binary} (cargo build --release, or set ROBOUNIVIEW_BIN)")
-    proc = subprocess.Popen(
-        [str(binary), "serve", "--weights", str(WEIGHTS), "--host", "127.0.0.1", "--port", "0"],
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    lines: "queue.Queue[str]" = queue.Queue()
-    threading.Thread(target=lambda: [lines.put(line) for line in proc.stdout], daemon=True).start()
-    port = None
-    while port is None:
-        try:
-            line = lines.get(timeout=180)
-        except queue.Empty:
-            proc.kill()
-            pytest.fail("the server did not print its address within 180 s")
-        if line.startswith("listening on ws://"):
-            port = int(line.split()[2].rsplit(":", 1)[1])
-    yield port
-    proc.terminate()
-    assert proc.wait(timeout=30) == 0, "the server did not stop cleanly on SIGTERM"
 
 
 def _replay_in_process(policy, steps):
@@ -70,7 +34,7 @@ def _replay_in_process(policy, steps):
 def test_client_replays_the_episode_as_the_in_process_policy(server, policy, episode):
     steps = recorded_steps(episode)
     want = _replay_in_process(policy, steps)
-    with PolicyClient("127.0.0.1", server, timeout=60) as client:
+    with PolicyClient(*server, api_key=API_KEY, timeout=60) as client:
         assert client.metadata["protocol"] == "robouniview-ws/1"
         assert client.metadata["robot_obs_len"] == 15
         worst = worst_fixture = 0.0
@@ -88,7 +52,7 @@ def test_client_replays_the_episode_as_the_in_process_policy(server, policy, epi
 
 def test_bad_input_names_the_field_and_the_connection_stays_up(server, episode):
     st = recorded_steps(episode)[0]
-    with PolicyClient("127.0.0.1", server, timeout=60) as client:
+    with PolicyClient(*server, api_key=API_KEY, timeout=60) as client:
         with pytest.raises(ServerError, match="robot_obs") as e:
             client.step(st.rgb_static, st.rgb_gripper, st.calib_static, st.calib_gripper, np.zeros(3), st.instruction)
         assert e.value.field == "robot_obs"
@@ -102,7 +66,7 @@ def test_bad_input_names_the_field_and_the_connection_stays_up(server, episode):
 def test_calvin_model_through_a_client(server, episode):
     steps = recorded_steps(episode)
     env = env_for(steps)
-    with PolicyClient("127.0.0.1", server, timeout=60) as client:
+    with PolicyClient(*server, api_key=API_KEY, timeout=60) as client:
         model = RoboUniViewModel(client, env, physics=env.physics, action_dtype=np.float32)
         model.reset()
         worst = 0.0
@@ -125,7 +89,7 @@ def test_openpi_websocket_client_talks_to_the_server(server, policy, episode):
 
     steps = recorded_steps(episode)[:3]
     want = _replay_in_process(policy, steps)
-    client = WebsocketClientPolicy(host="127.0.0.1", port=server)
+    client = WebsocketClientPolicy(host=server[0], port=server[1], api_key=API_KEY)
     try:
         assert client.get_server_metadata()["protocol"] == "robouniview-ws/1"
         for st, (w_action, _) in zip(steps, want):
