@@ -50,6 +50,7 @@ if [ -z "${XDG_RUNTIME_DIR:-}" ] || [ ! -d "${XDG_RUNTIME_DIR}" ]; then
     export XDG_RUNTIME_DIR="${TMPDIR:-/tmp}/robouniview-xdg-$(id -u)"
     mkdir -p -m 700 "$XDG_RUNTIME_DIR"
 fi
-# From the crate's folder, so that `import robouniview` is the installed wheel.
+# From the crate's folder, so that `import robouniview` is the installed wheel. Arguments go to
+# pytest (`--durations=25`: where the time goes).
 cd crates/robouniview-py
-python -m pytest -q -rs tests
+python -m pytest -q -rs tests "$@"

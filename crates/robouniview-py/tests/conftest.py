@@ -2,7 +2,12 @@
 episode replay (what `robouniview verify` does with an episode fixture, through the Python API),
 and one `robouniview serve` for the session. Every new process compiles the tiny model's
 pipelines again (20-50 s of CPU on the software adapter), so the session shares one in-process
-policy device (policies loaded with default GPU options share it) and one server process."""
+policy device (policies loaded with default GPU options share it) and one server process.
+
+Child processes that load a policy start when collection ends, where a selected test needs them
+(the session server; a test module's `start_early()`), so that their compiles overlap the
+in-process tests, which keep about one of two cores busy while they step.
+ROBOUNIVIEW_TEST_EARLY=0 starts each when its test first needs it instead."""
 
 import os
 import pathlib
@@ -31,7 +36,9 @@ TOKENIZER = REPO / "weights" / "tokenizer_tiny.json"
 # The `robouniview` binary of the server tests (scripts/test-python.sh sets ROBOUNIVIEW_BIN).
 BIN = pathlib.Path(os.environ.get("ROBOUNIVIEW_BIN") or REPO / "target" / "release" / "robouniview")
 API_KEY = "test-key-7f3a"
-SERVER_START_S = 180
+# From the server's start: long, as it may compile beside other compiles (early start).
+SERVER_START_S = 600
+EARLY = os.environ.get("ROBOUNIVIEW_TEST_EARLY", "1") != "0"
 
 # The float tolerance of `robouniview verify` with f32 weights: max|got - want| / max|want| per
 # step (the worst step counts), see docs/fixtures.md.
@@ -50,29 +57,66 @@ def policy() -> robouniview.Policy:
     return robouniview.Policy(WEIGHTS)
 
 
+class _Server:
+    """The session's `robouniview serve` process, started once (early, or by the fixture)."""
+
+    proc = None
+    lines: "queue.Queue[str]" = queue.Queue()
+    started = 0.0
+
+    @classmethod
+    def start(cls) -> None:
+        if cls.proc is not None or not BIN.exists():
+            return
+        env = dict(os.environ, ROBOUNIVIEW_API_KEY=API_KEY)
+        cmd = [str(BIN), "serve", "--weights", str(WEIGHTS), "--host", "127.0.0.1", "--port", "0", "--max-batch", "1", "--max-robots", "8"]
+        cls.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env)
+        cls.started = time.monotonic()
+        # Read its output to the end, so that it never blocks on a full pipe.
+        threading.Thread(target=lambda: [cls.lines.put(line) for line in cls.proc.stdout], daemon=True).start()
+
+
+def pytest_collection_finish(session):
+    if not EARLY:
+        return
+    if any("server" in getattr(item, "fixturenames", ()) for item in session.items):
+        _Server.start()
+    modules = {id(m): m for m in (getattr(item, "module", None) for item in session.items) if m is not None}
+    for module in modules.values():
+        start = getattr(module, "start_early", None)
+        if callable(start):
+            start()
+
+
+def pytest_unconfigure(config):
+    # A server that no test stopped (an interrupted session).
+    if _Server.proc is not None and _Server.proc.poll() is None:
+        _Server.proc.kill()
+
+
 @pytest.fixture(scope="session")
 def server():
     """One `robouniview serve` for the session (test_server.py, test_evaluate_server.py): on
     127.0.0.1 and a free port, with an API key (ROBOUNIVIEW_API_KEY), max-batch 1 (each robot's
     steps bit-identical to stepping alone, whatever the other connections do) and 8 robot
-    slots. Yields (host, port). Bounded: it must listen within SERVER_START_S, and exit 0 within
-    30 s of SIGTERM."""
+    slots. Yields (host, port). Bounded: it must listen within SERVER_START_S of its start, and
+    exit 0 within 30 s of SIGTERM."""
     if not BIN.exists():
         pytest.skip(f"no robouniview binary at {BIN} (cargo build --release, or set ROBOUNIVIEW_BIN)")
-    env = dict(os.environ, ROBOUNIVIEW_API_KEY=API_KEY)
-    cmd = [str(BIN), "serve", "--weights", str(WEIGHTS), "--host", "127.0.0.1", "--port", "0", "--max-batch", "1", "--max-robots", "8"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env)
-    lines: "queue.Queue[str]" = queue.Queue()
-    # Read its output to the end, so that it never blocks on a full pipe.
-    threading.Thread(target=lambda: [lines.put(line) for line in proc.stdout], daemon=True).start()
+    _Server.start()
+    proc, lines = _Server.proc, _Server.lines
     seen, port = [], None
-    deadline = time.monotonic() + SERVER_START_S
+    deadline = _Server.started + SERVER_START_S
     while port is None:
         try:
-            line = lines.get(timeout=max(0.0, deadline - time.monotonic()))
+            line = lines.get(timeout=1.0)
         except queue.Empty:
-            proc.kill()
-            pytest.fail(f"the server did not print its address within {SERVER_START_S} s: {''.join(seen)}")
+            if proc.poll() is not None:
+                pytest.fail(f"the server exited ({proc.returncode}) before listening: {''.join(seen)}")
+            if time.monotonic() > deadline:
+                proc.kill()
+                pytest.fail(f"the server did not print its address within {SERVER_START_S} s: {''.join(seen)}")
+            continue
         seen.append(line)
         if line.startswith("listening on ws://"):
             port = int(line.split()[2].rsplit(":", 1)[1])

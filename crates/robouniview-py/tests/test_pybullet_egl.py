@@ -12,19 +12,49 @@ the child reports each stage it reached, and a fatal signal's Python stack (faul
 the failure's output. Skipped only where the pybullet wheel cannot be imported, or where the EGL
 plugin does not work on the machine before any policy exists (loadPlugin < 0, or the child dies
 or fails while loading it or rendering the first images). One policy load (the child's: a new
-process compiles the tiny model's pipelines again)."""
+process compiles the tiny model's pipelines again); the child starts when collection ends
+(`start_early`, conftest), so that its compile overlaps the other tests."""
 
+import atexit
 import json
 import os
 import signal
 import subprocess
 import sys
+import tempfile
+import time
 
 import pytest
 
 # The child's stages, in order; a crash before "rendered" is the machine's EGL, not the policy.
 STAGES = ["connected", "plugin", "rendered", "policy", "rendered_after_load", "stepped", "rendered_after_step"]
 PLUGIN_FAILED = 3
+CHILD_LIMIT_S = 600  # from the child's start
+
+
+class _Child:
+    proc = None
+    out = err = None
+    started = 0.0
+
+
+def start_early() -> None:
+    """Starts the child (once): called by conftest when collection ends, or by the test. Its
+    output goes to unnamed files (no pipe to fill while nobody reads it)."""
+    if _Child.proc is not None:
+        return
+    import importlib.util
+
+    if importlib.util.find_spec("pybullet") is None:
+        return  # the test skips
+    from conftest import WEIGHTS
+
+    _Child.out, _Child.err = tempfile.TemporaryFile("w+"), tempfile.TemporaryFile("w+")
+    # -X faulthandler: a fatal signal prints the Python stack of every thread to stderr.
+    cmd = [sys.executable, "-X", "faulthandler", os.path.abspath(__file__), str(WEIGHTS)]
+    _Child.proc = subprocess.Popen(cmd, stdout=_Child.out, stderr=_Child.err, text=True)
+    _Child.started = time.monotonic()
+    atexit.register(lambda p=_Child.proc: p.poll() is None and p.kill())  # an interrupted session
 
 
 def _child(weights: str) -> None:
@@ -128,20 +158,25 @@ def _signal_name(returncode: int) -> str:
 
 def test_egl_environment_then_auto_policy_renders_and_steps():
     pytest.importorskip("pybullet", reason="the pybullet wheel cannot be imported (scripts/test-python.sh installs pybullet==3.2.7 where a wheel exists)")
-    from conftest import WEIGHTS
-
-    # -X faulthandler: a fatal signal prints the Python stack of every thread to stderr.
-    cmd = [sys.executable, "-X", "faulthandler", os.path.abspath(__file__), str(WEIGHTS)]
+    start_early()
+    proc = _Child.proc
+    timed_out = False
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-    except subprocess.TimeoutExpired as e:
-        out = (e.stdout or b"").decode(errors="replace") if isinstance(e.stdout, bytes) else (e.stdout or "")
-        pytest.fail(f"the child ran past 600 s; its output:\n{out}")
-    stages = [line.split()[1] for line in proc.stdout.splitlines() if line.startswith("STAGE ")]
+        proc.wait(timeout=max(1.0, _Child.started + CHILD_LIMIT_S - time.monotonic()))
+    except subprocess.TimeoutExpired:
+        timed_out = True
+        proc.kill()
+        proc.wait()
+    _Child.out.seek(0)
+    _Child.err.seek(0)
+    stdout, stderr = _Child.out.read(), _Child.err.read()
+    stages = [line.split()[1] for line in stdout.splitlines() if line.startswith("STAGE ")]
     reached = stages[-1] if stages else "start"
-    report = f"stages reached: {stages}\n--- stdout\n{proc.stdout}\n--- stderr\n{proc.stderr}"
+    report = f"stages reached: {stages}\n--- stdout\n{stdout}\n--- stderr\n{stderr}"
     print(f"\n{report}")
-    last = " | ".join(out.strip().splitlines()[-1] for out in (proc.stdout, proc.stderr) if out.strip())
+    if timed_out:
+        pytest.fail(f"the child ran past {CHILD_LIMIT_S} s (killed) after stage {reached!r}\n{report}")
+    last = " | ".join(out.strip().splitlines()[-1] for out in (stdout, stderr) if out.strip())
     if proc.returncode == PLUGIN_FAILED:
         pytest.skip(f"PyBullet's EGL plugin does not load on this machine: {last}")
     if proc.returncode != 0 and (reached == "start" or STAGES.index(reached) < STAGES.index("rendered")):
