@@ -77,7 +77,7 @@ class _Server:
 
 
 def pytest_collection_finish(session):
-    if not EARLY:
+    if not EARLY or session.config.option.collectonly:
         return
     if any("server" in getattr(item, "fixturenames", ()) for item in session.items):
         _Server.start()

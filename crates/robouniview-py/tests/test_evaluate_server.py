@@ -141,6 +141,7 @@ def test_ray_one_policy_server_per_gpu(ray_cluster, sequential, tmp_path):
 
     watcher = threading.Thread(target=watch, daemon=True)
     watcher.start()
+    t0 = time.monotonic()
     try:
         s = evaluate(
             weights=str(WEIGHTS), ray=True, binary=str(BIN), serve_args=["--max-batch", "1"], server_host="127.0.0.1",
@@ -151,6 +152,8 @@ def test_ray_one_policy_server_per_gpu(ray_cluster, sequential, tmp_path):
     finally:
         done.set()
         watcher.join()
+    walls = [round(r["timing"]["wall_s"], 1) for r in s.results[1:]]
+    print(f"\nper-GPU evaluation: {time.monotonic() - t0:.1f} s in all; the other chains' wall times {walls} s")
     assert free_gpus and min(free_gpus) == 0.0, f"no actor held the GPU: free GPUs seen {sorted(set(free_gpus))}"
     assert s.ran == CHAINS + 1
     (err,) = s.errors
