@@ -9,7 +9,11 @@
 //! steps, batches, latencies, connections and errors. On a lab-network server: an API key
 //! (missing, wrong, right; /healthz open), a client that stops reading closed after the ping
 //! timeout with its slot freed, a reading client kept past it, an idle one closed. Every wait is
-//! bounded (server start 180 s, each reply 120 s, timeouts polled for at most 20 s).
+//! bounded (server start 600 s, each reply 120 s, timeouts polled for at most 20 s).
+//!
+//! Two server processes, as each compiles the model again (most of a check's time on the
+//! software adapter): one whose checks run one after another in one test, one with the
+//! lab-network flags; each is killed when its test ends, however it ends.
 //!
 //! The client here encodes its requests itself, as openpi's msgpack-numpy packer does (numpy
 //! arrays as maps with bin keys), independently of the server's codec.
@@ -34,14 +38,14 @@ const REPLY_TIMEOUT: Duration = Duration::from_secs(120);
 struct Server {
     child: Child,
     addr: String,
+    /// The server's standard output, line by line, until its address is read.
+    lines: Option<std::sync::mpsc::Receiver<String>>,
 }
 
 impl Server {
-    fn start(extra: &[&str]) -> Server {
-        Self::start_env(extra, &[])
-    }
-
-    fn start_env(extra: &[&str], env: &[(&str, &str)]) -> Server {
+    /// Starts the process; [`Server::ready`] waits for its address. The model compiles in the
+    /// meantime (most of a start), so the caller's own work overlaps it.
+    fn spawn(extra: &[&str], env: &[(&str, &str)]) -> Server {
         let child = Command::new(env!("CARGO_BIN_EXE_robouniview"))
             .args(["serve", "--weights", &repo_path("tests/fixtures/policy_tiny.safetensors"), "--host", "127.0.0.1", "--port", "0"])
             .args(extra)
@@ -52,7 +56,7 @@ impl Server {
             .spawn()
             .expect("the robouniview binary starts");
         // Killed and waited for on drop, however the start goes.
-        let mut server = Server { child, addr: String::new() };
+        let mut server = Server { child, addr: String::new(), lines: None };
         let stdout = server.child.stdout.take().unwrap();
         let (tx, rx) = std::sync::mpsc::channel();
         std::thread::spawn(move || {
@@ -61,13 +65,21 @@ impl Server {
                 let _ = tx.send(line);
             }
         });
+        server.lines = Some(rx);
+        server
+    }
+
+    /// Waits for the `listening on` line: at most 600 s, a hang detector (a start is a minute of
+    /// compiling on the software adapter, several when other processes compile beside it).
+    fn ready(mut self) -> Server {
+        let rx = self.lines.take().expect("ready once");
         loop {
-            let line = rx.recv_timeout(Duration::from_secs(180)).expect("the server prints its address within 180 s");
+            let line = rx.recv_timeout(Duration::from_secs(600)).expect("the server prints its address within 600 s");
             if let Some(rest) = line.strip_prefix("listening on ws://") {
                 let addr = rest.split_whitespace().next().unwrap().to_string();
                 assert!(addr.starts_with("127.0.0.1:"), "{line}");
-                server.addr = addr;
-                return server;
+                self.addr = addr;
+                return self;
             }
         }
     }
@@ -256,84 +268,60 @@ fn healthz(addr: &str) -> String {
     out
 }
 
+/// The shared server's robot slots: the concurrent clients, then as many connections as the
+/// bad-message checks hold at once (7 at most, counting those the server is still closing).
+const MAX_ROBOTS: usize = 10;
+
+/// Every check on one set of flags shares one server process: each process compiles the model
+/// again, most of a check's time on the software adapter. The checks run one after another, in
+/// this order: the concurrent clients need a fresh server's slots (robots 0 to 3), the metrics
+/// are compared with their values before the bad messages, the full server needs the slots the
+/// others leave, and SIGTERM ends the server.
 #[test]
-fn the_episode_through_the_server_gives_the_fixture_actions() {
+fn one_server_batches_clients_steps_the_episode_and_survives_bad_messages() {
+    let max_robots = MAX_ROBOTS.to_string();
+    let flags = ["--max-robots", &max_robots, "--max-batch", "4", "--batch-wait-ms", "200", "--max-message-bytes", "1000000"];
+    let starting = Server::spawn(&flags, &[]);
+    // The in-process actions, while the server compiles: the recorded steps rotated by 5 per
+    // client (each order starts with a reset); client 0's order is the episode's own.
     let (ep, steps) = episode();
-    let order: Vec<usize> = (0..steps.len()).collect();
-    let alone = in_process(&mut load_policy(), &steps, &order);
-    let server = Server::start(&[]);
-    let health = healthz(&server.addr);
-    assert!(health.starts_with("HTTP/1.1 200") && health.ends_with("OK\n"), "{health}");
-    let (mut c, meta) = server.connect();
-    assert_eq!(get(&meta, "protocol").and_then(Value::as_str), Some("robouniview-ws/1"));
-    assert_eq!(get(&meta, "robot_id").and_then(Value::as_u64), Some(0));
-    assert!(get(&meta, "config").and_then(Value::as_str).is_some_and(|c| c.contains("policy")));
-    let f = SafetensorsFile::open(repo_path("tests/fixtures/episode_tiny.safetensors")).unwrap();
-    let (mut worst_fixture, mut worst_alone) = (0f64, 0f64);
-    let mut since_reset = 0;
-    for (s, st) in steps.iter().enumerate().take(ep.steps) {
-        let (a, prob, reply) = c.step(st);
-        let want = f.f32_any(&format!("expected.step.{s}.action")).unwrap().1;
-        let want_prob = f.f32_any(&format!("expected.step.{s}.gripper_prob")).unwrap().1;
-        worst_fixture = worst_fixture.max(rel(&a[..6], &want[..6])).max(rel(&[prob], &want_prob));
-        assert_eq!(a[6], want[6], "step {s}: gripper decision");
-        worst_alone = worst_alone.max(rel(&a, &alone[s].0)).max(rel(&[prob], &[alone[s].1]));
-        let timing = get(&reply, "server_timing").expect("server_timing");
-        assert!(get(timing, "infer_ms").and_then(Value::as_f64).is_some_and(|t| t > 0.0), "{timing:?}");
-        since_reset = if st.reset { 1 } else { since_reset + 1 };
-        assert_eq!(get(&reply, "robot_steps").and_then(Value::as_u64), Some(since_reset), "step {s}");
-    }
-    println!("episode through the server: action rel {worst_fixture:.2e} vs the fixture, {worst_alone:.2e} vs the in-process policy");
-    assert!(worst_fixture <= 1e-4, "{worst_fixture}");
-    assert!(worst_alone <= 1e-5, "{worst_alone}");
-    // A reset alone, then the first step again gives the first action.
-    match c.request(encode(&map(vec![("reset", Value::Boolean(true))]))) {
-        Reply::Binary(v) => assert_eq!(get(&v, "robot_steps").and_then(Value::as_u64), Some(0)),
-        other => panic!("{other:?}"),
-    }
-    assert_eq!(c.step(&steps[0]).0, alone[0].0);
-    // SIGTERM with a connection open: it is closed with 1001 (going away), the process exits 0.
-    let status = server.terminate();
-    assert!(status.success(), "exit status after SIGTERM: {status:?}");
-    match c.recv() {
-        Reply::Closed(why) => assert!(why.contains("shutting down"), "{why}"),
-        other => panic!("expected the close frame, got {other:?}"),
-    }
-}
-
-#[test]
-fn connections_past_the_robot_slots_are_refused() {
-    let server = Server::start(&["--max-robots", "1"]);
-    let (_first, meta) = server.connect();
-    assert_eq!(get(&meta, "max_robots").and_then(Value::as_u64), Some(1));
-    let (mut ws, _) = tungstenite::connect(format!("ws://{}", server.addr)).expect("connects");
-    if let MaybeTlsStream::Plain(s) = ws.get_mut() {
-        s.set_read_timeout(Some(REPLY_TIMEOUT)).unwrap();
-    }
-    let mut second = Client { ws };
-    match second.recv() {
-        Reply::Text(t) => assert!(t.contains("full") && t.contains("--max-robots"), "{t}"),
-        other => panic!("expected an error frame, got {other:?}"),
-    }
-    assert!(matches!(second.recv(), Reply::Closed(_)));
-}
-
-#[test]
-fn four_concurrent_clients_get_their_actions_alone() {
-    let (_, steps) = episode();
     let n = steps.len();
-    // Different episodes: the recorded steps rotated by 5 per client (each starts with a reset).
     let orders: Vec<Vec<usize>> = (0..4).map(|c| (0..n).map(|s| (s + 5 * c) % n).collect()).collect();
     let mut policy = load_policy();
     let alone: Vec<_> = orders.iter().map(|o| in_process(&mut policy, &steps, o)).collect();
     drop(policy);
-    let server = Server::start(&["--max-batch", "4", "--batch-wait-ms", "200"]);
+    let server = starting.ready();
     let steps = Arc::new(steps);
+    four_concurrent_clients_get_their_actions_alone(&server, &steps, &orders, &alone);
+    the_episode_through_the_server_gives_the_fixture_actions(&server, &ep, &steps, &alone[0]);
+    let mut open = bad_messages_and_dropped_connections_leave_the_others_served(&server, &steps, &alone[0]);
+    open.extend(connections_past_the_robot_slots_are_refused(&server));
+    // SIGTERM with connections open: each is closed with 1001 (going away), the process exits 0.
+    let status = server.terminate();
+    assert!(status.success(), "exit status after SIGTERM: {status:?}");
+    for (i, mut c) in open.into_iter().enumerate() {
+        match c.recv() {
+            Reply::Closed(why) => assert!(why.contains("shutting down"), "connection {i}: {why}"),
+            other => panic!("connection {i}: expected the close frame, got {other:?}"),
+        }
+    }
+}
+
+/// 4 clients replaying different step orders at once get what each gets alone, in shared
+/// batches; one robot slot per connection.
+fn four_concurrent_clients_get_their_actions_alone(
+    server: &Server,
+    steps: &Arc<Vec<RecordedStep>>,
+    orders: &[Vec<usize>],
+    alone: &[Vec<([f32; 7], f32)>],
+) {
     let barrier = Arc::new(Barrier::new(4));
     let threads: Vec<_> = orders
-        .into_iter()
+        .iter()
+        .cloned()
         .map(|order| {
             let (mut c, meta) = server.connect();
+            assert_eq!(get(&meta, "max_robots").and_then(Value::as_u64), Some(MAX_ROBOTS as u64));
             let (steps, barrier) = (steps.clone(), barrier.clone());
             std::thread::spawn(move || {
                 barrier.wait();
@@ -371,11 +359,58 @@ fn four_concurrent_clients_get_their_actions_alone() {
     assert!(largest > 1, "requests arriving within the 200 ms window were never stepped together");
 }
 
-#[test]
-fn bad_messages_and_dropped_connections_leave_the_others_served() {
-    let (_, steps) = episode();
-    let alone = in_process(&mut load_policy(), &steps, &[0, 1, 2]);
-    let server = Server::start(&["--max-message-bytes", "1000000"]);
+/// The episode stepped through the server gives the fixture's actions and the in-process
+/// policy's (`alone`: the episode in order); a reset alone, then the first step again gives the
+/// first action.
+fn the_episode_through_the_server_gives_the_fixture_actions(
+    server: &Server,
+    ep: &Episode,
+    steps: &[RecordedStep],
+    alone: &[([f32; 7], f32)],
+) {
+    let health = healthz(&server.addr);
+    assert!(health.starts_with("HTTP/1.1 200") && health.ends_with("OK\n"), "{health}");
+    let (mut c, meta) = server.connect();
+    assert_eq!(get(&meta, "protocol").and_then(Value::as_str), Some("robouniview-ws/1"));
+    // Whichever slot it gets (a fresh server hands out robot 0 first: the concurrent clients
+    // got 0 to 3 in the order they connected).
+    assert!(get(&meta, "robot_id").and_then(Value::as_u64).is_some_and(|r| r < MAX_ROBOTS as u64), "{meta:?}");
+    assert!(get(&meta, "config").and_then(Value::as_str).is_some_and(|c| c.contains("policy")));
+    let f = SafetensorsFile::open(repo_path("tests/fixtures/episode_tiny.safetensors")).unwrap();
+    let (mut worst_fixture, mut worst_alone) = (0f64, 0f64);
+    let mut since_reset = 0;
+    for (s, st) in steps.iter().enumerate().take(ep.steps) {
+        let (a, prob, reply) = c.step(st);
+        let want = f.f32_any(&format!("expected.step.{s}.action")).unwrap().1;
+        let want_prob = f.f32_any(&format!("expected.step.{s}.gripper_prob")).unwrap().1;
+        worst_fixture = worst_fixture.max(rel(&a[..6], &want[..6])).max(rel(&[prob], &want_prob));
+        assert_eq!(a[6], want[6], "step {s}: gripper decision");
+        worst_alone = worst_alone.max(rel(&a, &alone[s].0)).max(rel(&[prob], &[alone[s].1]));
+        let timing = get(&reply, "server_timing").expect("server_timing");
+        assert!(get(timing, "infer_ms").and_then(Value::as_f64).is_some_and(|t| t > 0.0), "{timing:?}");
+        since_reset = if st.reset { 1 } else { since_reset + 1 };
+        assert_eq!(get(&reply, "robot_steps").and_then(Value::as_u64), Some(since_reset), "step {s}");
+    }
+    println!("episode through the server: action rel {worst_fixture:.2e} vs the fixture, {worst_alone:.2e} vs the in-process policy");
+    assert!(worst_fixture <= 1e-4, "{worst_fixture}");
+    assert!(worst_alone <= 1e-5, "{worst_alone}");
+    match c.request(encode(&map(vec![("reset", Value::Boolean(true))]))) {
+        Reply::Binary(v) => assert_eq!(get(&v, "robot_steps").and_then(Value::as_u64), Some(0)),
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(c.step(&steps[0]).0, alone[0].0);
+}
+
+/// Malformed messages, an oversized one and a dropped connection leave the others served, and
+/// /metrics counts what happened (against its values before); the connections still open.
+fn bad_messages_and_dropped_connections_leave_the_others_served(
+    server: &Server,
+    steps: &[RecordedStep],
+    alone: &[([f32; 7], f32)],
+) -> Vec<Client> {
+    // The earlier connections closed: every count below is this check's own.
+    let before = wait_metrics(&server.addr, None, Duration::from_secs(20), |m| metric(m, "robouniview_connected_robots") == Some(0.0));
+    assert_eq!(metric(&before, "robouniview_connected_robots"), Some(0.0), "{before}");
     let (mut a, _) = server.connect();
     assert_eq!(a.step(&steps[0]).0, alone[0].0);
 
@@ -445,16 +480,46 @@ fn bad_messages_and_dropped_connections_leave_the_others_served() {
     // load test's connections are gone once the server has read their close frames).
     let m = wait_metrics(&server.addr, None, Duration::from_secs(20), |m| metric(m, "robouniview_connected_robots") == Some(3.0));
     assert!(m.starts_with("HTTP/1.1 200") && m.contains("text/plain; version=0.0.4"), "{m}");
-    assert_eq!(metric(&m, "robouniview_steps_total"), Some(13.0), "{m}");
-    let refused = ["bad_request", "step_failed"].map(|k| metric(&m, &format!("robouniview_errors_total{{kind=\"{k}\"}}")).unwrap());
+    // A count's growth since `before`.
+    let grew = |name: &str| metric(&m, name).unwrap_or_else(|| panic!("no {name}: {m}")) - metric(&before, name).unwrap();
+    assert_eq!(grew("robouniview_steps_total"), 13.0, "{m}");
+    let refused = ["bad_request", "step_failed"].map(|k| grew(&format!("robouniview_errors_total{{kind=\"{k}\"}}")));
     assert_eq!(refused[0] + refused[1], 5.0, "{m}");
-    assert_eq!(metric(&m, "robouniview_errors_total{kind=\"message_too_big\"}"), Some(1.0), "{m}");
+    assert_eq!(grew("robouniview_errors_total{kind=\"message_too_big\"}"), 1.0, "{m}");
     assert_eq!(metric(&m, "robouniview_connected_robots"), Some(3.0), "{m}");
-    let batches = metric(&m, "robouniview_batch_size_count").unwrap();
-    assert!((1.0..=13.0).contains(&batches) && metric(&m, "robouniview_batch_size_sum") == Some(13.0), "{m}");
-    assert_eq!(metric(&m, "robouniview_queue_seconds_count"), Some(13.0), "{m}");
-    assert_eq!(metric(&m, "robouniview_step_seconds_count"), Some(batches), "{m}");
-    assert_eq!(metric(&m, "robouniview_step_seconds_bucket{le=\"+Inf\"}"), Some(batches), "{m}");
+    let batches = grew("robouniview_batch_size_count");
+    assert!((1.0..=13.0).contains(&batches) && grew("robouniview_batch_size_sum") == 13.0, "{m}");
+    assert_eq!(grew("robouniview_queue_seconds_count"), 13.0, "{m}");
+    assert_eq!(grew("robouniview_step_seconds_count"), batches, "{m}");
+    assert_eq!(grew("robouniview_step_seconds_bucket{le=\"+Inf\"}"), batches, "{m}");
+    vec![a, b, e2]
+}
+
+/// Connections until one is refused (the others still hold their slots, and the server may
+/// still be closing earlier ones): the one past the robot slots gets an error frame naming
+/// `--max-robots`, then the close. The connections that got a slot.
+fn connections_past_the_robot_slots_are_refused(server: &Server) -> Vec<Client> {
+    let mut held = Vec::new();
+    for _ in 0..=MAX_ROBOTS {
+        let (mut ws, _) = tungstenite::connect(format!("ws://{}", server.addr)).expect("connects");
+        if let MaybeTlsStream::Plain(s) = ws.get_mut() {
+            s.set_read_timeout(Some(REPLY_TIMEOUT)).unwrap();
+        }
+        let mut c = Client { ws };
+        match c.recv() {
+            Reply::Binary(_) => held.push(c),
+            Reply::Text(t) => {
+                let all = format!("all {MAX_ROBOTS} robot slots");
+                assert!(t.contains("full") && t.contains(&all) && t.contains("--max-robots"), "{t}");
+                assert!(matches!(c.recv(), Reply::Closed(_)));
+                let m = http_get(&server.addr, "/metrics", None);
+                assert!(metric(&m, "robouniview_errors_total{kind=\"server_full\"}").is_some_and(|n| n >= 1.0), "{m}");
+                return held;
+            }
+            other => panic!("expected the metadata or an error frame, got {other:?}"),
+        }
+    }
+    panic!("{} connections past the 3 open ones and none refused with {MAX_ROBOTS} slots", held.len());
 }
 
 /// `GET path` over HTTP/1.1 with an optional Authorization header; the whole response.
@@ -544,10 +609,13 @@ fn lab_network_api_key_ping_and_idle_timeouts() {
     let key = "Api-Key s3cret-key";
     // The key from the environment variable (as --api-key would give it); one robot slot, so a
     // slot held by a vanished client would lock everyone out.
-    let server = Server::start_env(
-        &["--max-robots", "1", "--ping-interval-s", "0.2", "--ping-timeout-s", "0.5", "--idle-timeout-s", "1.5"],
+    // `--kernels gpu`: on the software adapter its kernels compile in a third of the default
+    // tier's time, and nothing here depends on the kernels (one step, its action unchecked).
+    let server = Server::spawn(
+        &["--max-robots", "1", "--ping-interval-s", "0.2", "--ping-timeout-s", "0.5", "--idle-timeout-s", "1.5", "--kernels", "gpu"],
         &[("ROBOUNIVIEW_API_KEY", "s3cret-key")],
-    );
+    )
+    .ready();
     let addr = server.addr.clone();
     // healthz stays open; /metrics and the WebSocket need the key.
     assert!(http_get(&addr, "/healthz", None).ends_with("OK\n"));
