@@ -1,7 +1,7 @@
 //! The robot-facing API on the tiny configuration with synthetic weights: bad input is an error
 //! naming the input (never a panic), warnings are readable (truncation, an empty instruction, a
-//! blind camera), a steady loop allocates no GPU
-//! buffer, and the same inputs give bit-identical actions.
+//! blind camera), a steady loop allocates no GPU buffer, the same inputs give bit-identical
+//! actions, and a lost device is an error.
 
 use robouniview::camera::Camera;
 use robouniview::internals::gpu::GpuOptions;
@@ -113,12 +113,12 @@ fn warnings_for_truncation_and_blind_cameras() {
     assert!(a.as_array().iter().all(|v| v.is_finite()));
 }
 
+/// One device of its own for both checks that need one (each such device compiles every kernel
+/// again): the buffer count, then losing it. The second run is on the binary's shared device.
 #[test]
-fn steady_loop_allocates_nothing_and_is_deterministic() {
+fn steady_loop_allocates_nothing_is_deterministic_and_a_lost_device_is_an_error() {
     let i = inputs();
-    let run = |steps: usize| -> (Vec<[f32; 7]>, u64, u64) {
-        // Counts the buffers its device creates: a device no other test uses.
-        let mut p = policy_with(3, PolicyOptions { gpu: GpuOptions { own_device: true, ..Default::default() }, ..Default::default() });
+    let run = |p: &mut Policy, steps: usize| -> (Vec<[f32; 7]>, u64, u64) {
         let mut actions = Vec::new();
         let first = p.step(&observe(&i, "open the drawer")).unwrap();
         actions.push(first.as_array());
@@ -131,25 +131,22 @@ fn steady_loop_allocates_nothing_and_is_deterministic() {
         }
         (actions, before, p.gpu().buffers_created())
     };
-    let (a, before, after) = run(30);
+    // Counts the buffers its device creates: a device no other test uses.
+    let mut own = policy_with(3, PolicyOptions { gpu: GpuOptions { own_device: true, ..Default::default() }, ..Default::default() });
+    let (a, before, after) = run(&mut own, 30);
     assert_eq!(before, after, "GPU buffers were created during steady-state steps");
-    let (b, _, _) = run(30);
+    let (b, _, _) = run(&mut policy(3), 30);
     let bits = |v: &Vec<[f32; 7]>| v.iter().flat_map(|a| a.iter().map(|x| x.to_bits())).collect::<Vec<_>>();
     assert_eq!(bits(&a), bits(&b), "two runs with the same inputs differ");
     // The history changes the output: step 2 differs from step 1 although the inputs are equal.
     assert_ne!(a[0], a[1]);
     // After reset (step 15) the first output repeats step 0's.
     assert_eq!(a[15], a[0]);
-}
 
-#[test]
-fn lost_device_is_an_error_not_a_panic() {
-    // A device of its own: the other tests of this binary share theirs.
-    let mut p = policy_with(4, PolicyOptions { gpu: GpuOptions { own_device: true, ..Default::default() }, ..Default::default() });
-    let i = inputs();
-    p.step(&observe(&i, "open the drawer")).unwrap();
-    p.lose_device_for_tests();
-    let err = p.step(&observe(&i, "open the drawer")).unwrap_err();
+    // A lost device is an error, not a panic (the device is this test's own: the other tests of
+    // this binary share theirs).
+    own.lose_device_for_tests();
+    let err = own.step(&observe(&i, "open the drawer")).unwrap_err();
     assert!(matches!(err, robouniview::Error::DeviceLost(_)), "{err}");
     assert!(err.to_string().contains("load it again"), "{err}");
 }
