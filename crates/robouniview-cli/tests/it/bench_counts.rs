@@ -2,16 +2,28 @@
 //! passes and buffer copies per stage and in all (`stages.step`), counted from the recorded
 //! plans. Checked against counts derived from the tiny model's configuration, and between the
 //! batch sizes of `bench --batch`.
+//!
+//! The counts and their JSON come from the library (`robouniview_cli::bench`, which the command
+//! calls with its flags' values and whose `to_json` it prints): checked in-process on the
+//! binary's shared device, where a load compiles nothing another test compiled. One check runs
+//! the command itself, for what it prints with `--json`.
 use crate::common;
 
 use std::process::{Command, Stdio};
 
 use common::repo_path;
+use robouniview::internals::gpu::{GpuOptions, KernelTier};
 use robouniview::internals::model::config::ModelConfig;
 use robouniview::internals::model::decoder::HiddenLayers;
+use robouniview_cli::bench::{bench_language, bench_policy, ModelChoice};
+use robouniview_cli::bench_batch::bench_batches;
 use serde_json::Value;
 
 const BIN: &str = env!("CARGO_BIN_EXE_robouniview");
+
+fn parse(json: &str) -> Value {
+    serde_json::from_str(json).unwrap_or_else(|e| panic!("{e}: {json}"))
+}
 
 /// The GPU stages of a whole policy step, in order.
 const GPU_STAGES: [&str; 6] = ["vit", "uvformer", "gripper", "decoder", "head", "lstm"];
@@ -30,7 +42,9 @@ fn count(v: &Value, stage: &str, field: &str) -> u64 {
 fn a_step_reports_the_dispatches_its_plans_record() {
     // The gpu tier runs every ViT matmul of the tiny model as one dispatch (34 rows: one tile;
     // the 32-row patch embedding: one row-vector block).
-    let j = bench_json(&["bench", "--model", "tiny", "--steps", "1", "--warmup", "0", "--json", "--kernels", "gpu"]);
+    // `bench --model tiny --steps 1 --warmup 0 --json --kernels gpu`.
+    let gpu = GpuOptions { kernel_tier: Some(KernelTier::Gpu), ..Default::default() };
+    let j = parse(&bench_policy(&gpu, &ModelChoice::Tiny, 1, 0, 0, Default::default()).expect("bench runs").to_json());
     let stages = &j["stages"];
     // docs/model.md §2: per block ln_1, qkv, attention, out_proj, ln_2, c_fc, c_proj; before the
     // blocks patchify, conv1, class token + positions, ln_pre.
@@ -69,7 +83,9 @@ fn a_step_reports_the_dispatches_its_plans_record() {
 
 #[test]
 fn a_batch_reports_its_submission_and_shares_the_vit() {
-    let j = bench_json(&["bench", "--model", "tiny", "--batch", "1,2", "--steps", "1", "--warmup", "0", "--json"]);
+    // `bench --model tiny --batch 1,2 --steps 1 --warmup 0 --json`.
+    let report = bench_batches(&GpuOptions::default(), &ModelChoice::Tiny, &[1, 2], 1, 0, 0, Default::default()).expect("bench runs");
+    let j = parse(&report.to_json());
     let rows = j["batches"].as_array().unwrap_or_else(|| panic!("no batches in {j}"));
     assert_eq!(rows.len(), 2, "{j}");
     for r in rows {
@@ -96,7 +112,10 @@ fn a_batch_reports_its_submission_and_shares_the_vit() {
 
 #[test]
 fn the_language_half_benches_alone_and_by_kernel() {
-    let j = bench_json(&["bench", "--model", "tiny", "--stage", "language", "--steps", "1", "--warmup", "0", "--json"]);
+    // `bench --model tiny --stage language --steps 1 --warmup 0 --json`, then with `--profile`.
+    let ctx = common::context();
+    let language = |profile| bench_language(&ctx, &ModelChoice::Tiny, 1, 0, 0, profile, Default::default()).expect("bench runs");
+    let j = parse(&language(false).to_json());
     let stages = &j["stages"];
     for s in ["decoder", "head", "lstm"] {
         assert!(stages[s]["median_ms"].as_f64().is_some_and(|ms| ms > 0.0), "{s}: {stages}");
@@ -104,7 +123,7 @@ fn the_language_half_benches_alone_and_by_kernel() {
     }
     // The plan records the language stages only.
     assert!(stages.get("vit").is_none(), "{stages}");
-    let p = bench_json(&["bench", "--model", "tiny", "--stage", "language", "--steps", "1", "--warmup", "0", "--json", "--profile"]);
+    let p = parse(&language(true).to_json());
     let kernels = p["profile_gpu_median_ms"].as_object().unwrap_or_else(|| panic!("no profile in {p}"));
     for s in ["decoder/", "head/", "lstm/"] {
         assert!(kernels.keys().any(|k| k.starts_with(s) && k.contains("matmul")), "no {s} matmul in {kernels:?}");
