@@ -77,7 +77,10 @@ fn with_the_occupancy_decoder_the_prediction_is_drawn() {
     let out = dir.join("view.png").display().to_string();
     let weights = repo_path("tests/fixtures/policy_tiny.safetensors");
     let occ = repo_path("tests/fixtures/occupancy_tiny.safetensors");
-    let stdout = run_view(&["--step", "10", "--weights", &weights, "--occupancy-weights", &occ], &out);
+    // `--kernels gpu`: the step runs the whole policy, whose kernels compile in a third of the
+    // default tier's time on the software adapter; what is checked (the decoder ran and its
+    // prediction is drawn) does not depend on the kernels.
+    let stdout = run_view(&["--step", "10", "--weights", &weights, "--occupancy-weights", &occ, "--kernels", "gpu"], &out);
     assert!(stdout.contains("occupancy: 80 x 80 x 16 voxels"), "{stdout}");
     let (w, h, _) = decode(&out);
     assert_eq!((w, h), (1620, 1140));
