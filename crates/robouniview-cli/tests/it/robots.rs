@@ -27,10 +27,11 @@ fn episode() -> Episode {
     Episode::open(&repo_path("tests/fixtures/episode_tiny.safetensors")).expect("episode opens")
 }
 
-/// The episode through `Policy::step` on a one-robot policy: (arm + gripper, gripper_prob).
-fn alone(ep: &Episode) -> Vec<([f32; 7], f32)> {
+/// The episode's first `steps` steps through `Policy::step` on a one-robot policy: (arm +
+/// gripper, gripper_prob).
+fn alone(ep: &Episode, steps: usize) -> Vec<([f32; 7], f32)> {
     let mut p = load(1);
-    (0..ep.steps)
+    (0..steps)
         .map(|s| {
             let st = ep.step(s).unwrap();
             if st.reset {
@@ -46,7 +47,7 @@ fn alone(ep: &Episode) -> Vec<([f32; 7], f32)> {
 fn interleaved_robots_get_their_actions_alone() {
     let ep = episode();
     assert!(ep.steps > 12, "the episode must pass the 12-step window to test the shifted history");
-    let want = alone(&ep);
+    let want = alone(&ep, ep.steps);
     let steps: Vec<_> = (0..ep.steps).map(|s| ep.step(s).unwrap()).collect();
     let mut p = load(3);
     assert_eq!(p.max_robots(), 3);
@@ -86,7 +87,8 @@ fn interleaved_robots_get_their_actions_alone() {
 #[test]
 fn a_bad_robot_in_a_batch_fails_alone() {
     let ep = episode();
-    let want = alone(&ep);
+    // The two steps compared below.
+    let want = alone(&ep, 2);
     let st = [ep.step(0).unwrap(), ep.step(1).unwrap()];
     let mut p = load(2);
     let good = st[0].observation().unwrap();
@@ -145,11 +147,11 @@ fn variant(mut st: RecordedStep, r: usize) -> RecordedStep {
     st
 }
 
-/// Robot `r`'s episode through `Policy::step` alone: (arm + gripper, gripper_prob) per step,
-/// skipping the steps in `fail` (errors when batched, which do not advance the history; a reset
-/// at such a step still happens).
-fn alone_variant(ep: &Episode, r: usize, fail: &[usize]) -> Vec<([f32; 7], f32)> {
-    let mut p = load(1);
+/// Robot `r`'s episode through `Policy::step` alone, on `p` (a one-robot policy, reset first):
+/// (arm + gripper, gripper_prob) per step, skipping the steps in `fail` (errors when batched,
+/// which do not advance the history; a reset at such a step still happens).
+fn alone_variant(p: &mut Policy, ep: &Episode, r: usize, fail: &[usize]) -> Vec<([f32; 7], f32)> {
+    p.reset();
     let mut out = Vec::new();
     for s in 0..ep.steps {
         let st = variant(ep.step(s).unwrap(), r);
@@ -167,9 +169,10 @@ fn alone_variant(ep: &Episode, r: usize, fail: &[usize]) -> Vec<([f32; 7], f32)>
 #[test]
 fn batched_robots_get_their_actions_alone() {
     let ep = episode();
-    let prompts: Vec<usize> = (0..4).map(|r| load(1).tokenize(&variant(ep.step(0).unwrap(), r).instruction).unwrap().len()).collect();
+    let mut one = load(1);
+    let prompts: Vec<usize> = (0..4).map(|r| one.tokenize(&variant(ep.step(0).unwrap(), r).instruction).unwrap().len()).collect();
     assert!(prompts.windows(2).all(|w| w[0] < w[1]), "prompt lengths {prompts:?} must differ");
-    let want: Vec<_> = (0..4).map(|r| alone_variant(&ep, r, &[])).collect();
+    let want: Vec<_> = (0..4).map(|r| alone_variant(&mut one, &ep, r, &[])).collect();
     let steps: Vec<Vec<RecordedStep>> = (0..4).map(|r| (0..ep.steps).map(|s| variant(ep.step(s).unwrap(), r)).collect()).collect();
     let mut p = load_batched(4, 4);
     assert_eq!(p.max_batch(), 4);
@@ -218,7 +221,8 @@ fn batched_robots_get_their_actions_alone() {
 fn a_bad_or_non_finite_robot_in_a_batch_fails_alone() {
     let ep = episode();
     let fail = [4usize, 14];
-    let want: Vec<_> = (0..2).map(|r| alone_variant(&ep, r, if r == 1 { &fail } else { &[] })).collect();
+    let mut one = load(1);
+    let want: Vec<_> = (0..2).map(|r| alone_variant(&mut one, &ep, r, if r == 1 { &fail } else { &[] })).collect();
     let mut p = load_batched(3, 3);
     let mut got: Vec<Vec<([f32; 7], f32)>> = vec![Vec::new(); 2];
     let short = [0f32; 7];
