@@ -26,9 +26,10 @@ from robouniview.client import PolicyClient  # noqa: E402
 
 EP_LEN = 5
 CHAINS = 4
-# The Ray per-GPU test's hung chain: far above a chain's time there (at most 25 steps of about
-# 0.1-0.4 s on the software adapter, plus a worker actor's start), well below the hang's own end.
-RAY_CHAIN_TIMEOUT_S = 40.0
+# The Ray per-GPU test's hung chain: far above a chain's time there (at most 25 steps; 1.2-2.8 s
+# measured on the software adapter with the machine's load at 5; a worker actor's start does not
+# count), well below the hang's own end. The other worker runs the chains meanwhile.
+RAY_CHAIN_TIMEOUT_S = 20.0
 
 
 def test_client_api_key(server, monkeypatch):

@@ -829,6 +829,10 @@ class _EnvWorkerActor:
     def __init__(self, spec: _WorkerSpec):
         self.worker = _Worker(spec)
 
+    def ready(self) -> bool:
+        """Answers once the actor is built (its first chain's time starts after it)."""
+        return True
+
     def run(self, chain: Dict[str, Any]) -> Dict[str, Any]:
         return self.worker.run(chain)
 
@@ -879,18 +883,26 @@ def _run_ray(
         servers = ray.get([a.address.remote() for a in server_actors])
     actor_cls = ray.remote(num_cpus=worker_cpus, max_restarts=0)(_EnvWorkerActor)
 
-    def make(i: int):
-        s = _WorkerSpec(**{**spec.__dict__, "server": tuple(servers[i % len(servers)])})
-        return actor_cls.remote(s)
+    actors: Dict[int, Any] = {}
+    starting: Dict[Any, int] = {}  # the `ready` call of each actor being built -> its worker
+    start_failures: collections.Counter = collections.Counter()
 
-    actors = {i: make(i) for i in range(workers)}
+    def make(i: int) -> None:
+        """A new actor for worker i; it gets chains once its `ready` answers, so that a chain's
+        time (chain_timeout_s) does not count the actor's start, as in worker processes."""
+        s = _WorkerSpec(**{**spec.__dict__, "server": tuple(servers[i % len(servers)])})
+        actors[i] = actor_cls.remote(s)
+        starting[actors[i].ready.remote()] = i
+
+    for i in range(workers):
+        make(i)
     todo = collections.deque(chains)
     inflight: Dict[Any, Tuple[int, Dict[str, Any]]] = {}
     sent: Dict[Any, float] = {}  # when each chain in flight was sent (time.monotonic)
     retries: collections.Counter = collections.Counter()
     try:
         while todo or inflight:
-            busy = {i for i, _ in inflight.values()}
+            busy = {i for i, _ in inflight.values()} | set(starting.values())
             for i in actors:
                 if i not in busy and todo:
                     chain = todo.popleft()
@@ -899,8 +911,18 @@ def _run_ray(
             wait_s = None
             if chain_timeout_s and sent:
                 wait_s = max(0.0, min(sent.values()) + chain_timeout_s - time.monotonic())
-            done, _ = ray.wait(list(inflight), num_returns=1, timeout=wait_s)
+            done, _ = ray.wait(list(inflight) + list(starting), num_returns=1, timeout=wait_s)
             for ref in done:
+                if ref in starting:
+                    i = starting.pop(ref)
+                    try:
+                        ray.get(ref)
+                    except ray.exceptions.RayActorError as e:
+                        start_failures[i] += 1
+                        if start_failures[i] > max_retries:
+                            raise RuntimeError(f"ray worker {i} could not start ({start_failures[i]} times): {e}") from e
+                        make(i)
+                    continue
                 i, chain = inflight.pop(ref)
                 sent.pop(ref)
                 try:
@@ -911,7 +933,7 @@ def _run_ray(
                         on_result(_failed_result(chain, spec.seed, f"ray worker {i} died: {e}"))
                     else:
                         todo.appendleft(chain)
-                    actors[i] = make(i)
+                    make(i)
             if chain_timeout_s:
                 now = time.monotonic()
                 for ref in [r for r, t in sent.items() if now - t > chain_timeout_s]:
@@ -921,7 +943,7 @@ def _run_ray(
                         ray.kill(actors[i])
                     print(f"robouniview.calvin.evaluate: ray worker {i} hung on chain {chain['chain']} (over {chain_timeout_s:g} s); killed", file=sys.stderr)
                     on_result(_failed_result(chain, spec.seed, _timeout_error(chain_timeout_s, f"ray worker {i}")))
-                    actors[i] = make(i)
+                    make(i)
     finally:
         for a in actors.values():
             with contextlib.suppress(Exception):
