@@ -77,7 +77,8 @@ fn a_closed_pipe_ends_quietly_and_a_full_disk_is_an_error() {
 fn unused_tensors_and_empty_stage_lists_are_said() {
     let weights = stray_weights("stray.safetensors");
 
-    let o = run(&["bench", "--model", &weights, "--stage", "vit", "--steps", "1", "--warmup", "0"], Stdio::null());
+    // `--kernels gpu`, as above (bench_counts runs this stage on the default tier).
+    let o = run(&["bench", "--model", &weights, "--stage", "vit", "--steps", "1", "--warmup", "0", "--kernels", "gpu"], Stdio::null());
     assert!(o.status.success() && stderr(&o).contains(STRAY_WARNING), "bench: {}", stderr(&o));
 
     let o = run(&["verify", &weights], Stdio::piped());
