@@ -550,16 +550,9 @@ class _Worker:
             try:
                 self.env = self.env_factory()
             except Exception as e:
-                return {
-                    "chain": chain["chain"],
-                    "initial_state": chain["initial_state"],
-                    "sequence": list(chain["sequence"]),
-                    "subtasks": [],
-                    "length": 0,
-                    "seed": chain_seed(self.spec.seed, chain["chain"]),
-                    "error": f"environment: {type(e).__name__}: {e}",
-                    "traceback": traceback.format_exc(limit=8),
-                }
+                result = _failed_result(chain, self.spec.seed, f"environment: {type(e).__name__}: {e}")
+                result["traceback"] = traceback.format_exc(limit=8)
+                return result
             self.model = RoboUniViewModel(self.policy, self.env, physics=getattr(self.env, "physics", None), tcp_rel=self.spec.tcp_rel)
         result = run_chain(self.env, self.model, self.harness, chain, ep_len=self.spec.ep_len, seed=self.spec.seed)
         if "error" in result:
