@@ -34,10 +34,13 @@
 // rest and the row-vector shape, the exact count up to 16, a multiple of 4 above: every ROWS is
 // a pipeline of its own, while a padded row costs as much arithmetic as a real one.
 // MAX_ROWS (8, 16 or 32; the `_r8`, `_r16`, `_r32` variants, `RowClass` in `ops::matmul`) is how
-// many rows the text is unrolled for: the host takes the smallest that holds ROWS. The compile
-// time follows the text, not ROWS: on lavapipe the 32-row text took 1.1 s to compile for ROWS 1
-// and 1.4-1.7 s for ROWS 9-16, the 8-row text 0.14 s for ROWS 1 (`RUST_LOG=robouniview=debug
-// robouniview bench --model tiny` prints each pipeline's compile time).
+// many rows the text is unrolled for: the host takes the smallest that holds ROWS. lavapipe's
+// compile time follows the text, not ROWS, and its LLVM half grows about with the square of the
+// accumulators (first dispatch on an empty shader cache: 13-24 s for a 32-row row-vector
+// pipeline, 0.7-1 s for an 8-row one), so products of at most 2^16 weights run in 8-row blocks
+// with one pipeline (`cpu_tiles::SMALL_WEIGHTS`; docs/kernels.md, "What a CPU pipeline costs to
+// compile"). `RUST_LOG=robouniview=debug robouniview bench --model tiny` logs every pipeline's
+// creation and first dispatch.
 // The K loop has no masks: a last partial block of k (K % 8 != 0) is a second copy of the body
 // after the loop (K_TAIL), which zeroes the missing x and w values.
 //
@@ -365,11 +368,19 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         bv[{{v}}] = vec4(bias_at(col0 + {{4 * v}}u), bias_at(col0 + {{4 * v + 1}}u), bias_at(col0 + {{4 * v + 2}}u), bias_at(col0 + {{4 * v + 3}}u));
 #endfor
     }
+    // The epilogue is a loop over the rows, with a count NIR cannot unroll: store's activation
+    // code is then inlined once instead of once per row, which was 85 % of the compile time on
+    // lavapipe (32-row text: 2.0 s -> 0.14 s to create the pipeline). The accumulators stay
+    // registers in the K loop; only this copy of them is indexed (MAX_ROWS x NV vec4 per lane,
+    // once per workgroup).
+    var acc: array<array<vec4<f32>, {{NV}}>, {{MAX_ROWS}}>;
 #for r in 0..MAX_ROWS
-    if (ROWS > {{r}}u) {
-        store(row0 + {{r}}u, col0, a{{r}}, bv);
-    }
+    if (ROWS > {{r}}u) { acc[{{r}}] = a{{r}}; }
 #endfor
+    let rows = min(ROWS, p.m - min(row0, p.m));
+    for (var r = 0u; r < rows; r++) {
+        store(row0 + r, col0, acc[r], bv);
+    }
 }
 
 // bias[c], 0 past N.
