@@ -48,13 +48,19 @@ fn vit_tiny_weights_are_textures_only_on_the_cpu_tier() {
     assert_eq!(storages.len(), 1 + 4 * cfg.layers);
     assert!(storages.iter().all(|s| *s == (WeightStorage::F32, Placement::TextureOnly)), "{storages:?}");
     // conv1 588 x 64, then per block 64 x 192, 64 x 64, 64 x 256, 256 x 64 (K x N): each texture
-    // is whole rows of 2048 texels x 16 bytes, here one row each; `bytes` a value (4 or 2).
+    // is whole rows of 2048 texels x 16 bytes, never a power of two of them (1 or 2 rows are 3,
+    // 2^k rows 2^k + 1: `GpuContext::create_texture`); `bytes` a value (4 or 2).
     let row: usize = 2048 * 16;
+    let rows = |n: usize| match n {
+        0..=2 => 3,
+        n if n.is_power_of_two() => n + 1,
+        n => n,
+    };
     let expect = |bytes: usize| -> usize {
         [588usize * 64, 64 * 192, 64 * 64, 64 * 256, 256 * 64]
             .iter()
             .zip([1, cfg.layers, cfg.layers, cfg.layers, cfg.layers])
-            .map(|(values, count)| (values * bytes).div_ceil(row) * row * count)
+            .map(|(values, count)| rows((values * bytes).div_ceil(row)) * row * count)
             .sum()
     };
     assert_eq!((ctx.texture_bytes() - textures) as usize, expect(4));

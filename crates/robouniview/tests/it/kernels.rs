@@ -15,7 +15,7 @@
 use crate::common;
 
 use common::*;
-use robouniview::internals::gpu::{AdapterKind, GpuContext, KernelTier, PlanBuilder};
+use robouniview::internals::gpu::{AdapterKind, GpuContext, GpuOptions, KernelTier, PlanBuilder};
 use robouniview::internals::ops::layernorm::{layernorm_groups_with, layernorm_with, LayerNormVariant, LayerNormW};
 use robouniview::internals::ops::{
     self, matmul::matmul_with, matmul::MatView, matmul::WeightLayout, Activation, AttentionShape, Linear, MatmulVariant, Placement,
@@ -640,7 +640,10 @@ fn matmul_gemv_ragged_shapes() {
     }
 }
 
-/// The CPU family picks the row-vector kernel for at most 32 rows and the register tiles above.
+/// The CPU family picks the row-vector kernel for at most 32 rows and the register tiles above;
+/// products of more than 2^16 weights in blocks of 32 rows and then the rest, each with the text
+/// of its row class (`_r8`, `_r16`, `_r32`), smaller ones in 8-row blocks with the 8-row text
+/// (one pipeline for every row count: `cpu_tiles::SMALL_WEIGHTS`).
 #[test]
 fn matmul_cpu_family_picks_gemv_for_few_rows() {
     let ctx = context_kind(AdapterKind::Cpu);
@@ -648,33 +651,69 @@ fn matmul_cpu_family_picks_gemv_for_few_rows() {
         return;
     }
     // Above 32 rows, f16 weights and weights in textures read x from a texture too, copied in
-    // first (a stage of its own when profiling). Blocks of 32 rows and then the rest, each with
-    // the text of its row class (`_r8`, `_r16`, `_r32`).
-    let cases: [(Stored, usize, &[&str]); 8] = [
-        (Stored::F32Panels, 1, &["matmul_cpu_gemv_panels_r8"]),
-        (Stored::F32Panels, 32, &["matmul_cpu_gemv_panels_r32"]),
-        (Stored::F32Panels, 33, &["matmul_cpu_panels_r32", "matmul_cpu_panels_r8"]),
-        (Stored::F16, 12, &["matmul_cpu_gemv_f16_r16"]),
-        (Stored::F16, 9, &["matmul_cpu_gemv_f16_r16"]),
-        (Stored::F16, 33, &["matmul_cpu_f16_xtex_r32", "matmul_cpu_f16_xtex_r8"]),
-        (Stored::F32Texture, 50, &["matmul_cpu_texture_xtex_r32", "matmul_cpu_texture_xtex_r32"]),
-        (Stored::F16Texture, 40, &["matmul_cpu_f16_texture_xtex_r32", "matmul_cpu_f16_texture_xtex_r8"]),
+    // first (a stage of its own when profiling).
+    let large = (256, 320);
+    let small = (64, 64);
+    // (K x N, storage, M, the kernels recorded)
+    type Case = ((usize, usize), Stored, usize, &'static [&'static str]);
+    let cases: [Case; 12] = [
+        (large, Stored::F32Panels, 1, &["matmul_cpu_gemv_panels_r8"]),
+        (large, Stored::F32Panels, 32, &["matmul_cpu_gemv_panels_r32"]),
+        (large, Stored::F32Panels, 33, &["matmul_cpu_panels_r32", "matmul_cpu_panels_r8"]),
+        (large, Stored::F16, 12, &["matmul_cpu_gemv_f16_r16"]),
+        (large, Stored::F16, 9, &["matmul_cpu_gemv_f16_r16"]),
+        (large, Stored::F16, 33, &["matmul_cpu_f16_xtex_r32", "matmul_cpu_f16_xtex_r8"]),
+        (large, Stored::F32Texture, 50, &["matmul_cpu_texture_xtex_r32", "matmul_cpu_texture_xtex_r32"]),
+        (large, Stored::F16Texture, 40, &["matmul_cpu_f16_texture_xtex_r32", "matmul_cpu_f16_texture_xtex_r8"]),
+        (small, Stored::F32Panels, 1, &["matmul_cpu_gemv_panels_r8"]),
+        (small, Stored::F32Panels, 32, &["matmul_cpu_gemv_panels_r8"]),
+        (small, Stored::F16, 33, &["matmul_cpu_f16_xtex_r8"]),
+        (small, Stored::F32Texture, 50, &["matmul_cpu_texture_xtex_r8"]),
     ];
-    for (storage, m, want) in cases {
+    for ((k, n), storage, m, want) in cases {
         let xtex = want[0].contains("_xtex");
         if xtex && !ops::texture_only_supported(&ctx) {
             continue;
         }
-        let lin = linear(&ctx, 64, 64, &vec![0.1; 64 * 64], None, storage);
-        let (x, y) = (ctx.tensor("x", &[m, 64]).unwrap(), ctx.tensor("y", &[m, 64]).unwrap());
+        let lin = linear(&ctx, k, n, &vec![0.1; k * n], None, storage);
+        let (x, y) = (ctx.tensor("x", &[m, k]).unwrap(), ctx.tensor("y", &[m, n]).unwrap());
         let mut plan = PlanBuilder::profiling(&ctx);
         ops::matmul(&mut plan, x.mat(), m, &lin, y.mat(), Activation::None, false).unwrap();
         let names = plan.finish().unwrap().stage_names().iter().map(|s| s.to_string()).collect::<Vec<_>>();
         let copies = if xtex { 1 } else { 0 };
-        assert_eq!(names.iter().filter(|s| s.ends_with("/copy_to_texture")).count(), copies, "{storage:?} M = {m}: {names:?}");
+        let what = format!("{k}x{n} {storage:?} M = {m}: {names:?}");
+        assert_eq!(names.iter().filter(|s| s.ends_with("/copy_to_texture")).count(), copies, "{what}");
         let kernels: Vec<&str> = names.iter().filter(|s| !s.ends_with("/copy_to_texture")).map(|s| s.rsplit('/').next().unwrap()).collect();
-        assert_eq!(kernels, want, "{storage:?} M = {m}: {names:?}");
+        assert_eq!(kernels, want, "{what}");
     }
+}
+
+/// A small product recorded for every row count 1..=40 (the decoder's prompt lengths and more)
+/// by the CPU family compiles one pipeline per kernel, and each count matches the f64 reference.
+#[test]
+fn matmul_cpu_small_products_share_one_pipeline_for_every_row_count() {
+    let ctx = GpuContext::new(&GpuOptions { kernel_kind: Some(AdapterKind::Cpu), ..Default::default() }).unwrap();
+    if !ctx.features.contains(wgpu::Features::SUBGROUP | wgpu::Features::SHADER_INT64) || ctx.info.subgroup_min_size < 8 {
+        return;
+    }
+    let mut rng = Rng::new(21);
+    let (k, n) = (40, 72);
+    let w = rng.vec(k * n, 0.3);
+    let lin = linear(&ctx, k, n, &w, None, Stored::F32TextureOnly);
+    let before = ctx.pipeline_stats().compiled;
+    for m in 1..=40 {
+        let xd = rng.vec(m * k, 1.0);
+        let x = ctx.upload("x", &[m, k], &xd).unwrap();
+        let y = ctx.tensor("y", &[m, n]).unwrap();
+        let mut plan = PlanBuilder::new(&ctx);
+        ops::matmul(&mut plan, x.mat(), m, &lin, y.mat(), Activation::None, false).unwrap();
+        plan.finish().unwrap().run(&ctx).unwrap();
+        let want = matmul_ref(&xd, &w, None, m, k, n, 0, None);
+        let (rel, _) = rel_err(&ctx.read(&y).unwrap(), &want);
+        assert!(rel <= TOL, "{m}x{k}x{n}: rel {rel:e}");
+    }
+    // The row-vector kernel (M <= 32) and the tiles with x from a texture (M > 32).
+    assert_eq!(ctx.pipeline_stats().compiled - before, 2, "pipelines compiled for M = 1..=40");
 }
 
 /// Views whose rows do not start on 8-float boundaries (the CPU kernel's shifted x loads), an

@@ -579,8 +579,20 @@ impl GpuContext {
     /// Every texture goes through here, as buffers go through [`Self::create_buffer`]: a 2-D
     /// `width` x `height` texture of `format` that kernels read as a storage texture and copies
     /// fill; checked against the adapter's size limit, counted, allocation errors captured.
+    ///
+    /// The texture may have more rows than asked for: a height that is a power of two (1, 2, 4,
+    /// ...) gets one or two more. lavapipe compiles a pipeline again for each combination of
+    /// "is this bound texture's height a power of two" it meets (part of its shader variant key),
+    /// so a kernel that read one small weight (1 row, a power of two) and one of 3 rows was two
+    /// compiles, the second in the first step. With no height a power of two, each kernel is one.
     pub fn create_texture(&self, label: &str, width: u32, height: u32, format: wgpu::TextureFormat) -> Result<wgpu::Texture> {
         let max = self.limits.max_texture_dimension_2d;
+        let height = match height {
+            0..=2 => 3,
+            h if h.is_power_of_two() => h + 1,
+            h => h,
+        }
+        .min(max.max(height));
         if width > max || height > max {
             return Err(Error::TooLarge {
                 what: format!("texture `{label}`"),

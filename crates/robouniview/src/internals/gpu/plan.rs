@@ -18,6 +18,7 @@ pub enum Binding {
 }
 
 struct PendingDispatch {
+    name: &'static str,
     pipeline: wgpu::ComputePipeline,
     bindings: Vec<Binding>,
     uniform_offset: u64,
@@ -31,6 +32,8 @@ enum Pending {
 }
 
 struct Dispatch {
+    /// The kernel variant's name, for the load's log.
+    name: &'static str,
     pipeline: wgpu::ComputePipeline,
     bind_group: wgpu::BindGroup,
     groups: [u32; 3],
@@ -253,6 +256,7 @@ impl<'a> PlanBuilder<'a> {
         let size = bytes.len().next_multiple_of(16);
         self.uniforms.resize(offset + size, 0);
         self.pending.push(Pending::Dispatch(PendingDispatch {
+            name: kernel.name,
             pipeline: pipeline.clone(),
             bindings,
             uniform_offset: offset as u64,
@@ -316,7 +320,7 @@ impl<'a> PlanBuilder<'a> {
                 entries.push(wgpu::BindGroupEntry { binding: i as u32 + 1, resource });
             }
             let bind_group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor { label: None, layout: &layout, entries: &entries });
-            steps.push(Step::Dispatch(Dispatch { pipeline: p.pipeline, bind_group, groups: p.groups }));
+            steps.push(Step::Dispatch(Dispatch { name: p.name, pipeline: p.pipeline, bind_group, groups: p.groups }));
         }
         if let Some(e) = pollster::block_on(scope.pop()) {
             return Err(Error::Gpu(format!("building the dispatch plan: {e}")));
@@ -459,24 +463,19 @@ impl Plan {
         self.encode_stages(enc, 0..self.stages.len());
     }
 
-    /// Into `pass`, one workgroup of the first dispatch of each pipeline not in `seen` (which it
-    /// adds): with its real bind group and parameters, so it reads and writes inside what the
-    /// whole dispatch does. Run at load, it makes drivers that compile on first use (lavapipe
-    /// JIT-compiles a pipeline at its first dispatch) do so then, not in the first step. What it
-    /// writes is partial, like a stale step's, and every step writes what it reads.
+    /// The first dispatch of each pipeline not in `seen` (which it adds), for [`warm_up`].
     // wgpu hashes a pipeline by its id, which its interior mutability does not change.
     #[allow(clippy::mutable_key_type)]
-    pub(crate) fn encode_warm_up(&self, pass: &mut wgpu::ComputePass<'_>, seen: &mut std::collections::HashSet<wgpu::ComputePipeline>) {
+    fn first_dispatches<'p>(&'p self, seen: &mut std::collections::HashSet<wgpu::ComputePipeline>) -> Vec<&'p Dispatch> {
+        let mut out = Vec::new();
         for step in &self.steps {
             if let Step::Dispatch(d) = step {
-                if d.groups.contains(&0) || !seen.insert(d.pipeline.clone()) {
-                    continue;
+                if !d.groups.contains(&0) && seen.insert(d.pipeline.clone()) {
+                    out.push(d);
                 }
-                pass.set_pipeline(&d.pipeline);
-                pass.set_bind_group(0, &d.bind_group, &[]);
-                pass.dispatch_workgroups(1, 1, 1);
             }
         }
+        out
     }
 
     /// Record, submit once, wait.
@@ -526,19 +525,33 @@ impl Plan {
     }
 }
 
-/// One workgroup of each distinct pipeline of `plans`, in one submission, waited for (see
-/// [`Plan::encode_warm_up`]): what a driver compiles on first use is compiled now.
-#[allow(clippy::mutable_key_type)] // see `Plan::encode_warm_up`
+/// The first dispatch of each distinct pipeline of `plans`, whole (its bind group, parameters
+/// and workgroups), waited for. Run at load, it makes drivers that compile on first use
+/// (lavapipe JIT-compiles a pipeline at its first dispatch) do so then, not in the first step,
+/// and touches what that dispatch touches. What it writes is like a stale step's, and every step
+/// writes what it reads. One submission, or one per pipeline with its time logged when debug
+/// logging is on (`RUST_LOG=robouniview=debug`).
+#[allow(clippy::mutable_key_type)] // see `Plan::first_dispatches`
 pub(crate) fn warm_up<'a>(ctx: &GpuContext, plans: impl IntoIterator<Item = &'a Plan>) -> Result<usize> {
     let mut seen = std::collections::HashSet::new();
-    let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("warm-up") });
-    {
-        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("warm-up"), timestamp_writes: None });
-        for plan in plans {
-            plan.encode_warm_up(&mut pass, &mut seen);
+    let dispatches: Vec<&Dispatch> = plans.into_iter().flat_map(|p| p.first_dispatches(&mut seen)).collect();
+    let each = log::log_enabled!(log::Level::Debug);
+    for batch in dispatches.chunks(if each { 1 } else { dispatches.len().max(1) }) {
+        let started = std::time::Instant::now();
+        let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("warm-up") });
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("warm-up"), timestamp_writes: None });
+            for d in batch {
+                pass.set_pipeline(&d.pipeline);
+                pass.set_bind_group(0, &d.bind_group, &[]);
+                pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
+            }
+        }
+        let idx = ctx.queue.submit([enc.finish()]);
+        ctx.wait(Some(idx))?;
+        if each {
+            log::debug!("warm-up {}: {:.0} ms", batch[0].name, started.elapsed().as_secs_f64() * 1e3);
         }
     }
-    let idx = ctx.queue.submit([enc.finish()]);
-    ctx.wait(Some(idx))?;
-    Ok(seen.len())
+    Ok(dispatches.len())
 }

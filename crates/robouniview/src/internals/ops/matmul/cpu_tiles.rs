@@ -11,6 +11,19 @@ use crate::ops::params::TEXTURE_WIDTH;
 
 /// Rows of a `matmul_cpu.wgsl` workgroup: up to 32.
 const ROWS: usize = 32;
+/// Products of at most this many weights (256 KiB as f32) run in blocks of 8 rows, every block
+/// with the 8-row text at ROWS 8, the last one padded (the kernel never stores rows past M),
+/// where the CPU family is asked for (`MatmulVariant::Cpu`, what the models record); a forced
+/// `CpuTiles` or `CpuGemv` keeps its exact blocks, so the kernel tests reach every row class.
+/// On lavapipe a pipeline's compile grows with the square of its accumulators: the first dispatch
+/// of a 32-row row-vector pipeline took 13-24 s of LLVM on an empty shader cache, an 8-row one
+/// 0.7-1 s, and every exact ROWS is a pipeline of its own (the decoder's prompt lengths 1..32 were
+/// 20). For weights this small the block's extra reads hit the cache and a padded block's extra
+/// rows cost at most 7 x 2^16 multiply-adds (tens of microseconds), so one pipeline per key serves
+/// every row count. Larger products keep 32-row blocks and exact remainders, where the arithmetic
+/// of padded rows and the reloads of smaller blocks would cost every step more than the compile.
+pub(super) const SMALL_WEIGHTS: usize = 1 << 16;
+
 /// Columns of a workgroup: 8 lanes x 8 (one panel).
 pub(super) const COLS: usize = 64;
 
@@ -59,9 +72,9 @@ pub(super) fn record(plan: &mut PlanBuilder, mut p: Product, key: MatmulKey) -> 
 }
 
 /// Blocks of 32 rows, then the remainder with its own ROWS (`cpu_rows`; 257 rows: 8 x 32 + 1),
-/// each with the text of its row class. Each ROWS is a pipeline of its own, compiled on first use
-/// (at load; 0.1-3 s each on lavapipe, by row class). Binds the weight's texture where the key
-/// reads one.
+/// each with the text of its row class; a small product ([`SMALL_WEIGHTS`]) in blocks of 8 rows,
+/// all with the 8-row text at ROWS 8. Each ROWS is a pipeline of its own, compiled on
+/// first use (at load). Binds the weight's texture where the key reads one.
 pub(super) fn record_blocks(plan: &mut PlanBuilder, mut p: Product, key: MatmulKey, cols: usize) -> Result<()> {
     let ctx = plan.ctx();
     if let (WeightLayout::F32Texture | WeightLayout::F16Texture, Some((t, _))) = (key.weights, &p.lin.texture) {
@@ -69,8 +82,9 @@ pub(super) fn record_blocks(plan: &mut PlanBuilder, mut p: Product, key: MatmulK
     }
     let x_aligned = p.x.offset.is_multiple_of(8) && p.x.ld.is_multiple_of(8);
     let k_tail = if p.lin.k().is_multiple_of(8) { 0.0 } else { 1.0 };
-    let bulk = p.m / ROWS * ROWS;
-    for (start, rows, tile) in [(0, bulk, ROWS), (bulk, p.m - bulk, cpu_rows(p.m - bulk))] {
+    let bulk = if p.eight_row_blocks { 0 } else { p.m / ROWS * ROWS };
+    let rest = if p.eight_row_blocks { 8 } else { cpu_rows(p.m - bulk) };
+    for (start, rows, tile) in [(0, bulk, ROWS), (bulk, p.m - bulk, rest)] {
         if rows == 0 {
             continue;
         }

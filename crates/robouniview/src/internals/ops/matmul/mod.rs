@@ -353,7 +353,8 @@ fn texture_upload<T: bytemuck::Pod + Default>(
     }
     values.resize(height * width * per_texel, T::default());
     let texture = ctx.create_texture(label, width as u32, height as u32, format)?;
-    let size = texture.size();
+    // The rows written: the texture may have more (`GpuContext::create_texture`).
+    let size = wgpu::Extent3d { width: width as u32, height: height as u32, depth_or_array_layers: 1 };
     ctx.queue.write_texture(
         wgpu::TexelCopyTextureInfo { texture: &texture, mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
         bytemuck::cast_slice(values),
@@ -570,6 +571,9 @@ fn record(
     if m == 0 || n == 0 {
         return Ok(());
     }
+    // The CPU family's own choice runs small products in 8-row blocks (`cpu_tiles::SMALL_WEIGHTS`);
+    // a forced CPU kernel runs its exact row blocks (the kernel tests reach every row class so).
+    let eight_row_blocks = variant == MatmulVariant::Cpu && k * n <= cpu_tiles::SMALL_WEIGHTS;
     let variant = resolve(ctx, variant, &x, m, lin);
     if let Some(cell) = lstm {
         if kernels::matmul_kernel(key(variant, lin, true, RowClass::Rows8)).is_none() {
@@ -603,7 +607,7 @@ fn record(
             ),
         ));
     }
-    let product = Product { x, m, lin, params, bindings };
+    let product = Product { x, m, lin, params, bindings, eight_row_blocks };
     let key = key(variant, lin, lstm.is_some(), RowClass::Rows32);
     match key.family {
         Family::Naive => naive::record(plan, product, key),
@@ -625,6 +629,8 @@ struct Product<'a> {
     params: MatmulParams,
     /// x, w, bias, y (and the LSTM's c and h): buffers, which a kernel may swap for textures.
     bindings: Vec<Binding>,
+    /// The CPU kernels: every block 8 rows with the 8-row text (`cpu_tiles::SMALL_WEIGHTS`).
+    eight_row_blocks: bool,
 }
 
 /// The kernel of a resolved variant for `lin` (`rows`: the CPU kernels' row class; the others
