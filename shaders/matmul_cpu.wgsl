@@ -370,16 +370,19 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     }
     // The epilogue is a loop over the rows, with a count NIR cannot unroll: store's activation
     // code is then inlined once instead of once per row, which was 85 % of the compile time on
-    // lavapipe (32-row text: 2.0 s -> 0.14 s to create the pipeline). The accumulators stay
-    // registers in the K loop; only this copy of them is indexed (MAX_ROWS x NV vec4 per lane,
-    // once per workgroup).
-    var acc: array<array<vec4<f32>, {{NV}}>, {{MAX_ROWS}}>;
-#for r in 0..MAX_ROWS
-    if (ROWS > {{r}}u) { acc[{{r}}] = a{{r}}; }
-#endfor
+    // lavapipe (32-row text: 2.0 s -> 0.14 s to create the pipeline). Row r is picked by selects,
+    // not an indexed array (lavapipe indexes one lane by lane, and LLVM took 5x longer on it).
     let rows = min(ROWS, p.m - min(row0, p.m));
     for (var r = 0u; r < rows; r++) {
-        store(row0 + r, col0, acc[r], bv);
+        var v = a0;
+#for r in 1..MAX_ROWS
+        if (ROWS > {{r}}u) {
+#for v in 0..NV
+            v[{{v}}] = select(v[{{v}}], a{{r}}[{{v}}], r == {{r}}u);
+#endfor
+        }
+#endfor
+        store(row0 + r, col0, v, bv);
     }
 }
 

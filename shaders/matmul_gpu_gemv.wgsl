@@ -97,17 +97,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
     if ((p.flags & {{MATMUL_HAS_BIAS}}u) != 0u) {
         for (var j = 0u; j < 4u; j++) { b[j] = bias[min(4u * cl + j, p.n - 1u)]; }
     }
-    var sums: array<vec4<f32>, 32>;
 #for r in 0..32
-    if (ROWS > {{r}}u) { sums[{{r}}] = subgroupAdd(a{{r}}); }
+    var s{{r}} = vec4<f32>();
+    if (ROWS > {{r}}u) { s{{r}} = subgroupAdd(a{{r}}); }
 #endfor
     // The activation and the stores in a loop whose count comes from the uniform: their code is
     // inlined once instead of once per row (the activation's switch is most of a pipeline's
-    // compile otherwise; see docs/kernels.md, "What a CPU pipeline costs to compile").
+    // compile otherwise; see docs/kernels.md, "What a CPU pipeline costs to compile"). Row r is
+    // picked by selects, not from an indexed array (lavapipe indexes one lane by lane).
     if (lane == 0u && c < chunks) {
         let rows = min(ROWS, p.m - min(row0, p.m));
         for (var r = 0u; r < rows; r++) {
-            store(row0 + r, 4u * c, activate4(sums[r] + b, act));
+            var s = s0;
+#for r in 1..32
+            if (ROWS > {{r}}u) { s = select(s, s{{r}}, r == {{r}}u); }
+#endfor
+            store(row0 + r, 4u * c, activate4(s + b, act));
         }
     }
 }
