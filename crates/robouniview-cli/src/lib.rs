@@ -8,6 +8,7 @@ pub mod episode;
 pub mod load_test;
 pub mod output;
 pub mod report;
+pub mod save_weights;
 pub mod serve;
 pub mod soak;
 pub mod synthetic;

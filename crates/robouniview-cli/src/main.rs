@@ -261,6 +261,11 @@ enum Cmd {
         /// (`--steps` timed batches per size).
         #[arg(long)]
         batch: Option<String>,
+        /// Write the synthetic weights of `--model paper` or `tiny` (`--seed`) to this
+        /// .safetensors file, with their configuration and tokenizer, instead of benchmarking: a
+        /// file to time a load from disk with `--model FILE` (the paper model is about 7 GB).
+        #[arg(long, value_name = "FILE")]
+        save_weights: Option<String>,
         #[command(flatten)]
         storage: StorageArgs,
         #[command(flatten)]
@@ -381,6 +386,24 @@ fn verify(
 }
 
 #[allow(clippy::too_many_arguments)]
+/// `bench --save-weights FILE`: the synthetic weights of `--model paper|tiny` to a file.
+fn save_weights(model: &str, seed: u64, path: &str) -> Result<()> {
+    use robouniview::internals::model::config::ModelConfig;
+    let cfg = match model {
+        "paper" => ModelConfig::paper(),
+        "tiny" => ModelConfig::tiny(),
+        other => {
+            return Err(robouniview::Error::BadInput {
+                what: "--model".into(),
+                message: format!("`{other}`: --save-weights writes the synthetic `paper` or `tiny` weights"),
+            })
+        }
+    };
+    let bytes = robouniview_cli::save_weights::save_synthetic(&cfg, seed, robouniview_cli::synthetic::TINY_TOKENIZER, path)?;
+    outln!("wrote {path}: {model} (synthetic weights, seed {seed}), {:.1} MB", bytes as f64 / 1e6);
+    Ok(())
+}
+
 fn run_bench(
     model: &str,
     stage: &str,
@@ -646,10 +669,11 @@ fn main() -> ExitCode {
             )
             .map(|_| true)
         }
+        Cmd::Bench { model, seed, save_weights: Some(path), .. } => save_weights(model, *seed, path).map(|_| true),
         Cmd::Bench { model, steps, warmup, seed, json, batch: Some(batch), storage, device, .. } => {
             bench_batch(model, batch, *steps, *warmup, *seed, *json, storage.storage(), device).map(|_| true)
         }
-        Cmd::Bench { model, stage, steps, warmup, matmul, seed, json, profile, batch: None, storage, device } => {
+        Cmd::Bench { model, stage, steps, warmup, matmul, seed, json, profile, batch: None, save_weights: None, storage, device } => {
             run_bench(model, stage, *steps, *warmup, matmul.as_deref(), *seed, *json, *profile, storage.storage(), device).map(|_| true)
         }
         Cmd::LoadTest { host, port, clients, steps, timeout_s, json } => {

@@ -150,3 +150,30 @@ fn steady_loop_allocates_nothing_is_deterministic_and_a_lost_device_is_an_error(
     assert!(matches!(err, robouniview::Error::DeviceLost(_)), "{err}");
     assert!(err.to_string().contains("load it again"), "{err}");
 }
+
+/// `bench --save-weights`: the synthetic weights written to a file load (configuration and
+/// tokenizer from its metadata, every check of a real checkpoint) and give the actions of the
+/// synthetic source they came from, bit for bit.
+#[test]
+fn saved_synthetic_weights_load_as_a_file_and_act_the_same() {
+    let dir = std::env::temp_dir().join(format!("robouniview-save-weights-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("tiny.safetensors");
+    let path = path.to_str().unwrap();
+    let bytes = robouniview_cli::save_weights::save_synthetic(&ModelConfig::tiny(), 4, TINY_TOKENIZER, path).unwrap();
+    assert_eq!(std::fs::metadata(path).unwrap().len(), bytes);
+    let mut from_file = Policy::load(path, None, &PolicyOptions::default()).unwrap();
+    let mut synthetic = policy(4);
+    let i = inputs();
+    for instruction in ["open the drawer", "push the blue block to the left"] {
+        let a = from_file.step(&observe(&i, instruction)).unwrap().as_array();
+        let b = synthetic.step(&observe(&i, instruction)).unwrap().as_array();
+        assert_eq!(a.map(f32::to_bits), b.map(f32::to_bits), "{instruction}");
+    }
+    // A path that cannot be written is an error naming it, and leaves no temporary file.
+    let bad = dir.join("missing").join("x.safetensors");
+    let err = robouniview_cli::save_weights::save_synthetic(&ModelConfig::tiny(), 4, TINY_TOKENIZER, bad.to_str().unwrap()).unwrap_err();
+    assert!(err.to_string().contains("x.safetensors"), "{err}");
+    assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
