@@ -701,9 +701,11 @@ fn resolve(ctx: &GpuContext, variant: MatmulVariant, x: &MatView, m: usize, lin:
 /// The kernels' ROWS for a block of `rows` (at most 32): `rows` itself up to 16, above that
 /// rounded up to a multiple of 4. A padded row costs as much as a real one (the decoder's 10
 /// tokens at ROWS 12: 11.4 ms per 10x2048x8192 product with f16 weights, one core; a row is
-/// about 0.8 ms of it), and every ROWS is a pipeline of its own (0.3-1.2 s to compile on
-/// lavapipe, each prompt length's at load): 20 pipelines per kernel variant. Prompts are mostly
-/// short, so the short ones are exact.
+/// about 0.8 ms of it), and every ROWS is a pipeline of its own (on lavapipe 0.05-0.15 s to
+/// create and, on an empty shader cache, 1-24 s at its first dispatch by row class, each prompt
+/// length's at load): 20 pipelines per kernel variant. Prompts are mostly short, so the short
+/// ones are exact. For products of more than 2^16 weights only: smaller ones run in 8-row
+/// blocks with one pipeline (`cpu_tiles::SMALL_WEIGHTS`).
 pub fn cpu_rows(rows: usize) -> usize {
     match rows {
         0..=16 => rows.max(1),
