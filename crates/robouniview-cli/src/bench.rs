@@ -209,6 +209,15 @@ impl ModelChoice {
             f => Self::File(f.to_string()),
         }
     }
+
+    /// The configuration and name of the synthetic models: the paper's for `Paper`, else the
+    /// tiny one (callers take a file's configuration from the file).
+    pub fn synthetic_config(&self) -> (ModelConfig, &'static str) {
+        match self {
+            Self::Paper => (ModelConfig::paper(), "paper"),
+            _ => (ModelConfig::tiny(), "tiny"),
+        }
+    }
 }
 
 /// Per-stage latency of the model. `profile`: instead, GPU time per kernel (every dispatch timed
@@ -624,8 +633,7 @@ pub fn bench_policy(
     eprintln!("bench: loading the model (compiling its kernels: seconds to minutes on a CPU adapter)");
     let (mut policy, name) = match model {
         ModelChoice::Paper | ModelChoice::Tiny => {
-            let (cfg, name) =
-                if matches!(model, ModelChoice::Paper) { (ModelConfig::paper(), "paper") } else { (ModelConfig::tiny(), "tiny") };
+            let (cfg, name) = model.synthetic_config();
             let tok = robouniview::internals::tokenizer::PromptTokenizer::from_json(TINY_TOKENIZER)?;
             (Policy::from_source(&synthetic, cfg, tok, &options)?, format!("{name} (synthetic weights)"))
         }

@@ -8,7 +8,6 @@ use crate::bench::{percentiles, ModelChoice};
 use crate::synthetic::{SyntheticStep, TINY_TOKENIZER};
 use robouniview::error::{Error, Result};
 use robouniview::internals::gpu::PlanStats;
-use robouniview::internals::model::config::ModelConfig;
 use robouniview::internals::model::WeightStorage;
 use robouniview::internals::weights::Synthetic;
 use robouniview::policy::{Policy, PolicyOptions};
@@ -64,8 +63,7 @@ pub fn bench_batches(
     let options = PolicyOptions { gpu: gpu.clone(), weight_storage: storage, max_robots, max_batch: max_robots, ..Default::default() };
     let (mut policy, name) = match model {
         ModelChoice::Paper | ModelChoice::Tiny => {
-            let (cfg, name) =
-                if matches!(model, ModelChoice::Paper) { (ModelConfig::paper(), "paper") } else { (ModelConfig::tiny(), "tiny") };
+            let (cfg, name) = model.synthetic_config();
             let tok = robouniview::internals::tokenizer::PromptTokenizer::from_json(TINY_TOKENIZER)?;
             (Policy::from_source(&Synthetic { seed }, cfg, tok, &options)?, format!("{name} (synthetic weights)"))
         }

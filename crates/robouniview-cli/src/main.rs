@@ -388,17 +388,14 @@ fn verify(
 #[allow(clippy::too_many_arguments)]
 /// `bench --save-weights FILE`: the synthetic weights of `--model paper|tiny` to a file.
 fn save_weights(model: &str, seed: u64, path: &str) -> Result<()> {
-    use robouniview::internals::model::config::ModelConfig;
-    let cfg = match model {
-        "paper" => ModelConfig::paper(),
-        "tiny" => ModelConfig::tiny(),
-        other => {
-            return Err(robouniview::Error::BadInput {
-                what: "--model".into(),
-                message: format!("`{other}`: --save-weights writes the synthetic `paper` or `tiny` weights"),
-            })
-        }
-    };
+    let choice = ModelChoice::parse(model);
+    if let ModelChoice::File(other) = &choice {
+        return Err(robouniview::Error::BadInput {
+            what: "--model".into(),
+            message: format!("`{other}`: --save-weights writes the synthetic `paper` or `tiny` weights"),
+        });
+    }
+    let (cfg, _) = choice.synthetic_config();
     let bytes = robouniview_cli::save_weights::save_synthetic(&cfg, seed, robouniview_cli::synthetic::TINY_TOKENIZER, path)?;
     outln!("wrote {path}: {model} (synthetic weights, seed {seed}), {:.1} MB", bytes as f64 / 1e6);
     Ok(())
