@@ -1,7 +1,7 @@
 //! The synthetic weights written to a `.safetensors` file (`robouniview bench --save-weights`), so
 //! that a load can be timed from disk as a real checkpoint is (`bench --model FILE`): every
-//! tensor the configuration's load reads, f32 little-endian, with the configuration
-//! (`robouniview.config`) and the tokenizer (`robouniview.tokenizer`) in the metadata. The tensors
+//! tensor the configuration's load reads, f32 little-endian, with a weight file's metadata
+//! (docs/weights.md: format, version, generator, seed, the configuration and the tokenizer). The tensors
 //! are generated and written one at a time (the paper model is about 7 GB), into a temporary file
 //! beside `path` that is renamed over it at the end, so a reader never sees half a file.
 
@@ -18,7 +18,12 @@ pub fn save_synthetic(cfg: &ModelConfig, seed: u64, tokenizer_json: &str, path: 
     let io = |e: std::io::Error| Error::BadInput { what: "--save-weights".into(), message: format!("{path}: {e}") };
     let specs = tensor_specs(cfg)?;
     let mut header = serde_json::Map::new();
+    // The metadata of a weight file (docs/weights.md), so `verify` and `Policy::load` treat it as one.
     let mut metadata = serde_json::Map::new();
+    metadata.insert("robouniview.format".into(), "weights".into());
+    metadata.insert("robouniview.version".into(), "1".into());
+    metadata.insert("robouniview.generator".into(), "robouniview bench --save-weights (synthetic weights)".into());
+    metadata.insert("robouniview.seed".into(), seed.to_string().into());
     metadata.insert("robouniview.config".into(), cfg.to_json().into());
     metadata.insert("robouniview.tokenizer".into(), tokenizer_json.into());
     header.insert("__metadata__".into(), metadata.into());

@@ -162,6 +162,11 @@ fn saved_synthetic_weights_load_as_a_file_and_act_the_same() {
     let path = path.to_str().unwrap();
     let bytes = robouniview_cli::save_weights::save_synthetic(&ModelConfig::tiny(), 4, TINY_TOKENIZER, path).unwrap();
     assert_eq!(std::fs::metadata(path).unwrap().len(), bytes);
+    // A weight file as `verify` and the load see one: its format, and every check with no warning.
+    let file = robouniview::internals::weights::SafetensorsFile::open(path).unwrap();
+    assert_eq!(robouniview_cli::verify::file_format(&file), "weights");
+    let check = robouniview::policy::check_weights(path, None).unwrap();
+    assert!(check.warnings.is_empty(), "{:?}", check.warnings);
     let mut from_file = Policy::load(path, None, &PolicyOptions::default()).unwrap();
     let mut synthetic = policy(4);
     let i = inputs();
