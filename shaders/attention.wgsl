@@ -17,6 +17,10 @@
 
 const MAX_D4: u32 = 32u;   // head_dim up to 128
 const BLOCK: u32 = 8u;
+// head_dim / 4, fixed per pipeline (the host passes params.head_dim4 too): with a constant count
+// the compiler unrolls the loops over d and keeps qv and acc in registers. Indexed by a runtime d,
+// lavapipe addresses the arrays lane by lane: its first dispatch of this kernel took 1 s of LLVM.
+override HD4: u32 = 1u;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -25,7 +29,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let i = idx % p.seq_q;
     let h = (idx / p.seq_q) % p.heads;
     let b = idx / (p.seq_q * p.heads);
-    let d4 = p.head_dim4;
+    let d4 = min(HD4, MAX_D4);
 
     var qv: array<vec4<f32>, MAX_D4>;
     var acc: array<vec4<f32>, MAX_D4>;

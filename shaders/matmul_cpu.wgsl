@@ -311,8 +311,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     for (var kb = 0u; kb < full; kb++) {
 #else
 
-    // The last k % 8 values.
-    if (K_TAIL) {
+    // The last k % 8 values (none where K_TAIL serves every K: small products, one pipeline).
+    if (K_TAIL && p.k % 8u != 0u) {
         let kb = full;
         let valid = p.k % 8u;
 #endif

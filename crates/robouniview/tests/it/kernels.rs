@@ -642,8 +642,9 @@ fn matmul_gemv_ragged_shapes() {
 
 /// The CPU family picks the row-vector kernel for at most 32 rows and the register tiles above;
 /// products of more than 2^16 weights in blocks of 32 rows and then the rest, each with the text
-/// of its row class (`_r8`, `_r16`, `_r32`), smaller ones in 8-row blocks with the 8-row text
-/// (one pipeline for every row count: `cpu_tiles::SMALL_WEIGHTS`).
+/// of its row class (`_r8`, `_r16`, `_r32`), smaller ones on the tiles (x from its buffer) in
+/// 8-row blocks with the 8-row text whatever their rows (one pipeline for every row count:
+/// `cpu_tiles::SMALL_WEIGHTS`).
 #[test]
 fn matmul_cpu_family_picks_gemv_for_few_rows() {
     let ctx = context_kind(AdapterKind::Cpu);
@@ -665,10 +666,10 @@ fn matmul_cpu_family_picks_gemv_for_few_rows() {
         (large, Stored::F16, 33, &["matmul_cpu_f16_xtex_r32", "matmul_cpu_f16_xtex_r8"]),
         (large, Stored::F32Texture, 50, &["matmul_cpu_texture_xtex_r32", "matmul_cpu_texture_xtex_r32"]),
         (large, Stored::F16Texture, 40, &["matmul_cpu_f16_texture_xtex_r32", "matmul_cpu_f16_texture_xtex_r8"]),
-        (small, Stored::F32Panels, 1, &["matmul_cpu_gemv_panels_r8"]),
-        (small, Stored::F32Panels, 32, &["matmul_cpu_gemv_panels_r8"]),
-        (small, Stored::F16, 33, &["matmul_cpu_f16_xtex_r8"]),
-        (small, Stored::F32Texture, 50, &["matmul_cpu_texture_xtex_r8"]),
+        (small, Stored::F32Panels, 1, &["matmul_cpu_panels_r8"]),
+        (small, Stored::F32Panels, 32, &["matmul_cpu_panels_r8"]),
+        (small, Stored::F16, 33, &["matmul_cpu_f16_r8"]),
+        (small, Stored::F32Texture, 50, &["matmul_cpu_texture_r8"]),
     ];
     for ((k, n), storage, m, want) in cases {
         let xtex = want[0].contains("_xtex");
@@ -688,8 +689,9 @@ fn matmul_cpu_family_picks_gemv_for_few_rows() {
     }
 }
 
-/// A small product recorded for every row count 1..=40 (the decoder's prompt lengths and more)
-/// by the CPU family compiles one pipeline per kernel, and each count matches the f64 reference.
+/// Small products recorded for every row count 1..=40 (the decoder's prompt lengths and more) by
+/// the CPU family, with K a multiple of 8 or not and x rows aligned or not, compile one pipeline,
+/// and each matches the f64 reference.
 #[test]
 fn matmul_cpu_small_products_share_one_pipeline_for_every_row_count() {
     let ctx = GpuContext::new(&GpuOptions { kernel_kind: Some(AdapterKind::Cpu), ..Default::default() }).unwrap();
@@ -697,23 +699,28 @@ fn matmul_cpu_small_products_share_one_pipeline_for_every_row_count() {
         return;
     }
     let mut rng = Rng::new(21);
-    let (k, n) = (40, 72);
-    let w = rng.vec(k * n, 0.3);
-    let lin = linear(&ctx, k, n, &w, None, Stored::F32TextureOnly);
     let before = ctx.pipeline_stats().compiled;
-    for m in 1..=40 {
-        let xd = rng.vec(m * k, 1.0);
-        let x = ctx.upload("x", &[m, k], &xd).unwrap();
-        let y = ctx.tensor("y", &[m, n]).unwrap();
-        let mut plan = PlanBuilder::new(&ctx);
-        ops::matmul(&mut plan, x.mat(), m, &lin, y.mat(), Activation::None, false).unwrap();
-        plan.finish().unwrap().run(&ctx).unwrap();
-        let want = matmul_ref(&xd, &w, None, m, k, n, 0, None);
-        let (rel, _) = rel_err(&ctx.read(&y).unwrap(), &want);
-        assert!(rel <= TOL, "{m}x{k}x{n}: rel {rel:e}");
+    // K % 8 == 0 and K % 8 != 0; x rows aligned (offset 0, ld = K) and shifted (offset 3, ld K + 1).
+    for (k, n) in [(40, 72), (37, 24)] {
+        let w = rng.vec(k * n, 0.3);
+        let lin = linear(&ctx, k, n, &w, None, Stored::F32TextureOnly);
+        for m in 1..=40 {
+            for (offset, ld) in [(0, k), (3, k + 1)] {
+                let xbuf = rng.vec(offset + m * ld, 1.0);
+                let x = ctx.upload("x", &[xbuf.len()], &xbuf).unwrap();
+                let y = ctx.tensor("y", &[m, n]).unwrap();
+                let mut plan = PlanBuilder::new(&ctx);
+                ops::matmul(&mut plan, MatView { t: &x, offset, ld }, m, &lin, y.mat(), Activation::None, false).unwrap();
+                plan.finish().unwrap().run(&ctx).unwrap();
+                let xd: Vec<f32> = (0..m).flat_map(|r| xbuf[offset + r * ld..offset + r * ld + k].to_vec()).collect();
+                let want = matmul_ref(&xd, &w, None, m, k, n, 0, None);
+                let (rel, _) = rel_err(&ctx.read(&y).unwrap(), &want);
+                assert!(rel <= TOL, "{m}x{k}x{n}, x offset {offset} ld {ld}: rel {rel:e}");
+            }
+        }
     }
-    // The row-vector kernel (M <= 32) and the tiles with x from a texture (M > 32).
-    assert_eq!(ctx.pipeline_stats().compiled - before, 2, "pipelines compiled for M = 1..=40");
+    // The tiles kernel with the text that takes any alignment and any K, for every M.
+    assert_eq!(ctx.pipeline_stats().compiled - before, 1, "pipelines compiled for M = 1..=40, two K, two x layouts");
 }
 
 /// Views whose rows do not start on 8-float boundaries (the CPU kernel's shifted x loads), an

@@ -210,7 +210,7 @@ pub fn attention_with(
         plan.dispatch(&pipeline, &params, &buffers, [s.seq_q.div_ceil(per_group) as u32, (s.batch * s.heads) as u32, 1]);
         return Ok(());
     }
-    let pipeline = ctx.kernel(&kernels::ATTENTION, &[])?;
+    let pipeline = ctx.kernel(&kernels::ATTENTION, &[("HD4", (s.head_dim / 4) as f64)])?;
     let n = (s.batch * s.heads * s.seq_q).div_ceil(64) as u32;
     plan.dispatch(&pipeline, &params, &buffers, groups_1d(ctx, n));
     Ok(())

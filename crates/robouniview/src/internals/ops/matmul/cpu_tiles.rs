@@ -80,8 +80,10 @@ pub(super) fn record_blocks(plan: &mut PlanBuilder, mut p: Product, key: MatmulK
     if let (WeightLayout::F32Texture | WeightLayout::F16Texture, Some((t, _))) = (key.weights, &p.lin.texture) {
         p.bindings[1] = Binding::Texture(t.clone());
     }
-    let x_aligned = p.x.offset.is_multiple_of(8) && p.x.ld.is_multiple_of(8);
-    let k_tail = if p.lin.k().is_multiple_of(8) { 0.0 } else { 1.0 };
+    // A small product's one pipeline takes any x alignment and any K (the general text computes
+    // the same values: an aligned row is shifted by 0, a tail of no values is skipped).
+    let x_aligned = !p.eight_row_blocks && p.x.offset.is_multiple_of(8) && p.x.ld.is_multiple_of(8);
+    let k_tail = if !p.eight_row_blocks && p.lin.k().is_multiple_of(8) { 0.0 } else { 1.0 };
     let bulk = if p.eight_row_blocks { 0 } else { p.m / ROWS * ROWS };
     let rest = if p.eight_row_blocks { 8 } else { cpu_rows(p.m - bulk) };
     for (start, rows, tile) in [(0, bulk, ROWS), (bulk, p.m - bulk, rest)] {

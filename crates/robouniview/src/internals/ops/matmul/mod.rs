@@ -573,12 +573,18 @@ fn record(
     }
     // The CPU family's own choice runs small products in 8-row blocks (`cpu_tiles::SMALL_WEIGHTS`);
     // a forced CPU kernel runs its exact row blocks (the kernel tests reach every row class so).
+    // Those run on the tiles kernel whatever their rows (not the row-vector kernel, not x through
+    // a texture, an LSTM's cell in its own dispatch after the product), so a model's small
+    // products need one pipeline per weight layout (LLVM's first-dispatch compile on lavapipe:
+    // 0.2-0.4 s each for these, 0.5-0.8 s per row-vector one; docs/cold-start.md).
     let eight_row_blocks = variant == MatmulVariant::Cpu && k * n <= cpu_tiles::SMALL_WEIGHTS;
+    let asked = variant;
+    let variant = if eight_row_blocks { MatmulVariant::CpuTiles } else { variant };
     let variant = resolve(ctx, variant, &x, m, lin);
     if let Some(cell) = lstm {
         if kernels::matmul_kernel(key(variant, lin, true, RowClass::Rows8)).is_none() {
-            // No LSTM variant for this kernel and weight layout.
-            record(plan, variant, x, m, lin, y, act, accumulate, None)?;
+            // No LSTM variant for this kernel and weight layout: the product, then the cell.
+            record(plan, asked, x, m, lin, y, act, accumulate, None)?;
             return super::lstm_cell(plan, y.t, y.offset, cell.c, cell.h, cell.h_offset, false);
         }
     }
