@@ -52,6 +52,12 @@ pub trait WeightSource {
     fn load(&self, spec: &TensorSpec) -> Result<Vec<f32>>;
     /// Check every spec at once, before any upload.
     fn validate(&self, specs: &[TensorSpec]) -> Result<()>;
+    /// The tensor's values in place, where the source holds them as f32 in memory (a mapped
+    /// file's little-endian f32 at an aligned address): the loader then reads them without a copy.
+    /// `None`: [`WeightSource::load`] it.
+    fn f32_values(&self, _spec: &TensorSpec) -> Option<&[f32]> {
+        None
+    }
     /// The tensor has been uploaded (or copied to the host): its source pages may be dropped.
     fn release(&self, _spec: &TensorSpec) {}
     /// Every tensor name the source holds (a file; synthetic weights hold none until asked).
@@ -198,18 +204,34 @@ impl SafetensorsFile {
     }
 
     fn check_one(&self, spec: &TensorSpec) -> Result<()> {
-        let (dtype, shape, _) = self.raw(&spec.name)?;
+        let (dtype, shape, bytes) = self.raw(&spec.name)?;
         if !matches!(dtype, Dtype::F32 | Dtype::F16 | Dtype::BF16) {
             return Err(Error::TensorDtype { name: spec.name.clone(), expected: "F32, F16 or BF16".into(), found: dtype_name(dtype) });
         }
         if shape != spec.shape {
             return Err(Error::TensorShape { name: spec.name.clone(), expected: spec.shape.clone(), found: shape });
         }
-        let (_, v) = self.f32_any(&spec.name)?;
-        if v.iter().any(|x| !x.is_finite()) {
+        if !all_finite(dtype, bytes) {
             return Err(Error::NonFinite { name: spec.name.clone() });
         }
         Ok(())
+    }
+}
+
+/// No NaN or infinity among a tensor's values (f32, f16 or bf16 bits: an all-ones exponent),
+/// read from the file's bytes without converting them, in blocks without early exit so the scan
+/// vectorises.
+fn all_finite(dtype: Dtype, bytes: &[u8]) -> bool {
+    fn clear<const N: usize>(bytes: &[u8], exp: u32) -> bool {
+        let word =
+            |c: &[u8]| if N == 4 { u32::from_le_bytes([c[0], c[1], c[2], c[3]]) } else { u32::from(u16::from_le_bytes([c[0], c[1]])) };
+        bytes.chunks(N * 1024).all(|block| !block.chunks_exact(N).fold(false, |bad, c| bad | (word(c) & exp == exp)))
+    }
+    match dtype {
+        Dtype::F32 => clear::<4>(bytes, 0x7f80_0000),
+        Dtype::F16 => clear::<2>(bytes, 0x7c00),
+        Dtype::BF16 => clear::<2>(bytes, 0x7f80),
+        _ => true,
     }
 }
 
@@ -250,8 +272,40 @@ impl WeightSource for SafetensorsFile {
         Ok(v)
     }
 
+    fn f32_values(&self, spec: &TensorSpec) -> Option<&[f32]> {
+        let (dtype, shape, bytes) = self.raw(&spec.name).ok()?;
+        let native = cfg!(target_endian = "little") && dtype == Dtype::F32 && shape == spec.shape;
+        native.then(|| bytemuck::try_cast_slice(bytes).ok()).flatten()
+    }
+
+    /// Every spec checked (on up to 8 threads, each a run of specs of about equal bytes: a
+    /// paper-size file is 10 GB to scan for non-finite values), the errors in spec order.
     fn validate(&self, specs: &[TensorSpec]) -> Result<()> {
-        let errors: Vec<Error> = specs.iter().filter_map(|s| self.check_one(s).err()).collect();
+        let threads = std::thread::available_parallelism().map_or(1, |t| t.get()).min(8);
+        let total = self.bytes(specs).max(1);
+        let mut runs: Vec<&[TensorSpec]> = Vec::new();
+        let (mut start, mut acc) = (0, 0u64);
+        for (i, s) in specs.iter().enumerate() {
+            acc += self.bytes(std::slice::from_ref(s));
+            if acc * threads as u64 >= total * (runs.len() as u64 + 1) {
+                runs.push(&specs[start..=i]);
+                start = i + 1;
+            }
+        }
+        runs.push(&specs[start..]);
+        let check = |run: &[TensorSpec]| run.iter().filter_map(|s| self.check_one(s).err()).collect::<Vec<Error>>();
+        let errors: Vec<Error> = if runs.len() <= 2 || threads == 1 {
+            check(specs)
+        } else {
+            std::thread::scope(|scope| {
+                let handles: Vec<_> = runs.iter().map(|run| scope.spawn(move || check(run))).collect();
+                let joined: Vec<Vec<Error>> = handles
+                    .into_iter()
+                    .map(|h| h.join().unwrap_or_else(|_| vec![Error::Config("checking the weights: a thread failed".into())]))
+                    .collect();
+                joined.into_iter().flatten().collect()
+            })
+        };
         match errors.len() {
             0 => Ok(()),
             1 => Err(errors.into_iter().next().unwrap_or(Error::Config("unreachable".into()))),
@@ -303,5 +357,37 @@ impl WeightSource for Synthetic {
 
     fn validate(&self, _specs: &[TensorSpec]) -> Result<()> {
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A NaN or an infinity anywhere (first value, inside a block, the last value, past the first
+    /// 1,024-value block) is found in each dtype; finite extremes are not.
+    #[test]
+    fn every_non_finite_value_is_found_in_the_file_bytes() {
+        let n = 3000;
+        let f32s = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+        let f16s = |v: &[f32]| v.iter().flat_map(|x| half::f16::from_f32(*x).to_le_bytes()).collect::<Vec<u8>>();
+        let bf16s = |v: &[f32]| v.iter().flat_map(|x| half::bf16::from_f32(*x).to_le_bytes()).collect::<Vec<u8>>();
+        type Encode<'a> = &'a dyn Fn(&[f32]) -> Vec<u8>;
+        let encodings: [(Dtype, Encode, f32); 3] =
+            [(Dtype::F32, &f32s, f32::MAX), (Dtype::F16, &f16s, 65504.0), (Dtype::BF16, &bf16s, 3.0e38)];
+        for (dtype, encode, max) in encodings {
+            let mut v: Vec<f32> = (0..n).map(|i| (i as f32 - 1500.0) * 0.01).collect();
+            v[7] = max;
+            v[8] = -max;
+            v[9] = 1e-40;
+            assert!(all_finite(dtype, &encode(&v)), "{dtype:?}: finite values flagged");
+            for at in [0, 5, 1023, 1024, 2047, n - 1] {
+                for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+                    let mut w = v.clone();
+                    w[at] = bad;
+                    assert!(!all_finite(dtype, &encode(&w)), "{dtype:?}: {bad} at {at} not found");
+                }
+            }
+        }
     }
 }

@@ -212,6 +212,10 @@ pub struct GpuContext {
     /// Compiled pipelines by (name, constants); a slot is filled once, by the first thread that
     /// asks, while the others wait for it (no kernel compiles twice).
     pipelines: Mutex<HashMap<String, PipelineSlot>>,
+    /// Shader modules by kernel variant name, shared by that variant's pipelines (each set of
+    /// override constants): naga parses a variant's WGSL once. The CPU attention kernel's 12,344
+    /// lines took 0.8 s to parse, and the paper model builds it with five constant sets.
+    modules: Mutex<HashMap<String, ModuleSlot>>,
     stats: Mutex<PipelineStats>,
     disk_cache: Option<DiskCache>,
     buffers_created: AtomicU64,
@@ -220,6 +224,11 @@ pub struct GpuContext {
     lost: Arc<Mutex<Option<String>>>,
     dummy: wgpu::Buffer,
     staged: AtomicU64,
+    /// The queue flush before the last one ([`Self::note_upload`]).
+    last_flush: Mutex<Option<wgpu::SubmissionIndex>>,
+    /// Staging buffers of texture uploads, in the order their copies were submitted, each mapped
+    /// again (or being mapped) for the next upload ([`Self::upload_texture_with`]).
+    staging: Mutex<std::collections::VecDeque<Staging>>,
     /// See [`Self::matmul_x_texture`].
     x_texture: Mutex<Option<(wgpu::Texture, wgpu::TextureView)>>,
 }
@@ -346,6 +355,17 @@ static SHARED: Mutex<Vec<(GpuOptions, Arc<GpuContext>)>> = Mutex::new(Vec::new()
 
 /// One pipeline of the cache: filled once, with the pipeline or the compile error.
 type PipelineSlot = Arc<OnceLock<std::result::Result<wgpu::ComputePipeline, String>>>;
+type ModuleSlot = Arc<OnceLock<wgpu::ShaderModule>>;
+
+/// A kept staging buffer: its copy's submission, and whether it is mapped again.
+struct Staging {
+    buffer: wgpu::Buffer,
+    mapped: Arc<AtomicU64>,
+    submission: wgpu::SubmissionIndex,
+}
+const STAGING_PENDING: u64 = 0;
+const STAGING_MAPPED: u64 = 1;
+const STAGING_FAILED: u64 = 2;
 
 /// Compilation counts of one context (see [`GpuContext::pipeline_stats`]).
 #[derive(Debug, Clone, Default)]
@@ -537,6 +557,8 @@ impl GpuContext {
         };
         Ok(Self {
             staged: AtomicU64::new(0),
+            last_flush: Mutex::new(None),
+            staging: Mutex::new(std::collections::VecDeque::new()),
             x_texture: Mutex::new(None),
             dummy,
             adapter,
@@ -549,6 +571,7 @@ impl GpuContext {
             features,
             limits,
             pipelines: Mutex::new(HashMap::new()),
+            modules: Mutex::new(HashMap::new()),
             stats: Mutex::new(stats),
             disk_cache,
             buffers_created: AtomicU64::new(0),
@@ -688,14 +711,96 @@ impl GpuContext {
         }
     }
 
-    /// Account for `bytes` queued by `write_buffer`; flush the queue past [`FLUSH_BYTES`].
+    /// Account for `bytes` queued by `write_buffer`; flush the queue past [`FLUSH_BYTES`], and
+    /// wait for the flush before (so the host prepares the next uploads while the queue copies
+    /// the last ones, with at most twice `FLUSH_BYTES` in flight).
     pub(crate) fn note_upload(&self, bytes: u64) -> Result<()> {
         if self.staged.fetch_add(bytes, Ordering::Relaxed) + bytes >= FLUSH_BYTES {
             self.staged.store(0, Ordering::Relaxed);
             let idx = self.queue.submit(std::iter::empty());
-            self.wait(Some(idx))?;
+            let before = self.last_flush.lock().map_err(|_| Error::Gpu("upload state poisoned".into()))?.replace(idx);
+            if let Some(before) = before {
+                self.wait(Some(before))?;
+            }
         }
         Ok(())
+    }
+
+    /// Fill `bytes` of staging memory with `fill` and copy them into `texture` (`rows` rows of
+    /// `bytes_per_row` from its origin). The staging buffers are kept and mapped again after
+    /// their copy, so a model's upload reuses a few of them: a paper-size load no longer pages
+    /// in (and has the kernel zero) 10 GB of fresh staging memory besides the textures' own.
+    /// [`Self::release_staging`] drops them.
+    pub(crate) fn upload_texture_with(
+        &self,
+        label: &str,
+        texture: &wgpu::Texture,
+        bytes_per_row: u32,
+        rows: u32,
+        fill: impl FnOnce(wgpu::WriteOnly<[u8]>),
+    ) -> Result<()> {
+        let bytes = u64::from(bytes_per_row) * u64::from(rows);
+        let buffer = self.take_staging(label, bytes)?;
+        {
+            let mut view = buffer.slice(..bytes).get_mapped_range_mut().map_err(|e| Error::Gpu(format!("staging for `{label}`: {e}")))?;
+            fill(view.slice(..));
+        }
+        buffer.unmap();
+        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("texture upload") });
+        let layout = wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(bytes_per_row), rows_per_image: Some(rows) };
+        let size = wgpu::Extent3d { width: texture.width(), height: rows, depth_or_array_layers: 1 };
+        enc.copy_buffer_to_texture(wgpu::TexelCopyBufferInfo { buffer: &buffer, layout }, texture.as_image_copy(), size);
+        let submission = self.queue.submit([enc.finish()]);
+        let mapped = Arc::new(AtomicU64::new(STAGING_PENDING));
+        let flag = mapped.clone();
+        buffer.slice(..).map_async(wgpu::MapMode::Write, move |r| {
+            flag.store(if r.is_ok() { STAGING_MAPPED } else { STAGING_FAILED }, Ordering::Release)
+        });
+        let mut pool = self.staging.lock().map_err(|_| Error::Gpu("staging pool poisoned".into()))?;
+        pool.push_back(Staging { buffer, mapped, submission });
+        // Two buffers let the host fill one while the queue copies the other; a third, larger
+        // one takes over from the smallest.
+        if pool.len() > 2 {
+            if let Some(i) = (0..pool.len()).min_by_key(|&i| pool[i].buffer.size()) {
+                pool.remove(i);
+            }
+        }
+        Ok(())
+    }
+
+    /// A mapped staging buffer of at least `bytes`: the oldest kept one that is large enough, once
+    /// its copy is done and it is mapped again, else a new one (a power of two of at least 1 MiB).
+    fn take_staging(&self, label: &str, bytes: u64) -> Result<wgpu::Buffer> {
+        let kept = {
+            let mut pool = self.staging.lock().map_err(|_| Error::Gpu("staging pool poisoned".into()))?;
+            let i = pool.iter().position(|s| s.buffer.size() >= bytes);
+            i.and_then(|i| pool.remove(i))
+        };
+        if let Some(s) = kept {
+            self.wait(Some(s.submission))?;
+            if s.mapped.load(Ordering::Acquire) == STAGING_PENDING {
+                // The map callback runs in a poll after the copy is done.
+                self.wait(None)?;
+            }
+            if s.mapped.load(Ordering::Acquire) == STAGING_MAPPED {
+                return Ok(s.buffer);
+            }
+        }
+        let usage = wgpu::BufferUsages::MAP_WRITE | wgpu::BufferUsages::COPY_SRC;
+        let size = self.check_buffer_size(label, bytes.next_power_of_two().max(1 << 20), usage)?;
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let buffer = self.device.create_buffer(&wgpu::BufferDescriptor { label: Some("staging"), size, usage, mapped_at_creation: true });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::OutOfMemory(format!("staging for `{label}` ({size} bytes): {e}")));
+        }
+        Ok(buffer)
+    }
+
+    /// Drop the kept staging buffers (after a load).
+    pub(crate) fn release_staging(&self) {
+        if let Ok(mut pool) = self.staging.lock() {
+            pool.clear();
+        }
     }
 
     /// Number of GPU buffers this context has created (for leak checks).
@@ -779,13 +884,18 @@ impl GpuContext {
     ) -> std::result::Result<wgpu::ComputePipeline, String> {
         let started = Instant::now();
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let module = self
-            .device
-            .create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(name), source: wgpu::ShaderSource::Wgsl(source.into()) });
+        let slot = {
+            let mut map = self.modules.lock().map_err(|_| "shader module cache poisoned".to_string())?;
+            map.entry(name.to_string()).or_default().clone()
+        };
+        let module = slot.get_or_init(|| {
+            self.device
+                .create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(name), source: wgpu::ShaderSource::Wgsl(source.into()) })
+        });
         let pipeline = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
             label: Some(key),
             layout: None,
-            module: &module,
+            module,
             entry_point: Some("main"),
             compilation_options: wgpu::PipelineCompilationOptions { constants, zero_initialize_workgroup_memory: false },
             cache: self.disk_cache.as_ref().map(|c| &c.cache),

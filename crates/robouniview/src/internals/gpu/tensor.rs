@@ -92,6 +92,31 @@ impl GpuContext {
         Ok(buffer)
     }
 
+    /// A fresh storage buffer of `bytes` (a multiple of 4) whose contents `fill` writes straight
+    /// into the queue's staging memory: an upload without a host copy of its own.
+    pub fn upload_with(&self, label: &str, bytes: u64, fill: impl FnOnce(wgpu::WriteOnly<[u8]>)) -> Result<wgpu::Buffer> {
+        if !bytes.is_multiple_of(4) {
+            return Err(Error::BadInput { what: format!("upload `{label}`"), message: format!("{bytes} bytes, not a multiple of 4") });
+        }
+        let buffer = self.create_buffer(label, bytes, STORAGE)?;
+        if let Some(size) = std::num::NonZeroU64::new(bytes) {
+            let scope = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+            let view = self.queue.write_buffer_with(&buffer, 0, size);
+            match view {
+                Some(mut view) => fill(view.slice(..)),
+                None => {
+                    let e = pollster::block_on(scope.pop()).map(|e| format!(": {e}")).unwrap_or_default();
+                    return Err(Error::OutOfMemory(format!("staging for buffer `{label}` ({bytes} bytes){e}")));
+                }
+            }
+            if let Some(e) = pollster::block_on(scope.pop()) {
+                return Err(Error::OutOfMemory(format!("staging for buffer `{label}` ({bytes} bytes): {e}")));
+            }
+            self.note_upload(bytes)?;
+        }
+        Ok(buffer)
+    }
+
     pub fn write(&self, t: &GpuTensor, data: &[f32]) -> Result<()> {
         // `numel` saturates, so a hand-built tensor whose shape overflows never matches.
         if data.len() != t.numel() {

@@ -24,6 +24,7 @@ use std::fmt::Display;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuTensor};
 use crate::ops::layernorm::LayerNormW;
+use crate::ops::matmul::WeightValues;
 use crate::ops::{Linear, WeightStorage};
 use crate::weights::{Init, TensorSpec, WeightSource};
 
@@ -261,17 +262,6 @@ pub fn interleave(v: Vec<f32>, n: usize, k: usize, groups: usize) -> Vec<f32> {
     out
 }
 
-/// Transpose a row-major [rows, cols] matrix.
-pub fn transpose(v: &[f32], rows: usize, cols: usize) -> Vec<f32> {
-    let mut out = vec![0f32; v.len()];
-    for r in 0..rows {
-        for c in 0..cols {
-            out[c * rows + r] = v[r * cols + c];
-        }
-    }
-    out
-}
-
 /// Uploads the tensors a dry run recorded, from a source that has validated them.
 pub struct Loader<'a> {
     ctx: &'a GpuContext,
@@ -352,7 +342,10 @@ impl<'a> Loader<'a> {
 
     /// Run `w`'s weight code against this loader, then check that it read every expected tensor.
     pub fn load<W: HasWeights>(self, w: &W) -> Result<W::Weights<Gpu>> {
-        let out = w.weights(&Scope::root(&self))?;
+        let out = w.weights(&Scope::root(&self));
+        // The uploads' staging buffers are not needed after the load, whether it worked or not.
+        self.ctx.release_staging();
+        let out = out?;
         self.finish()?;
         Ok(out)
     }
@@ -373,6 +366,21 @@ impl<'a> Loader<'a> {
 
     /// The tensor's values, after checking the dry run recorded it with this shape.
     fn fetch(&self, spec: &TensorSpec) -> Result<Vec<f32>> {
+        self.expect(spec)?;
+        self.src.load(spec)
+    }
+
+    /// [`Self::fetch`], borrowed from the source where it holds the values as f32.
+    fn fetch_values(&self, spec: &TensorSpec) -> Result<std::borrow::Cow<'a, [f32]>> {
+        self.expect(spec)?;
+        match self.src.f32_values(spec) {
+            Some(v) => Ok(std::borrow::Cow::Borrowed(v)),
+            None => self.src.load(spec).map(std::borrow::Cow::Owned),
+        }
+    }
+
+    /// The dry run recorded `spec`, and this is its first read.
+    fn expect(&self, spec: &TensorSpec) -> Result<()> {
         if self.expected.get(&spec.name) != Some(&spec.shape) {
             return Err(Error::Config(format!(
                 "tensor `{}` {:?} is read but the dry run did not record it (a stage loaded outside its weight code)",
@@ -382,7 +390,7 @@ impl<'a> Loader<'a> {
         if !self.read.borrow_mut().insert(spec.name.clone()) {
             return Err(Error::Config(format!("tensor `{}` is read twice", spec.name)));
         }
-        self.src.load(spec)
+        Ok(())
     }
 
     /// The tensor is on the GPU (or copied to the host): count it and drop its source pages.
@@ -417,17 +425,16 @@ impl Store<Gpu> for Loader<'_> {
             }
             None => 1.0,
         };
-        let mut v = self.fetch(w)?;
-        if scale != 1.0 {
-            v.iter_mut().for_each(|x| *x *= scale);
-        }
         let groups = parts.interleave;
         if groups > 1 && !n.is_multiple_of(groups) {
             return Err(Error::shape("loader", format!("`{}`: {n} outputs do not split into {groups} gate blocks", w.name)));
         }
-        let v = interleave(v, n, k, groups);
-        let mut lin = Linear::upload(self.ctx, &w.name, k, n, &transpose(&v, n, k), None, self.storage, self.placement)?;
-        drop(v);
+        // Scaled, interleaved and laid out in panels in one pass, from the file's own pages where
+        // it holds f32 (`WeightSource::f32_values`).
+        let values = self.fetch_values(w)?;
+        let rows = WeightValues::Rows { values: &values, scale, groups };
+        let mut lin = Linear::upload_values(self.ctx, &w.name, k, n, rows, None, self.storage, self.placement)?;
+        drop(values);
         self.uploaded(w);
         lin.bias = match parts.biases.split_first() {
             None => None,

@@ -289,23 +289,216 @@ impl Linear {
         storage: WeightStorage,
         placement: Placement,
     ) -> Result<Self> {
-        if w_t.len() != k * n {
-            return Err(Error::BadInput {
-                what: format!("linear weight {label}"),
-                message: format!("{} values for [{k}, {n}]", w_t.len()),
-            });
-        }
+        Self::upload_values(ctx, label, k, n, WeightValues::Transposed(w_t), bias, storage, placement)
+    }
+
+    /// [`Linear::upload`] of values in either layout ([`WeightValues`]): the panels are written
+    /// straight into the upload's staging memory where the weight goes to a texture alone or to a
+    /// buffer (no host copy of the weight on the way), on several threads for large weights.
+    #[allow(clippy::too_many_arguments)]
+    pub fn upload_values(
+        ctx: &GpuContext,
+        label: &str,
+        k: usize,
+        n: usize,
+        values: WeightValues,
+        bias: Option<GpuTensor>,
+        storage: WeightStorage,
+        placement: Placement,
+    ) -> Result<Self> {
+        values.check(label, k, n)?;
         let (buffer, texture) = match storage {
             WeightStorage::F32 => {
                 let layouts = (WeightLayout::F32Panels, WeightLayout::F32Texture);
-                hold(ctx, label, f32_panels(w_t, k, n), wgpu::TextureFormat::Rgba32Float, placement, layouts)?
+                place(ctx, label, k, n, values, |v| v, wgpu::TextureFormat::Rgba32Float, placement, layouts)?
             }
             WeightStorage::F16 => {
                 let layouts = (WeightLayout::F16Panels, WeightLayout::F16Texture);
-                hold(ctx, label, f16_panels(w_t, k, n), wgpu::TextureFormat::Rgba32Uint, placement, layouts)?
+                let half = |v: f32| half::f16::from_f32(v).to_bits();
+                place(ctx, label, k, n, values, half, wgpu::TextureFormat::Rgba32Uint, placement, layouts)?
             }
         };
         Ok(Self { k, n, buffer, texture, bias })
+    }
+}
+
+/// A Linear weight's f32 values on the host, in one of two layouts.
+#[derive(Clone, Copy, Debug)]
+pub enum WeightValues<'a> {
+    /// `[K, N]` row-major (already transposed).
+    Transposed(&'a [f32]),
+    /// nn.Linear's `[N, K]` as a file holds it, each value times `scale` (a gate folded in at
+    /// load; 1: as stored), output column `groups * u + q` taken from row `q * (N / groups) + u`
+    /// (gate blocks interleaved, `model::loader::LinearParts`; 1: rows in order).
+    Rows { values: &'a [f32], scale: f32, groups: usize },
+}
+
+impl WeightValues<'_> {
+    fn check(&self, label: &str, k: usize, n: usize) -> Result<()> {
+        let bad = |message: String| Err(Error::BadInput { what: format!("linear weight {label}"), message });
+        let (Self::Transposed(v) | Self::Rows { values: v, .. }) = self;
+        if Some(v.len()) != k.checked_mul(n) {
+            return bad(format!("{} values for [{k}, {n}]", v.len()));
+        }
+        if let Self::Rows { groups, .. } = self {
+            if *groups == 0 || !n.is_multiple_of(*groups) {
+                return bad(format!("{n} outputs do not split into {groups} gate blocks"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Where [`fill_panels`] writes: a host slice or mapped staging memory, which is written and never
+/// read (mapped memory may be write-combining), by several threads at once, each at its own
+/// panels' indices.
+struct Sink<'a, T> {
+    ptr: std::ptr::NonNull<T>,
+    len: usize,
+    _to: std::marker::PhantomData<&'a mut [T]>,
+}
+
+// SAFETY: a `Sink` is a `&mut [T]` that threads write at disjoint indices (`fill_panels` gives each
+// thread whole panels of its own); it never reads.
+unsafe impl<T: Send> Send for Sink<'_, T> {}
+unsafe impl<T: Send> Sync for Sink<'_, T> {}
+
+impl<'a, T: bytemuck::Pod> Sink<'a, T> {
+    fn slice(out: &'a mut [T]) -> Self {
+        Self { len: out.len(), ptr: std::ptr::NonNull::from(out).cast(), _to: std::marker::PhantomData }
+    }
+
+    /// Mapped bytes as values of `T`; `None` where they are not aligned for `T`.
+    fn mapped(mut bytes: wgpu::WriteOnly<'a, [u8]>) -> Option<Self> {
+        let ptr = bytes.as_raw_element_ptr();
+        let aligned = (ptr.as_ptr() as usize).is_multiple_of(std::mem::align_of::<T>());
+        aligned.then(|| Self { len: bytes.len() / std::mem::size_of::<T>(), ptr: ptr.cast(), _to: std::marker::PhantomData })
+    }
+
+    /// Value `i` is `v` (an index past the end is dropped: never reached by `fill_panels`).
+    #[inline]
+    fn put(&self, i: usize, v: T) {
+        if i < self.len {
+            // SAFETY: in bounds, valid for writes for 'a, and no other thread writes index i.
+            unsafe { self.ptr.as_ptr().add(i).write(v) }
+        }
+    }
+}
+
+/// Write the `[K, N]` weight `values` as 64-column panels (the layout of [`f32_panels`]; `K * N`
+/// rounded up to 64 columns values), each value converted by `f`, padding columns zero. In
+/// blocks of 64 k rows by a panel's 64 columns (16 KiB of output, the inputs' 64 row pieces:
+/// both in L1 whichever way the source runs), and for weights of 2^20 values or more on up to 8
+/// threads, a share of the panels each.
+fn fill_panels<T: bytemuck::Pod + Default + Send>(out: &Sink<T>, values: WeightValues, k: usize, n: usize, f: impl Fn(f32) -> T + Sync) {
+    const RB: usize = 64;
+    let per_panel = k * PANEL;
+    let count = n.div_ceil(PANEL);
+    let fill = |p: usize| {
+        let base = p * per_panel;
+        for r0 in (0..k).step_by(RB) {
+            let r1 = (r0 + RB).min(k);
+            for j in 0..PANEL {
+                let c = p * PANEL + j;
+                let dst = (r0..r1).map(|r| base + r * PANEL + j);
+                match values {
+                    _ if c >= n => dst.for_each(|i| out.put(i, T::default())),
+                    WeightValues::Transposed(w) => dst.zip(r0..r1).for_each(|(i, r)| out.put(i, f(w[r * n + c]))),
+                    WeightValues::Rows { values, scale, groups } => {
+                        let per = n / groups;
+                        let row = (c % groups) * per + c / groups;
+                        let src = &values[row * k + r0..row * k + r1];
+                        if scale == 1.0 {
+                            dst.zip(src).for_each(|(i, &v)| out.put(i, f(v)));
+                        } else {
+                            dst.zip(src).for_each(|(i, &v)| out.put(i, f(v * scale)));
+                        }
+                    }
+                }
+            }
+        }
+    };
+    let threads = if per_panel * count >= 1 << 20 { std::thread::available_parallelism().map_or(1, |t| t.get()).min(8) } else { 1 };
+    if threads <= 1 {
+        (0..count).for_each(fill);
+        return;
+    }
+    let share = count.div_ceil(threads);
+    std::thread::scope(|s| {
+        for first in (0..count).step_by(share) {
+            let fill = &fill;
+            s.spawn(move || (first..(first + share).min(count)).for_each(fill));
+        }
+    });
+}
+
+/// The panels of a weight held as `placement` says. A texture alone (lavapipe) or a buffer alone
+/// (GPUs) gets its panels written into the staging memory of the upload itself; both at once
+/// (tests) through a host copy.
+#[allow(clippy::too_many_arguments)]
+fn place<T: bytemuck::Pod + Default + Send>(
+    ctx: &GpuContext,
+    label: &str,
+    k: usize,
+    n: usize,
+    values: WeightValues,
+    f: impl Fn(f32) -> T + Sync,
+    format: wgpu::TextureFormat,
+    placement: Placement,
+    layouts: (WeightLayout, WeightLayout),
+) -> Result<Held> {
+    let len = k * n.next_multiple_of(PANEL);
+    let size = std::mem::size_of::<T>();
+    let (width, height) = texture_size::<T>(len);
+    let max = ctx.limits.max_texture_dimension_2d as usize;
+    let fits = width <= max && height <= max;
+    match placement {
+        Placement::TextureOnly if fits => {
+            let texture = ctx.create_texture(label, width as u32, height as u32, format)?;
+            ctx.upload_texture_with(label, &texture, TEXTURE_WIDTH * 16, height as u32, |view| write_mapped(view, len, values, k, n, &f))?;
+            Ok((None, Some((texture.create_view(&wgpu::TextureViewDescriptor::default()), layouts.1))))
+        }
+        Placement::Buffer | Placement::TextureOnly => {
+            let buffer = ctx.upload_with(label, (len * size) as u64, |view| write_mapped(view, len, values, k, n, &f))?;
+            Ok((Some((buffer, layouts.0)), None))
+        }
+        Placement::BufferAndTexture => {
+            let mut panels = vec![T::default(); len];
+            fill_panels(&Sink::slice(&mut panels), values, k, n, &f);
+            hold(ctx, label, panels, format, placement, layouts)
+        }
+    }
+}
+
+/// A texture of [`TEXTURE_WIDTH`] texels a row (16 bytes each) holding `len` values of `T`.
+fn texture_size<T>(len: usize) -> (usize, usize) {
+    let per_texel = 16 / std::mem::size_of::<T>();
+    let width = TEXTURE_WIDTH as usize;
+    (width, len.div_ceil(per_texel * width).max(1))
+}
+
+/// The panels into mapped staging bytes, their first `len` values, the rest of `bytes` zero
+/// (staging memory is reused). Staging memory is aligned for `T` in practice; where it is not,
+/// the panels go through a host copy.
+fn write_mapped<T: bytemuck::Pod + Default + Send>(
+    mut bytes: wgpu::WriteOnly<[u8]>,
+    len: usize,
+    values: WeightValues,
+    k: usize,
+    n: usize,
+    f: &(impl Fn(f32) -> T + Sync),
+) {
+    let end = (len * std::mem::size_of::<T>()).min(bytes.len());
+    let (mut head, mut tail) = bytes.slice(..).split_at(end);
+    tail.fill(0);
+    match Sink::<T>::mapped(head.slice(..)) {
+        Some(out) => fill_panels(&out, values, k, n, f),
+        None => {
+            let mut panels = vec![T::default(); len];
+            fill_panels(&Sink::slice(&mut panels), values, k, n, f);
+            let panels: &[u8] = bytemuck::cast_slice(&panels);
+            head.copy_from_slice(&panels[..end]);
+        }
     }
 }
 
@@ -400,13 +593,10 @@ pub const PANEL: usize = 64;
 /// A `[K, N]` matrix in 64-column panels, panel after panel, each K rows of 64 values: element
 /// (k, n) is value `((n / 64) * K + k) * 64 + n % 64`, N padded with zero columns to a multiple
 /// of 64, each value converted by `f`.
-fn panels<T: Copy + Default>(w_t: &[f32], k: usize, n: usize, f: impl Fn(f32) -> T) -> Vec<T> {
-    let np = n.next_multiple_of(PANEL);
-    let mut out = vec![T::default(); k * np];
-    for (r, row) in w_t.chunks_exact(n.max(1)).take(k).enumerate() {
-        for (c, &v) in row.iter().enumerate() {
-            out[((c / PANEL) * k + r) * PANEL + c % PANEL] = f(v);
-        }
+fn panels<T: bytemuck::Pod + Default + Send>(w_t: &[f32], k: usize, n: usize, f: impl Fn(f32) -> T + Sync) -> Vec<T> {
+    let mut out = vec![T::default(); k * n.next_multiple_of(PANEL)];
+    if w_t.len() == k * n {
+        fill_panels(&Sink::slice(&mut out), WeightValues::Transposed(w_t), k, n, f);
     }
     out
 }
@@ -764,4 +954,55 @@ fn dispatch_rows(
         r += count;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn transpose(v: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+        let mut out = vec![0.0; v.len()];
+        for r in 0..rows {
+            for c in 0..cols {
+                out[c * rows + r] = v[r * cols + c];
+            }
+        }
+        out
+    }
+
+    /// The panels of a file's `[N, K]` rows, scaled and with gate blocks interleaved in the same
+    /// pass, equal those of the weight scaled, interleaved and transposed first (the layout the
+    /// kernels read), bit for bit; on one thread and on several (2^20 values or more), with K and
+    /// N multiples of 64 or not.
+    #[test]
+    fn panels_from_file_rows_equal_panels_of_the_transposed_weight() {
+        for (k, n, groups, scale) in [(5, 3, 1, 1.0), (70, 36, 4, 1.0), (64, 128, 1, 0.37), (1100, 1000, 4, -0.8), (2048, 520, 1, 1.0)] {
+            let v: Vec<f32> = (0..k * n).map(|i| ((i * 7919 % 1000) as f32 - 500.0) * 1e-3).collect();
+            let mut want = v.iter().map(|x| if scale == 1.0 { *x } else { x * scale }).collect::<Vec<f32>>();
+            let per = n / groups;
+            want = (0..n).flat_map(|c| want[((c % groups) * per + c / groups) * k..][..k].to_vec()).collect();
+            let want = transpose(&want, n, k);
+            let rows = WeightValues::Rows { values: &v, scale, groups };
+            let mut got = vec![f32::NAN; k * n.next_multiple_of(PANEL)];
+            fill_panels(&Sink::slice(&mut got), rows, k, n, |x| x);
+            assert!(got.iter().zip(f32_panels(&want, k, n)).all(|(a, b)| a.to_bits() == b.to_bits()), "f32 {k}x{n} groups {groups}");
+            let mut got = vec![0u16; k * n.next_multiple_of(PANEL)];
+            fill_panels(&Sink::slice(&mut got), rows, k, n, |x| half::f16::from_f32(x).to_bits());
+            assert_eq!(got, f16_panels(&want, k, n), "f16 {k}x{n} groups {groups}");
+        }
+    }
+
+    /// Values that do not match the shape, or outputs that do not split into the gate blocks,
+    /// are errors naming the weight (never a panic in the panel loops).
+    #[test]
+    fn weight_values_of_the_wrong_size_are_errors() {
+        let v = vec![0.0; 12];
+        assert!(WeightValues::Rows { values: &v, scale: 1.0, groups: 1 }.check("w", 4, 3).is_ok());
+        let e = WeightValues::Rows { values: &v, scale: 1.0, groups: 1 }.check("w", 4, 4).unwrap_err().to_string();
+        assert!(e.contains("linear weight w") && e.contains("12 values for [4, 4]"), "{e}");
+        let e = WeightValues::Rows { values: &v, scale: 1.0, groups: 2 }.check("w", 4, 3).unwrap_err().to_string();
+        assert!(e.contains("gate blocks"), "{e}");
+        assert!(WeightValues::Rows { values: &v, scale: 1.0, groups: 0 }.check("w", 4, 3).is_err());
+        assert!(WeightValues::Transposed(&v).check("w", 3, 4).is_ok());
+    }
 }
