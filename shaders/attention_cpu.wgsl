@@ -39,9 +39,11 @@
 @group(0) @binding(4) var<storage, read> key_mask: array<f32>;  // [batch, seq_k] or a dummy
 @group(0) @binding(5) var<storage, read_write> obuf: array<vec4<u64>>;
 
-// Queries per lane, 1..12 (a workgroup owns 8 * QPL queries).
-override QPL: u32 = 8u;
-#define QPL_MAX 12
+// Queries per lane, 1..QPL_MAX (a workgroup owns 8 * QPL queries). The text is unrolled for
+// QPL_MAX queries (`_q4`, `_q12`; the host takes the smaller that holds QPL): creating a pipeline
+// costs lavapipe (NIR) about as much for QPL 1 as for 12 with the 12-query text, 1.3-2.2 s each.
+#variant attention_cpu_q{QPL_MAX} QPL_MAX=4|12
+override QPL: u32 = {{QPL_MAX}}u;
 // head_dim 128 (two 64-float halves per row); else 64.
 override HD128: bool = false;
 // A key mask is bound (flags bit 0).

@@ -254,7 +254,7 @@ fn f16_tiles_round_keys_and_values() {
 /// The GPU family runs the flash kernels (with subgroups where offered), the CPU family its own.
 #[test]
 fn each_family_runs_its_kernel() {
-    for (kind, want) in [(AdapterKind::Gpu, "attention_flash"), (AdapterKind::Cpu, "attention_cpu")] {
+    for (kind, want) in [(AdapterKind::Gpu, "attention_flash"), (AdapterKind::Cpu, "attention_cpu_q4")] {
         let ctx = context_kind(kind);
         let x = ctx.tensor("x", &[2 * 10, 3 * 4 * 64]).unwrap();
         let y = ctx.tensor("y", &[2 * 10, 4 * 64]).unwrap();

@@ -967,12 +967,15 @@ fn attention_cpu_kernel_is_used_for_its_shapes() {
     if !ctx.features.contains(wgpu::Features::SUBGROUP | wgpu::Features::SHADER_INT64) || ctx.info.subgroup_min_size < 8 {
         return;
     }
-    let x = ctx.tensor("x", &[2 * 10, 3 * 4 * 64]).unwrap();
-    let y = ctx.tensor("y", &[2 * 10, 4 * 64]).unwrap();
-    let mut plan = PlanBuilder::profiling(&ctx);
-    ops::attention(&mut plan, &AttentionShape::fused_qkv(2, 10, 4, 64), &x, &x, None, &y).unwrap();
-    let plan = plan.finish().unwrap();
-    assert!(plan.stage_names().iter().any(|n| n.ends_with("/attention_cpu")), "{:?}", plan.stage_names());
+    // Up to 4 queries a lane take the 4-query text, more the 12-query one.
+    for (seq, want) in [(10, "/attention_cpu_q4"), (32, "/attention_cpu_q4"), (33, "/attention_cpu_q12"), (257, "/attention_cpu_q12")] {
+        let x = ctx.tensor("x", &[2 * seq, 3 * 4 * 64]).unwrap();
+        let y = ctx.tensor("y", &[2 * seq, 4 * 64]).unwrap();
+        let mut plan = PlanBuilder::profiling(&ctx);
+        ops::attention(&mut plan, &AttentionShape::fused_qkv(2, seq, 4, 64), &x, &x, None, &y).unwrap();
+        let plan = plan.finish().unwrap();
+        assert!(plan.stage_names().iter().any(|n| n.ends_with(want)), "{seq} queries: {:?}", plan.stage_names());
+    }
 }
 
 #[test]

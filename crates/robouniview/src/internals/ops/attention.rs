@@ -179,7 +179,8 @@ pub fn attention_with(
             ("HD128", if s.head_dim == 128 { 1.0 } else { 0.0 }),
             ("MASKED", if key_mask.is_some() { 1.0 } else { 0.0 }),
         ];
-        let pipeline = ctx.kernel(&kernels::ATTENTION_CPU, &consts)?;
+        let text = if qpl <= 4 { &kernels::ATTENTION_CPU_Q4 } else { &kernels::ATTENTION_CPU_Q12 };
+        let pipeline = ctx.kernel(text, &consts)?;
         plan.dispatch(&pipeline, &params, &buffers, [tiles as u32, (s.batch * s.heads) as u32, 1]);
         return Ok(());
     }
