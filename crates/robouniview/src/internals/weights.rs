@@ -364,6 +364,36 @@ impl WeightSource for Synthetic {
 mod tests {
     use super::*;
 
+    /// A safetensors file of one f32 tensor `[2, 3]` whose data starts `pad` bytes after an
+    /// 8-byte boundary (the header padded with spaces, as any writer may).
+    fn file_with_data_at(pad: usize) -> (SafetensorsFile, Vec<f32>) {
+        let values: Vec<f32> = (0..6).map(|i| i as f32 * 0.5 - 1.0).collect();
+        let mut header = r#"{"w":{"dtype":"F32","shape":[2,3],"data_offsets":[0,24]}}"#.to_string();
+        while (8 + header.len()) % 8 != pad {
+            header.push(' ');
+        }
+        let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
+        bytes.extend_from_slice(header.as_bytes());
+        bytes.extend(values.iter().flat_map(|v| v.to_le_bytes()));
+        (SafetensorsFile::from_bytes("test.safetensors", bytes).unwrap(), values)
+    }
+
+    /// f32 values are read in place where they are aligned, and copied where they are not: the
+    /// same values either way.
+    #[test]
+    fn f32_values_are_borrowed_only_where_aligned() {
+        let spec = TensorSpec::new("w", &[2, 3], Init::Small);
+        for pad in [0, 1, 2, 3, 4] {
+            let (file, want) = file_with_data_at(pad);
+            assert_eq!(file.load(&spec).unwrap(), want, "pad {pad}");
+            match file.f32_values(&spec) {
+                Some(v) => assert_eq!(v, want.as_slice(), "pad {pad}"),
+                None => assert!(pad % 4 != 0, "pad {pad}: aligned f32 not borrowed"),
+            }
+            assert!(file.f32_values(&TensorSpec::new("w", &[3, 2], Init::Small)).is_none(), "a shape mismatch is never borrowed");
+        }
+    }
+
     /// A NaN or an infinity anywhere (first value, inside a block, the last value, past the first
     /// 1,024-value block) is found in each dtype; finite extremes are not.
     #[test]
