@@ -769,7 +769,8 @@ impl GpuContext {
     }
 
     /// A mapped staging buffer of at least `bytes`: the oldest kept one that is large enough, once
-    /// its copy is done and it is mapped again, else a new one (a power of two of at least 1 MiB).
+    /// its copy is done and it is mapped again, else a new one (a power of two of at least 1 MiB,
+    /// where the adapter's buffer limit allows).
     fn take_staging(&self, label: &str, bytes: u64) -> Result<wgpu::Buffer> {
         let kept = {
             let mut pool = self.staging.lock().map_err(|_| Error::Gpu("staging pool poisoned".into()))?;
@@ -787,7 +788,8 @@ impl GpuContext {
             }
         }
         let usage = wgpu::BufferUsages::MAP_WRITE | wgpu::BufferUsages::COPY_SRC;
-        let size = self.check_buffer_size(label, bytes.next_power_of_two().max(1 << 20), usage)?;
+        let room = bytes.next_power_of_two().max(1 << 20).min(self.limits.max_buffer_size).max(bytes);
+        let size = self.check_buffer_size(label, room, usage)?;
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let buffer = self.device.create_buffer(&wgpu::BufferDescriptor { label: Some("staging"), size, usage, mapped_at_creation: true });
         if let Some(e) = pollster::block_on(scope.pop()) {
