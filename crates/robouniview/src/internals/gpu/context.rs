@@ -746,11 +746,15 @@ impl GpuContext {
             fill(view.slice(..));
         }
         buffer.unmap();
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("texture upload") });
         let layout = wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(bytes_per_row), rows_per_image: Some(rows) };
         let size = wgpu::Extent3d { width: texture.width(), height: rows, depth_or_array_layers: 1 };
         enc.copy_buffer_to_texture(wgpu::TexelCopyBufferInfo { buffer: &buffer, layout }, texture.as_image_copy(), size);
         let submission = self.queue.submit([enc.finish()]);
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::Gpu(format!("uploading `{label}`: {e}")));
+        }
         let mapped = Arc::new(AtomicU64::new(STAGING_PENDING));
         let flag = mapped.clone();
         buffer.slice(..).map_async(wgpu::MapMode::Write, move |r| {
