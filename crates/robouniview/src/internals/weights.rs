@@ -320,6 +320,82 @@ pub struct Synthetic {
     pub seed: u64,
 }
 
+/// xorshift64*, the synthetic weights' generator: fast enough to make a billion values in seconds,
+/// and linear over GF(2) in its state, so a thread can jump ahead to its share of a tensor and
+/// make exactly the values one stream would.
+struct Xorshift;
+
+impl Xorshift {
+    /// Values per thread's share of a large tensor (and the jump between shares).
+    const CHUNK: usize = 1 << 22;
+
+    fn step(mut s: u64) -> u64 {
+        s ^= s >> 12;
+        s ^= s << 25;
+        s ^= s >> 27;
+        s
+    }
+
+    /// The value of a state, in [-1, 1).
+    fn value(s: u64) -> f32 {
+        let r = s.wrapping_mul(0x2545F4914F6CDD1D);
+        ((r >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+
+    /// `out[i]` = `f` of the stream's value i from `state`: in shares of [`Self::CHUNK`] on up to
+    /// 8 threads for large tensors, each starting from the state the one stream would have there.
+    fn fill(state: u64, out: &mut [f32], f: impl Fn(f32) -> f32 + Sync) {
+        let run = |mut s: u64, part: &mut [f32]| {
+            for v in part {
+                s = Self::step(s);
+                *v = f(Self::value(s));
+            }
+        };
+        let threads = std::thread::available_parallelism().map_or(1, |t| t.get()).min(8);
+        if threads <= 1 || out.len() <= Self::CHUNK {
+            return run(state, out);
+        }
+        let jump = Self::jump(Self::CHUNK);
+        let mut starts = Vec::with_capacity(out.len().div_ceil(Self::CHUNK));
+        let mut s = state;
+        for _ in 0..out.len().div_ceil(Self::CHUNK) {
+            starts.push(s);
+            s = apply(&jump, s);
+        }
+        let mut parts: Vec<(u64, &mut [f32])> = starts.into_iter().zip(out.chunks_mut(Self::CHUNK)).collect();
+        let share = parts.len().div_ceil(threads);
+        std::thread::scope(|scope| {
+            for group in parts.chunks_mut(share) {
+                let run = &run;
+                scope.spawn(move || group.iter_mut().for_each(|(s, part)| run(*s, part)));
+            }
+        });
+    }
+
+    /// The matrix of `n` steps (column j: the state one bit j becomes), by squaring.
+    fn jump(n: usize) -> [u64; 64] {
+        let mut step = [0u64; 64];
+        for (j, col) in step.iter_mut().enumerate() {
+            *col = Self::step(1 << j);
+        }
+        let mut out: [u64; 64] = std::array::from_fn(|j| 1u64 << j);
+        let mut n = n;
+        while n > 0 {
+            if n & 1 == 1 {
+                out = std::array::from_fn(|j| apply(&step, out[j]));
+            }
+            step = std::array::from_fn(|j| apply(&step, step[j]));
+            n >>= 1;
+        }
+        out
+    }
+}
+
+/// A GF(2) matrix (columns) times a state.
+fn apply(m: &[u64; 64], s: u64) -> u64 {
+    (0..64).filter(|j| s >> j & 1 == 1).fold(0, |acc, j| acc ^ m[j])
+}
+
 fn fnv1a(s: &str) -> u64 {
     let mut h = 0xcbf29ce484222325u64;
     for b in s.bytes() {
@@ -335,16 +411,6 @@ impl WeightSource for Synthetic {
     }
 
     fn load(&self, spec: &TensorSpec) -> Result<Vec<f32>> {
-        let n = spec.numel();
-        let mut state = self.seed ^ fnv1a(&spec.name) | 1;
-        // xorshift64*: fast enough to make a billion values in seconds.
-        let mut next = || {
-            state ^= state >> 12;
-            state ^= state << 25;
-            state ^= state >> 27;
-            let r = state.wrapping_mul(0x2545F4914F6CDD1D);
-            ((r >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        };
         // A uniform in [-a, a] has std a / sqrt(3).
         let (offset, amp) = match spec.init {
             Init::FanIn(f) => (0.0, (3.0 / f.max(1) as f32).sqrt()),
@@ -352,7 +418,9 @@ impl WeightSource for Synthetic {
             Init::Small => (0.0, 0.02),
             Init::Std(s) => (0.0, s * 3f32.sqrt()),
         };
-        Ok((0..n).map(|_| offset + amp * next()).collect())
+        let mut out = vec![0f32; spec.numel()];
+        Xorshift::fill(self.seed ^ fnv1a(&spec.name) | 1, &mut out, |r| offset + amp * r);
+        Ok(out)
     }
 
     fn validate(&self, _specs: &[TensorSpec]) -> Result<()> {
@@ -363,6 +431,25 @@ impl WeightSource for Synthetic {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The synthetic stream split over threads at jumps makes the values of the one stream, bit
+    /// for bit, across share boundaries.
+    #[test]
+    fn synthetic_values_split_over_threads_equal_one_stream() {
+        let n = 2 * Xorshift::CHUNK + 12345;
+        let state = 0x1234_5678_9abc_def1u64;
+        let mut s = state;
+        let want: Vec<f32> = (0..n)
+            .map(|_| {
+                s = Xorshift::step(s);
+                0.5 + 0.25 * Xorshift::value(s)
+            })
+            .collect();
+        let mut got = vec![0f32; n];
+        Xorshift::fill(state, &mut got, |r| 0.5 + 0.25 * r);
+        assert!(got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()));
+        assert_eq!(apply(&Xorshift::jump(3), state), Xorshift::step(Xorshift::step(Xorshift::step(state))));
+    }
 
     /// A safetensors file of one f32 tensor `[2, 3]` whose data starts `pad` bytes after an
     /// 8-byte boundary (the header padded with spaces, as any writer may).
