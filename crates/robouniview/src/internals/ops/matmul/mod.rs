@@ -432,9 +432,9 @@ fn fill_panels<T: bytemuck::Pod + Default + Send>(out: &Sink<T>, values: WeightV
     });
 }
 
-/// The panels of a weight held as `placement` says. A texture alone (lavapipe) or a buffer alone
-/// (GPUs) gets its panels written into the staging memory of the upload itself; both at once
-/// (tests) through a host copy.
+/// The panels of a weight held as `placement` says, written into the staging memory of each
+/// upload (a texture's, a buffer's, or both: a second pass); a weight too large for one texture
+/// is held in a buffer alone.
 #[allow(clippy::too_many_arguments)]
 fn place<T: bytemuck::Pod + Default + Send>(
     ctx: &GpuContext,
@@ -448,26 +448,23 @@ fn place<T: bytemuck::Pod + Default + Send>(
     layouts: (WeightLayout, WeightLayout),
 ) -> Result<Held> {
     let len = k * n.next_multiple_of(PANEL);
-    let size = std::mem::size_of::<T>();
     let (width, height) = texture_size::<T>(len);
     let max = ctx.limits.max_texture_dimension_2d as usize;
-    let fits = width <= max && height <= max;
-    match placement {
-        Placement::TextureOnly if fits => {
+    let texture = match placement {
+        Placement::TextureOnly | Placement::BufferAndTexture if width <= max && height <= max => {
             let texture = ctx.create_texture(label, width as u32, height as u32, format)?;
             ctx.upload_texture_with(label, &texture, TEXTURE_WIDTH * 16, height as u32, |view| write_mapped(view, len, values, k, n, &f))?;
-            Ok((None, Some((texture.create_view(&wgpu::TextureViewDescriptor::default()), layouts.1))))
+            Some((texture.create_view(&wgpu::TextureViewDescriptor::default()), layouts.1))
         }
-        Placement::Buffer | Placement::TextureOnly => {
-            let buffer = ctx.upload_with(label, (len * size) as u64, |view| write_mapped(view, len, values, k, n, &f))?;
-            Ok((Some((buffer, layouts.0)), None))
-        }
-        Placement::BufferAndTexture => {
-            let mut panels = vec![T::default(); len];
-            fill_panels(&Sink::slice(&mut panels), values, k, n, &f);
-            hold(ctx, label, panels, format, placement, layouts)
-        }
-    }
+        _ => None,
+    };
+    let buffer = if texture.is_some() && placement == Placement::TextureOnly {
+        None
+    } else {
+        let bytes = (len * std::mem::size_of::<T>()) as u64;
+        Some((ctx.upload_with(label, bytes, |view| write_mapped(view, len, values, k, n, &f))?, layouts.0))
+    };
+    Ok((buffer, texture))
 }
 
 /// A texture of [`TEXTURE_WIDTH`] texels a row (16 bytes each) holding `len` values of `T`.
@@ -503,61 +500,6 @@ fn write_mapped<T: bytemuck::Pod + Default + Send>(
 }
 
 type Held = (Option<(wgpu::Buffer, WeightLayout)>, Option<(wgpu::TextureView, WeightLayout)>);
-
-/// `panels` in a buffer, a texture of `format` or both, as `placement` asks; a weight too large for
-/// one texture gets the buffer alone. `layouts`: the buffer's and the texture's.
-fn hold<T: bytemuck::Pod + Default>(
-    ctx: &GpuContext,
-    label: &str,
-    mut panels: Vec<T>,
-    format: wgpu::TextureFormat,
-    placement: Placement,
-    layouts: (WeightLayout, WeightLayout),
-) -> Result<Held> {
-    let len = panels.len();
-    let texture = match placement {
-        Placement::Buffer => None,
-        Placement::BufferAndTexture | Placement::TextureOnly => texture_upload(ctx, label, &mut panels, format)?,
-    };
-    let texture = texture.map(|t| (t, layouts.1));
-    let buffer = if texture.is_some() && placement == Placement::TextureOnly {
-        None
-    } else {
-        Some((ctx.upload_bytes(label, bytemuck::cast_slice(&panels[..len]))?, layouts.0))
-    };
-    Ok((buffer, texture))
-}
-
-/// `values` (f32 or f16 panels) as a texture of `format` (rgba32float, or rgba32uint for halves:
-/// 16 bytes a texel either way), rows of [`TEXTURE_WIDTH`] texels, the last row padded with zeros
-/// (in `values` itself: a weight is not copied again); `None`, `values` untouched, when it would
-/// be taller than the context allows.
-fn texture_upload<T: bytemuck::Pod + Default>(
-    ctx: &GpuContext,
-    label: &str,
-    values: &mut Vec<T>,
-    format: wgpu::TextureFormat,
-) -> Result<Option<wgpu::TextureView>> {
-    let per_texel = 16 / std::mem::size_of::<T>();
-    let width = TEXTURE_WIDTH as usize;
-    let height = values.len().div_ceil(per_texel * width).max(1);
-    if width > ctx.limits.max_texture_dimension_2d as usize || height > ctx.limits.max_texture_dimension_2d as usize {
-        return Ok(None);
-    }
-    values.resize(height * width * per_texel, T::default());
-    let texture = ctx.create_texture(label, width as u32, height as u32, format)?;
-    // The rows written: the texture may have more (`GpuContext::create_texture`).
-    let size = wgpu::Extent3d { width: width as u32, height: height as u32, depth_or_array_layers: 1 };
-    ctx.queue.write_texture(
-        wgpu::TexelCopyTextureInfo { texture: &texture, mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
-        bytemuck::cast_slice(values),
-        wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(TEXTURE_WIDTH * 16), rows_per_image: Some(height as u32) },
-        size,
-    );
-    // Staged like buffer uploads, so a model's textures do not pile up in the queue.
-    ctx.note_upload(std::mem::size_of_val(values.as_slice()) as u64)?;
-    Ok(Some(texture.create_view(&wgpu::TextureViewDescriptor::default())))
-}
 
 /// Whether `ctx` can hold weights as textures alone ([`Placement::TextureOnly`]): the `cpu` tier,
 /// whose kernels are the ones that read them, on an adapter where they run (64-bit integers,
