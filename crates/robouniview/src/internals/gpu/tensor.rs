@@ -74,22 +74,14 @@ impl GpuContext {
         Ok(t)
     }
 
-    /// Raw bytes into a fresh buffer (u32 tables, f16 weights).
+    /// Raw bytes into a fresh buffer (u32 tables, f16 weights), zero-padded to a multiple of 4.
     pub fn upload_bytes(&self, label: &str, bytes: &[u8]) -> Result<wgpu::Buffer> {
-        let buffer = self.create_buffer(label, bytes.len() as u64, STORAGE)?;
-        if !bytes.is_empty() {
-            let mut padded;
-            let data = if bytes.len().is_multiple_of(4) {
-                bytes
-            } else {
-                padded = bytes.to_vec();
-                padded.resize(bytes.len().next_multiple_of(4), 0);
-                &padded
-            };
-            self.queue.write_buffer(&buffer, 0, data);
-            self.note_upload(data.len() as u64)?;
-        }
-        Ok(buffer)
+        let padded = bytes.len().next_multiple_of(4);
+        self.upload_with(label, padded as u64, |mut view| {
+            let (mut data, mut pad) = view.slice(..).split_at(bytes.len());
+            data.copy_from_slice(bytes);
+            pad.fill(0);
+        })
     }
 
     /// A fresh storage buffer of `bytes` (a multiple of 4) whose contents `fill` writes straight
