@@ -278,34 +278,11 @@ impl WeightSource for SafetensorsFile {
         native.then(|| bytemuck::try_cast_slice(bytes).ok()).flatten()
     }
 
-    /// Every spec checked (on up to 8 threads, each a run of specs of about equal bytes: a
-    /// paper-size file is 10 GB to scan for non-finite values), the errors in spec order.
+    /// Every spec checked, on the load's threads (`gpu::in_parallel`: a paper-size file is 10 GB
+    /// to scan for non-finite values), the errors in spec order.
     fn validate(&self, specs: &[TensorSpec]) -> Result<()> {
-        let threads = std::thread::available_parallelism().map_or(1, |t| t.get()).min(8);
-        let total = self.bytes(specs).max(1);
-        let mut runs: Vec<&[TensorSpec]> = Vec::new();
-        let (mut start, mut acc) = (0, 0u64);
-        for (i, s) in specs.iter().enumerate() {
-            acc += self.bytes(std::slice::from_ref(s));
-            if acc * threads as u64 >= total * (runs.len() as u64 + 1) {
-                runs.push(&specs[start..=i]);
-                start = i + 1;
-            }
-        }
-        runs.push(&specs[start..]);
-        let check = |run: &[TensorSpec]| run.iter().filter_map(|s| self.check_one(s).err()).collect::<Vec<Error>>();
-        let errors: Vec<Error> = if runs.len() <= 2 || threads == 1 {
-            check(specs)
-        } else {
-            std::thread::scope(|scope| {
-                let handles: Vec<_> = runs.iter().map(|run| scope.spawn(move || check(run))).collect();
-                let joined: Vec<Vec<Error>> = handles
-                    .into_iter()
-                    .map(|h| h.join().unwrap_or_else(|_| vec![Error::Config("checking the weights: a thread failed".into())]))
-                    .collect();
-                joined.into_iter().flatten().collect()
-            })
-        };
+        let checked = crate::gpu::in_parallel(specs.len(), |i| Ok(self.check_one(&specs[i]).err()))?;
+        let errors: Vec<Error> = checked.into_iter().flatten().collect();
         match errors.len() {
             0 => Ok(()),
             1 => Err(errors.into_iter().next().unwrap_or(Error::Config("unreachable".into()))),
@@ -342,8 +319,9 @@ impl Xorshift {
         ((r >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
     }
 
-    /// `out[i]` = `f` of the stream's value i from `state`: in shares of [`Self::CHUNK`] on up to
-    /// 8 threads for large tensors, each starting from the state the one stream would have there.
+    /// `out[i]` = `f` of the stream's value i from `state`: in shares of [`Self::CHUNK`] on the
+    /// load's threads (`gpu::compile_threads`) for large tensors, each starting from the state the
+    /// one stream would have there.
     fn fill(state: u64, out: &mut [f32], f: impl Fn(f32) -> f32 + Sync) {
         let run = |mut s: u64, part: &mut [f32]| {
             for v in part {
@@ -351,7 +329,7 @@ impl Xorshift {
                 *v = f(Self::value(s));
             }
         };
-        let threads = std::thread::available_parallelism().map_or(1, |t| t.get()).min(8);
+        let threads = crate::gpu::compile_threads();
         if threads <= 1 || out.len() <= Self::CHUNK {
             return run(state, out);
         }

@@ -213,8 +213,9 @@ pub struct GpuContext {
     /// asks, while the others wait for it (no kernel compiles twice).
     pipelines: Mutex<HashMap<String, PipelineSlot>>,
     /// Shader modules by kernel variant name, shared by that variant's pipelines (each set of
-    /// override constants): naga parses a variant's WGSL once. The CPU attention kernel's 12,344
-    /// lines took 0.8 s to parse, and the paper model builds it with five constant sets.
+    /// override constants): naga parses a variant's WGSL once. The 12-query CPU attention text's
+    /// 12,346 lines take 0.8 s to parse, and the paper model builds its two texts with ten
+    /// constant sets.
     modules: Mutex<HashMap<String, ModuleSlot>>,
     stats: Mutex<PipelineStats>,
     disk_cache: Option<DiskCache>,

@@ -14,7 +14,8 @@ pub use tensor::{checked_numel, f32_bytes, GpuTensor, Readback};
 
 /// `f(0)`, ..., `f(n - 1)` in order, computed on up to [`compile_threads`] threads (recording
 /// plans: each compiles the pipelines it is the first to need, and compiles are what a load on
-/// lavapipe spends its time on). The first error, by index, is the result.
+/// lavapipe spends its time on; checking a weight file's tensors). The first error, by index, is
+/// the result.
 pub(crate) fn in_parallel<T: Send>(n: usize, f: impl Fn(usize) -> crate::Result<T> + Sync) -> crate::Result<Vec<T>> {
     let threads = compile_threads().min(n.max(1));
     if threads <= 1 {
@@ -38,14 +39,15 @@ pub(crate) fn in_parallel<T: Send>(n: usize, f: impl Fn(usize) -> crate::Result<
     });
     let mut done = done.into_inner().unwrap_or_default();
     if done.len() != n {
-        return Err(crate::Error::Gpu(format!("{} of {n} plans were recorded", done.len())));
+        return Err(crate::Error::Gpu(format!("{} of {n} parallel tasks finished", done.len())));
     }
     done.sort_by_key(|(i, _)| *i);
     done.into_iter().map(|(_, r)| r).collect()
 }
 
-/// Threads that record plans and compile pipelines at load: the machine's cores, at most 8
-/// (`ROBOUNIVIEW_COMPILE_THREADS` overrides; 1 records on the loading thread alone).
+/// Threads a load uses to record plans and compile pipelines, and to check and convert large
+/// weights: the machine's cores, at most 8 (`ROBOUNIVIEW_COMPILE_THREADS` overrides; 1 does
+/// everything on the loading thread).
 pub(crate) fn compile_threads() -> usize {
     if let Some(n) = std::env::var("ROBOUNIVIEW_COMPILE_THREADS").ok().and_then(|v| v.parse::<usize>().ok()) {
         return n.clamp(1, 64);

@@ -388,8 +388,8 @@ impl<'a, T: bytemuck::Pod> Sink<'a, T> {
 /// Write the `[K, N]` weight `values` as 64-column panels (the layout of [`f32_panels`]; `K * N`
 /// rounded up to 64 columns values), each value converted by `f`, padding columns zero. In
 /// blocks of 64 k rows by a panel's 64 columns (16 KiB of output, the inputs' 64 row pieces:
-/// both in L1 whichever way the source runs), and for weights of 2^20 values or more on up to 8
-/// threads, a share of the panels each.
+/// both in L1 whichever way the source runs), and for weights of 2^20 values or more on the
+/// load's threads (`gpu::compile_threads`), a share of the panels each.
 fn fill_panels<T: bytemuck::Pod + Default + Send>(out: &Sink<T>, values: WeightValues, k: usize, n: usize, f: impl Fn(f32) -> T + Sync) {
     const RB: usize = 64;
     let per_panel = k * PANEL;
@@ -418,7 +418,7 @@ fn fill_panels<T: bytemuck::Pod + Default + Send>(out: &Sink<T>, values: WeightV
             }
         }
     };
-    let threads = if per_panel * count >= 1 << 20 { std::thread::available_parallelism().map_or(1, |t| t.get()).min(8) } else { 1 };
+    let threads = if per_panel * count >= 1 << 20 { crate::gpu::compile_threads() } else { 1 };
     if threads <= 1 {
         (0..count).for_each(fill);
         return;
